@@ -1,0 +1,1 @@
+"""The LaloEnv environment and its parts (one file per concept)."""
