@@ -13,7 +13,7 @@
   <worldbody>
     <light pos="0 0 4" dir="0 0 -1" directional="true"/>
     <geom name="floor" type="plane" size="0 0 0.05" material="grid" contype="1" conaffinity="1" condim="3"/>
-    <camera name="side" pos="2.6 -2.6 1.3" xyaxes="0.707 0.707 0 -0.22 0.22 0.95" mode="trackcom"/>
+    <camera name="side" pos="3.2 -3.2 1.1" xyaxes="0.707 0.707 0 -0.08 0.08 0.99" mode="trackcom"/>
   </worldbody>
   <include file="sensors.xml"/>
 </mujoco>

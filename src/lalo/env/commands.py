@@ -1,0 +1,74 @@
+"""Command sampling: c = [vx*, vy*, wz*, z_b*] (paper §III-A) in walk, stand-still and squat
+modes, resampled per world on a random schedule. All batched; no host syncs."""
+from __future__ import annotations
+
+import torch
+
+from lalo.env.config import CommandConfig
+
+MODES = ("walk", "stand", "squat")
+
+
+def _uniform(lo: float, hi: float, n: int, device, gen) -> torch.Tensor:
+    return lo + (hi - lo) * torch.rand(n, device=device, generator=gen)
+
+
+class CommandSampler:
+    """Holds ``command [N,4]``, ``mode [N]`` (0 walk, 1 stand, 2 squat) and resample timers."""
+
+    def __init__(self, cfg: CommandConfig, num_envs: int, dt: float, device: torch.device, generator: torch.Generator,
+                 height_limits: tuple[float, float]):
+        self.cfg, self.n, self.dt, self.device, self.gen = cfg, num_envs, dt, device, generator
+        lo, hi = height_limits
+        for name in ("walk_height", "squat_height"):
+            a, b = getattr(cfg, name)
+            if a < lo or b > hi:
+                raise ValueError(f"commands.{name} = [{a}, {b}] leaves the feasible height range [{lo:.3f}, {hi:.3f}] of q_off(z)")
+        if not lo <= cfg.stand_height <= hi:
+            raise ValueError(f"commands.stand_height = {cfg.stand_height} outside the feasible range [{lo:.3f}, {hi:.3f}]")
+        probs = torch.tensor([cfg.mode_probs.get(m, 0.0) for m in MODES], dtype=torch.float32)
+        self.mode_probs = (probs / probs.sum()).to(device)
+        self.command = torch.zeros(num_envs, 4, device=device)
+        self.command[:, 3] = cfg.stand_height
+        self.mode = torch.ones(num_envs, dtype=torch.long, device=device)
+        self.time_left = torch.zeros(num_envs, device=device)
+        self.fixed = torch.zeros(num_envs, dtype=torch.bool, device=device)  # set externally via set()
+
+    @property
+    def standing(self) -> torch.Tensor:
+        """[N] bool: zero planar velocity and yaw-rate command (stand-still or squat)."""
+        return self.command[:, :3].abs().sum(dim=1) == 0
+
+    def resample(self, mask: torch.Tensor) -> None:
+        """Draw new commands for worlds in ``mask`` (bool [N])."""
+        c, n, d, g = self.cfg, self.n, self.device, self.gen
+        mode = torch.multinomial(self.mode_probs, n, replacement=True, generator=g)
+        vx, vy, wz = _uniform(*c.lin_vel_x, n, d, g), _uniform(*c.lin_vel_y, n, d, g), _uniform(*c.ang_vel_z, n, d, g)
+        walk = mode == 0
+        vel = torch.stack([vx, vy, wz], dim=1) * walk.unsqueeze(1)
+        small = vel[:, :2].norm(dim=1) < c.zero_threshold
+        vel[:, :2] = torch.where(small.unsqueeze(1), torch.zeros_like(vel[:, :2]), vel[:, :2])
+        vel[:, 2] = torch.where(vel[:, 2].abs() < c.zero_threshold, torch.zeros_like(vel[:, 2]), vel[:, 2])
+        height = torch.where(walk, _uniform(*c.walk_height, n, d, g),
+                             torch.where(mode == 2, _uniform(*c.squat_height, n, d, g), torch.full((n,), c.stand_height, device=d)))
+        new = torch.cat([vel, height.unsqueeze(1)], dim=1)
+        m = mask & ~self.fixed
+        self.command.copy_(torch.where(m.unsqueeze(1), new, self.command))
+        self.mode.copy_(torch.where(m, mode, self.mode))
+        self.time_left.copy_(torch.where(mask, _uniform(*c.resample_interval_s, n, d, g), self.time_left))
+
+    def step(self) -> None:
+        """Advance timers by one policy step; resample where they ran out."""
+        self.time_left -= self.dt
+        self.resample(self.time_left <= 0)
+
+    def set(self, command: torch.Tensor, envs: torch.Tensor | None = None) -> None:
+        """Hold ``command`` ([N,4] or [4]) fixed for ``envs`` (bool [N]; all if None) until :meth:`release`."""
+        mask = torch.ones(self.n, dtype=torch.bool, device=self.device) if envs is None else envs.to(self.device)
+        cmd = command.to(self.device, torch.float32).expand(self.n, 4)
+        self.command.copy_(torch.where(mask.unsqueeze(1), cmd, self.command))
+        self.mode.copy_(torch.where(mask, torch.where(cmd[:, :3].abs().sum(1) > 0, 0, 2), self.mode))
+        self.fixed |= mask
+
+    def release(self) -> None:
+        self.fixed.zero_()

@@ -1,0 +1,159 @@
+"""Typed configuration of LaloEnv. Built from the Hydra config (``conf/env/*.yaml``) by
+:func:`env_config_from_dict`, which rejects unknown keys and impossible ranges by name."""
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+from typing import Any, Literal, Mapping
+
+from lalo.sim import SimConfig
+
+
+class EnvConfigError(ValueError):
+    """A configuration value of the environment is unknown or impossible."""
+
+
+Range = tuple[float, float]
+
+
+@dataclasses.dataclass
+class CommandConfig:
+    """Command c = [vx*, vy*, wz*, z_b*] (§III-A) with walk / stand-still / squat modes."""
+
+    resample_interval_s: Range = (4.0, 8.0)
+    lin_vel_x: Range = (-0.6, 1.0)
+    lin_vel_y: Range = (-0.4, 0.4)
+    ang_vel_z: Range = (-0.8, 0.8)
+    walk_height: Range = (0.80, 0.93)    # z_b* while walking
+    squat_height: Range = (0.60, 0.93)   # z_b* in squat mode (zero velocity)
+    stand_height: float = 0.891          # z_b* in stand-still mode (the default pose)
+    mode_probs: dict[str, float] = dataclasses.field(default_factory=lambda: {"walk": 0.6, "stand": 0.15, "squat": 0.25})
+    zero_threshold: float = 0.1          # |planar command| below this is set to zero (stand-still)
+
+
+@dataclasses.dataclass
+class ActionConfig:
+    """12 leg residuals (§III-B): q_cmd = q_off + scale * a."""
+
+    offset: Literal["ik", "fixed"] = "ik"  # "ik": q_off(z_b*) (ours); "fixed": default pose
+    scale: float = 0.25
+    clip: float = 10.0
+
+
+@dataclasses.dataclass
+class ObservationConfig:
+    """Table I noise (uniform, +-scale) and the estimator history length."""
+
+    noise: bool = True
+    noise_projected_gravity: float = 0.05
+    noise_ang_vel: float = 0.1
+    noise_joint_pos: float = 0.02
+    noise_joint_vel: float = 0.5
+    history_length: int = 6
+
+
+@dataclasses.dataclass
+class TerminationConfig:
+    """Falls (base height, tilt, undesired contacts) and time-outs."""
+
+    episode_length_s: float = 20.0
+    min_base_height: float = 0.40
+    max_tilt: float = 0.8                # |projected gravity xy| above this (~53 deg) is a fall
+    contact_sensors: tuple[str, ...] = ("undesired_pelvis", "undesired_torso")
+
+
+@dataclasses.dataclass
+class CurriculumConfig:
+    """Upper-body curriculum (§III-C-2, HOMIE): random upper-body targets, intensity rho."""
+
+    mode: Literal["curriculum", "external", "default"] = "curriculum"
+    interval_s: float = 1.0
+    rho_init: float = 0.0
+    rho_step: float = 0.05
+    success_ratio: float = 0.8           # rho rises when lin-vel tracking > ratio * its maximum
+
+
+@dataclasses.dataclass
+class ReferenceConfig:
+    """Kinematic reference (§III-B), rewards only."""
+
+    enabled: bool = True
+    cycle_time: float = 0.64
+    clearance: float = 0.08
+    double_support: float = 0.1
+
+
+@dataclasses.dataclass
+class EnvConfig:
+    robot: str = "tiangong2pro"
+    scene: str = "flat"
+    seed: int = 0
+    sim: SimConfig = dataclasses.field(default_factory=SimConfig)
+    commands: CommandConfig = dataclasses.field(default_factory=CommandConfig)
+    actions: ActionConfig = dataclasses.field(default_factory=ActionConfig)
+    observations: ObservationConfig = dataclasses.field(default_factory=ObservationConfig)
+    terminations: TerminationConfig = dataclasses.field(default_factory=TerminationConfig)
+    curriculum: CurriculumConfig = dataclasses.field(default_factory=CurriculumConfig)
+    reference: ReferenceConfig = dataclasses.field(default_factory=ReferenceConfig)
+    reward: dict[str, Any] | None = None          # conf/reward (Table II); None = packaged default
+    randomization: dict[str, Any] | None = None   # conf/randomization (Table III); None = packaged default
+
+    def validate(self) -> None:
+        self.sim.validate()
+        c = self.commands
+        for name in ("resample_interval_s", "lin_vel_x", "lin_vel_y", "ang_vel_z", "walk_height", "squat_height"):
+            lo, hi = getattr(c, name)
+            if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
+                raise EnvConfigError(f"commands.{name} = [{lo}, {hi}] is not a range (need lo <= hi)")
+        if c.resample_interval_s[0] <= 0:
+            raise EnvConfigError("commands.resample_interval_s must be > 0")
+        unknown = set(c.mode_probs) - {"walk", "stand", "squat"}
+        if unknown:
+            raise EnvConfigError(f"commands.mode_probs: unknown mode(s) {sorted(unknown)}; known: walk, stand, squat")
+        if any(p < 0 for p in c.mode_probs.values()) or sum(c.mode_probs.values()) <= 0:
+            raise EnvConfigError(f"commands.mode_probs must be >= 0 and not all zero, got {c.mode_probs}")
+        if self.actions.offset not in ("ik", "fixed"):
+            raise EnvConfigError(f"actions.offset must be 'ik' or 'fixed', got {self.actions.offset!r}")
+        if self.actions.scale <= 0:
+            raise EnvConfigError(f"actions.scale must be > 0, got {self.actions.scale}")
+        if self.observations.history_length < 1:
+            raise EnvConfigError("observations.history_length must be >= 1")
+        if self.terminations.episode_length_s <= 0:
+            raise EnvConfigError("terminations.episode_length_s must be > 0")
+        if self.curriculum.mode not in ("curriculum", "external", "default"):
+            raise EnvConfigError(f"curriculum.mode must be curriculum|external|default, got {self.curriculum.mode!r}")
+        if not 0.0 <= self.curriculum.rho_init <= 1.0:
+            raise EnvConfigError(f"curriculum.rho_init must lie in [0, 1], got {self.curriculum.rho_init}")
+        if self.reference.cycle_time <= 0 or self.reference.clearance < 0:
+            raise EnvConfigError("reference.cycle_time must be > 0 and reference.clearance >= 0")
+
+
+def _build(cls, data: Mapping[str, Any], path: str):
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    kwargs = {}
+    for key, value in data.items():
+        if key not in fields:
+            close = difflib.get_close_matches(str(key), list(fields), n=1)
+            hint = f" (did you mean {path}{close[0]!r}?)" if close else ""
+            raise EnvConfigError(f"unknown config key {path}{key!r}{hint}; known: {sorted(fields)}")
+        f = fields[key]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default  # type: ignore[misc]
+        if dataclasses.is_dataclass(default) and isinstance(value, Mapping):
+            kwargs[key] = _build(type(default), value, f"{path}{key}.")
+        elif isinstance(default, tuple) and value is not None:
+            kwargs[key] = tuple(value)
+        elif isinstance(value, Mapping) and not isinstance(value, dict):
+            kwargs[key] = dict(value)
+        else:
+            kwargs[key] = value
+    return cls(**kwargs)
+
+
+def env_config_from_dict(data: Mapping[str, Any] | None = None, **overrides: Any) -> EnvConfig:
+    """Build and validate an :class:`EnvConfig` from a (nested) mapping, e.g. Hydra's ``cfg.env``."""
+    merged = dict(data or {})
+    merged.update(overrides)
+    cfg = _build(EnvConfig, merged, "env.")
+    cfg.validate()
+    return cfg
