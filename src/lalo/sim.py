@@ -14,13 +14,14 @@ import dataclasses
 import logging
 
 import mujoco
-import mujoco_warp as mjw
 import numpy as np
 import torch
 import warp as wp
 
+wp.config.quiet = True  # before mujoco_warp initialises Warp
+import mujoco_warp as mjw  # noqa: E402
+
 log = logging.getLogger(__name__)
-wp.config.quiet = True
 
 # Model fields given a per-world leading dimension so that randomization can write them.
 DEFAULT_BATCHED_FIELDS = (

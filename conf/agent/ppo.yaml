@@ -1,0 +1,33 @@
+# PPO + history estimator, paper Table IV. Passed to lalo.learning.runner.default_train_cfg and
+# then overlaid on its result (algorithm.*, actor.*, critic.*).
+num_steps_per_env: 24
+num_mini_batches: 4
+init_std: 1.0
+algorithm:
+  value_loss_coef: 1.0       # Table IV
+  num_learning_epochs: 5     # Table IV
+  clip_param: 0.2            # Table IV
+  entropy_coef: 0.003        # Table IV
+  gamma: 0.99                # Table IV
+  lam: 0.95                  # Table IV (GAE)
+  desired_kl: 0.01           # Table IV
+  learning_rate: 1.0e-3      # Table IV (adaptive)
+  schedule: adaptive
+  max_grad_norm: 1.0
+actor:
+  hidden_dims: [512, 256, 256]   # Table IV
+  activation: elu
+critic:
+  hidden_dims: [512, 256, 256]
+  activation: elu
+estimator:                   # Table IV: source/target encoders [256, 256], history 6, latent 32
+  history_length: 6
+  encoder_hidden_dims: [256, 256]
+  target_hidden_dims: [256, 256]
+  latent_dim: 32
+  num_prototypes: 64
+  temperature: 3.0
+  sinkhorn_eps: 0.05
+  sinkhorn_iters: 3
+  learning_rate: 1.0e-3
+  max_grad_norm: 10.0

@@ -1,0 +1,28 @@
+# lalo-train: the paper's training setup. Every group can be swapped or overridden from the
+# command line, e.g.  lalo-train variant=fixed_offset_ref num_envs=4096 reward.terms.foot_slip.weight=-0.5
+defaults:
+  - env: lalo            # LaloEnv (commands, actions, observations, terminations, curriculum, reference)
+  - reward: lalo         # Table II
+  - randomization: lalo  # Table III
+  - agent: ppo           # Table IV (PPO + history estimator)
+  - variant: lalo        # ablation arm of §IV-B: lalo | fixed_offset_ref | fixed_offset_no_ref
+  - experiment: null     # optional bundles of overrides (conf/experiment/*.yaml)
+  - _self_
+
+seed: 1
+device: auto             # auto = cuda if available, else cpu
+num_envs: 4096
+max_iterations: 1500
+save_interval: 50        # iterations between checkpoints (all kept)
+resume: null             # a run directory or a model_*.pt checkpoint to continue from
+export: true             # write policy.pt / policy.onnx / policy.json at the end
+run_name: ${variant.name}_s${seed}
+
+hydra:
+  run:
+    dir: runs/${now:%Y-%m-%d_%H-%M-%S}_${run_name}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${run_name}
+  job:
+    chdir: false

@@ -1,0 +1,45 @@
+# LaloEnv settings (src/lalo/env/config.py documents every field).
+robot: tiangong2pro
+scene: flat
+sim:
+  decimation: 5          # 5 x 2 ms physics steps (PD at 500 Hz) per 10 ms policy step (100 Hz)
+  nconmax: 24
+  njmax: 96
+  use_graph: true
+commands:
+  resample_interval_s: [4.0, 8.0]
+  lin_vel_x: [-0.6, 1.0]
+  lin_vel_y: [-0.4, 0.4]
+  ang_vel_z: [-0.8, 0.8]
+  walk_height: [0.80, 0.93]
+  squat_height: [0.60, 0.93]
+  stand_height: 0.891
+  mode_probs: {walk: 0.6, stand: 0.15, squat: 0.25}
+  zero_threshold: 0.1
+actions:
+  offset: ik             # ik: q_off(z_b*) (ours) | fixed: default pose (set by conf/variant)
+  scale: 0.25
+  clip: 10.0
+observations:           # Table I noise (uniform +-scale)
+  noise: true
+  noise_projected_gravity: 0.05
+  noise_ang_vel: 0.1
+  noise_joint_pos: 0.02
+  noise_joint_vel: 0.5
+  history_length: 6
+terminations:
+  episode_length_s: 20.0
+  min_base_height: 0.40
+  max_tilt: 0.8
+  contact_sensors: [undesired_pelvis, undesired_torso]
+curriculum:
+  mode: curriculum       # curriculum (training) | external (manipulation controller) | default
+  interval_s: 1.0
+  rho_init: 0.0
+  rho_step: 0.05
+  success_ratio: 0.8
+reference:
+  enabled: true          # set by conf/variant
+  cycle_time: 0.64
+  clearance: 0.08
+  double_support: 0.1

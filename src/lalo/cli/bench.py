@@ -1,0 +1,108 @@
+"""``lalo-bench``: env steps/s of the full LaloEnv (rewards, randomization, observations) next to
+the raw MuJoCo Warp physics rate of the same model, measured in the same run. JSON output.
+
+    lalo-bench --num-envs 4096 8192 16384 --steps 200 --out bench.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+
+
+def _sync(device) -> None:
+    import torch
+
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def raw_physics_rate(env, steps: int) -> float:
+    """Physics steps/s of plain ``mjw.step`` on the env's model/data (CUDA graph of ``decimation`` steps on GPU)."""
+    import mujoco_warp as mjw
+    import warp as wp
+
+    sim = env.sim
+    with wp.ScopedDevice(sim.wp_device):
+        def loop():
+            for _ in range(sim.decimation):
+                mjw.step(sim.m, sim.d)
+        graph = None
+        if sim.wp_device.is_cuda:
+            loop()
+            with wp.ScopedCapture() as cap:
+                loop()
+            graph = cap.graph
+        run = (lambda: wp.capture_launch(graph)) if graph is not None else loop
+        run()
+        wp.synchronize_device(sim.wp_device)
+        t = time.perf_counter()
+        for _ in range(steps):
+            run()
+        wp.synchronize_device(sim.wp_device)
+        dt = time.perf_counter() - t
+    return steps * sim.decimation * sim.num_worlds / dt
+
+
+def bench(num_envs: int, steps: int, device: str, warmup: int = 20) -> dict:
+    import torch
+
+    import lalo
+
+    t0 = time.perf_counter()
+    env = lalo.make_env(sim={"num_worlds": num_envs, "device": device})
+    setup = time.perf_counter() - t0
+    gen = torch.Generator(device=env.device).manual_seed(0)
+    acts = torch.empty(num_envs, env.num_actions, device=env.device)
+    for _ in range(warmup):
+        env.step(acts.normal_(0.0, 0.5, generator=gen))
+    _sync(env.device)
+    t = time.perf_counter()
+    for _ in range(steps):
+        env.step(acts.normal_(0.0, 0.5, generator=gen))
+    _sync(env.device)
+    env_dt = time.perf_counter() - t
+    env_rate = steps * num_envs / env_dt
+    raw = raw_physics_rate(env, max(steps // 2, 10))
+    dec = env.sim.decimation
+    out = {
+        "num_envs": num_envs, "device": str(env.device), "steps": steps, "decimation": dec,
+        "env_steps_per_s": env_rate, "physics_steps_per_s_in_env": env_rate * dec,
+        "raw_physics_steps_per_s": raw, "raw_env_rate_bound": raw / dec,
+        "env_over_raw": env_rate / (raw / dec), "setup_s": setup,
+        "nonfinite_resets": int(env.nonfinite_count), "overflow_resets": int(env.overflow_count),
+    }
+    if env.device.type == "cuda":
+        out["gpu"] = torch.cuda.get_device_name(env.device)
+        out["max_memory_gb"] = torch.cuda.max_memory_allocated(env.device) / 1e9
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    import torch
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--num-envs", type=int, nargs="+", default=[4096])
+    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--device", default="auto")
+    p.add_argument("--out", default=None, help="write the JSON report here")
+    args = p.parse_args(argv)
+    device = ("cuda:0" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
+    results = []
+    for n in args.num_envs:
+        r = bench(n, args.steps, device)
+        results.append(r)
+        print(f"N={n:6d}  env {r['env_steps_per_s']:12.0f} steps/s  raw physics {r['raw_physics_steps_per_s']:12.0f} steps/s"
+              f"  env/raw-bound {100 * r['env_over_raw']:5.1f} %", flush=True)
+    report = {"date": time.strftime("%Y-%m-%d"), "host": platform.node(), "torch": torch.__version__, "results": results}
+    text = json.dumps(report, indent=2)
+    if args.out:
+        with open(args.out, "w") as f:
+            f.write(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

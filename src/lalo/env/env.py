@@ -1,0 +1,377 @@
+"""LaloEnv: the paper's locomotion environment (§III) as an rsl-rl ``VecEnv`` on MuJoCo Warp.
+
+Data flow of one ``step(actions)`` (one policy step, 100 Hz):
+
+    actions -> q_cmd = offset(z_b*) + scale * a  (+ upper-body targets)     actions (§III-B)
+            -> ActionDelay -> ctrl of each of the 5 physics substeps       latency (Table III)
+            -> Simulator.step() (one CUDA graph: 5 x 2 ms PD + physics)    sim
+            -> RewardState -> RewardManager (Table II)                     rewards
+            -> terminations, successor observation (before reset)         terminations
+            -> reset finished worlds, resample commands, curriculum       commands, curriculum
+            -> observation groups with noise and latency (Table I)        observations
+"""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from rsl_rl.env import VecEnv
+from tensordict import TensorDict
+
+from lalo.env.commands import CommandSampler
+from lalo.env.config import EnvConfig, env_config_from_dict
+from lalo.env.curriculum import UpperBodyTargets
+from lalo.env.observations import POLICY_DIM, ActionDelay, ProprioceptionDelay, projected_gravity, quat_rotate_inverse
+from lalo.env.randomization import RandomizationConfig, Randomizer
+from lalo.env.reference import GaitReference, GaitReferenceConfig
+from lalo.env.reward_state import RewardState
+from lalo.env.rewards import RewardManager
+from lalo.kinematics.offset import HeightOffsetTable
+from lalo.robot import load_robot
+from lalo.sim import Simulator
+
+log = logging.getLogger(__name__)
+CONF_DIR = Path(__file__).resolve().parents[3] / "conf"
+
+
+def _load_yaml(path: Path) -> dict:
+    import yaml
+
+    return yaml.safe_load(path.read_text())
+
+
+class LaloEnv(VecEnv):
+    """N humanoids carrying loads; see the module docstring for the data flow."""
+
+    def __init__(self, cfg: EnvConfig):
+        cfg.validate()
+        self.cfg = cfg
+        self.robot = robot = load_robot(cfg.robot)
+        self.sim = sim = Simulator(robot.compile(cfg.scene), cfg.sim)
+        self.device = dev = sim.device
+        self.num_envs = n = sim.num_worlds
+        self.num_actions = 12
+        self.dt = sim.dt
+        self.max_episode_length = int(round(cfg.terminations.episode_length_s / self.dt))
+        self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)
+        self.gen = torch.Generator(device=dev)
+        self.gen.manual_seed(int(cfg.seed))
+        f32 = dict(dtype=torch.float32, device=dev)
+        # robot tables
+        self.default_pos = torch.tensor(robot.default_pos, **f32)
+        self.joint_lower = torch.tensor(robot.joint_range[:, 0], **f32)
+        self.joint_upper = torch.tensor(robot.joint_range[:, 1], **f32)
+        self.leg_ids = torch.tensor(robot.ids("legs"), device=dev)
+        self.upper_ids = torch.tensor(robot.ids("upper_body"), device=dev)
+        mjm = sim.mjm
+        self._qadr = torch.tensor(robot.qpos_adr(mjm), device=dev)
+        self._vadr = torch.tensor(robot.dof_adr(mjm), device=dev)
+        self._pos_limits = torch.stack([self.joint_lower, self.joint_upper], dim=1)
+        self._vel_limits = torch.tensor(robot.velocity_limit, **f32)
+        self._torque_limits = torch.tensor(robot.effort_limit, **f32)
+        self._hip_ids = torch.tensor([robot.joint_names.index(f"{s}_hip_{j}") for s in ("left", "right") for j in ("roll", "yaw")], device=dev)
+        self.offsets = HeightOffsetTable.from_robot(robot, device=dev)
+        # parts
+        self.commands = CommandSampler(cfg.commands, n, self.dt, dev, self.gen, (self.offsets.z_min, self.offsets.z_max))
+        rc = cfg.reference
+        self.reference = GaitReference(n, GaitReferenceConfig(cycle_time=rc.cycle_time, swing_height=rc.clearance,
+                                                              double_support=rc.double_support, dt=self.dt,
+                                                              height_range=(self.offsets.z_min, self.offsets.z_max)),
+                                       robot=robot, device=dev, generator=self.gen)
+        self.upper_body = UpperBodyTargets(cfg.curriculum, self.default_pos[self.upper_ids], self.joint_lower[self.upper_ids],
+                                           self.joint_upper[self.upper_ids], n, self.dt, self.gen)
+        rand_cfg = cfg.randomization if cfg.randomization is not None else _load_yaml(CONF_DIR / "randomization" / "lalo.yaml")
+        self.randomizer = Randomizer(RandomizationConfig.from_dict(rand_cfg), sim, robot, generator=self.gen)
+        reward_cfg = cfg.reward if cfg.reward is not None else _load_yaml(CONF_DIR / "reward" / "lalo.yaml")
+        self.rewards = RewardManager.from_config(reward_cfg, dt=self.dt)
+        max_delay = self.randomizer.max_delay_steps
+        self.action_delay = ActionDelay(n, mjm.nu, sim.decimation, max_delay, dev)
+        self.proprio = ProprioceptionDelay(n, 7 + 2 * robot.num_joints, max_delay + sim.decimation, dev)
+        # sensors
+        self._foot_force_s = ["left_foot_force", "right_foot_force"]
+        self._foot_pos_s = ["left_foot_pos", "right_foot_pos"]
+        self._foot_vel_s = ["left_foot_vel", "right_foot_vel"]
+        self._undesired_s = sim.sensor_names("undesired_")
+        unknown = [s for s in cfg.terminations.contact_sensors if s not in self._undesired_s]
+        if unknown:
+            raise ValueError(f"terminations.contact_sensors: unknown sensor(s) {unknown}; known: {self._undesired_s}")
+        self._term_contact_idx = [self._undesired_s.index(s) for s in cfg.terminations.contact_sensors]
+        # buffers
+        z = torch.zeros
+        self.actions = z(n, 12, **f32)
+        self.last_actions = z(n, 12, **f32)
+        self.last_last_actions = z(n, 12, **f32)
+        self.joint_vel_prev = z(n, robot.num_joints, **f32)
+        self.root_vel_prev = z(n, 3, **f32)
+        self.history = z(n, cfg.observations.history_length, POLICY_DIM, **f32)
+        self.nonfinite_count = torch.zeros((), dtype=torch.long, device=dev)
+        self.overflow_count = torch.zeros((), dtype=torch.long, device=dev)
+        self.q_target = self.default_pos.expand(n, -1).clone()
+        self.extras: dict[str, Any] = {"log": {}}
+        self._ep_log: dict[str, torch.Tensor] = {}
+        # start
+        self.randomizer.startup()
+        all_envs = torch.ones(n, dtype=torch.bool, device=dev)
+        self._reset(all_envs)
+        self._obs = self._observations(self._proprio_now(), self._privileged_frame())
+
+    # ------------------------------------------------------------------ state helpers ----
+    @property
+    def base_quat(self) -> torch.Tensor:
+        return self.sim.qpos[:, 3:7]
+
+    @property
+    def joint_pos(self) -> torch.Tensor:
+        return self.sim.qpos[:, self._qadr]
+
+    @property
+    def joint_vel(self) -> torch.Tensor:
+        return self.sim.qvel[:, self._vadr]
+
+    def _sensor_stack(self, names: list[str]) -> torch.Tensor:
+        return torch.stack([self.sim.sensor(s) for s in names], dim=1)
+
+    def leg_offset(self, height: torch.Tensor) -> torch.Tensor:
+        """q_off (§III-B): IK(z_b*) in the paper's method, the default pose in the fixed-offset variants."""
+        if self.cfg.actions.offset == "ik":
+            return self.offsets(height)
+        return self.default_pos[self.leg_ids].expand(height.shape[0], -1)
+
+    def _proprio_now(self) -> torch.Tensor:
+        return torch.cat([self.base_quat, self.sim.qvel[:, 3:6], self.joint_pos, self.joint_vel], dim=1)
+
+    # ------------------------------------------------------------------ VecEnv API -------
+    def get_observations(self) -> TensorDict:
+        return self._obs
+
+    def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        cfg, sim, n = self.cfg, self.sim, self.num_envs
+        a = actions.to(self.device).clamp(-cfg.actions.clip, cfg.actions.clip)
+        self.last_last_actions.copy_(self.last_actions)
+        self.last_actions.copy_(self.actions)
+        self.actions.copy_(a)
+        # targets: legs = offset + residual, upper body = curriculum / external targets
+        height_cmd = self.commands.command[:, 3]
+        q = self.q_target
+        q[:, self.leg_ids] = self.leg_offset(height_cmd) + cfg.actions.scale * a
+        q[:, self.upper_ids] = self.upper_body.step()
+        self.action_delay.push(q + self.randomizer.joint_pos_offset)
+        sim.ctrl_substeps.copy_(self.action_delay.substep_targets(self.randomizer.action_delay))
+        # physics
+        sim.step()
+        self.episode_length_buf += 1
+        self.proprio.push(torch.cat([sim.qpos_substeps[:, :, 3:7], sim.qvel_substeps[:, :, 3:6],
+                                     sim.qpos_substeps[:, :, self._qadr], sim.qvel_substeps[:, :, self._vadr]], dim=2))
+        # rewards and terminations on the post-physics state
+        ref = self.reference.update(self.commands.command, 1, self.commands.standing)
+        state = self._reward_state(ref)
+        reward, _ = self.rewards.compute(state)
+        bad = ~torch.isfinite(sim.qpos).all(1) | ~torch.isfinite(sim.qvel).all(1) | (sim.qvel.abs() > 1e3).any(1)
+        overflow = sim.overflow != 0
+        self.nonfinite_count += bad.sum()
+        self.overflow_count += overflow.sum()
+        reward = torch.where(bad | overflow | ~torch.isfinite(reward), torch.zeros_like(reward), reward)
+        fell = (state.base_height < cfg.terminations.min_base_height) | (state.projected_gravity[:, :2].norm(dim=1) > cfg.terminations.max_tilt)
+        if self._term_contact_idx:
+            contacts = self._sensor_stack(self._undesired_s)[:, self._term_contact_idx, 0]
+            fell |= (contacts > 0).any(1)
+        terminated = fell | bad | overflow
+        time_outs = self.episode_length_buf >= self.max_episode_length
+        dones = terminated | time_outs
+        successor = self._privileged_frame(state)  # before the reset: the estimator's target
+        # bookkeeping before reset
+        self.joint_vel_prev.copy_(self.joint_vel)
+        self.root_vel_prev.copy_(sim.qvel[:, 0:3])
+        log_ = self._episode_log(dones, state)
+        # reset finished worlds, advance commands / randomization
+        self._reset(dones)
+        self.commands.step()
+        self.randomizer.step(self.episode_length_buf)
+        self._obs = self._observations(self.proprio.read(self.randomizer.obs_delay), self._privileged_frame(), successor)
+        self.extras = {"time_outs": time_outs, "log": log_}
+        return self._obs, reward, dones, self.extras
+
+    # ------------------------------------------------------------------ pieces -----------
+    def _reward_state(self, ref) -> RewardState:
+        sim = self.sim
+        quat = self.base_quat
+        foot_pos = self._sensor_stack(self._foot_pos_s)
+        pelvis_z = sim.qpos[:, 2]
+        base_height = pelvis_z - foot_pos[:, :, 2].min(dim=1).values
+        undesired = (self._sensor_stack(self._undesired_s)[:, :, 0] > 0).sum(1).float()
+        leg_nominal = self.leg_offset(self.commands.command[:, 3])
+        return RewardState(
+            dt=self.dt, command=self.commands.command,
+            base_lin_vel=quat_rotate_inverse(quat, sim.qvel[:, 0:3]), base_ang_vel=sim.qvel[:, 3:6],
+            projected_gravity=projected_gravity(quat), base_height=base_height,
+            root_vel_delta=sim.qvel[:, 0:3] - self.root_vel_prev,
+            joint_pos=self.joint_pos, joint_vel=self.joint_vel, joint_vel_prev=self.joint_vel_prev,
+            joint_torque=sim.actuator_force,
+            joint_pos_limits=self._pos_limits,
+            joint_vel_limits=self._vel_limits, joint_torque_limits=self._torque_limits,
+            leg_ids=self.leg_ids, hip_ids=self._hip_ids,
+            leg_nominal=leg_nominal, leg_stand=self.offsets(self.commands.command[:, 3]),
+            leg_ref=ref.q_ref if self.cfg.reference.enabled else leg_nominal, stance_mask=ref.stance_mask, foot_force=-self._sensor_stack(self._foot_force_s),
+            foot_vel=self._sensor_stack(self._foot_vel_s), foot_height=foot_pos[:, :, 2], foot_height_ref=ref.foot_height_ref,
+            actions=self.actions, last_actions=self.last_actions, last_last_actions=self.last_last_actions,
+            undesired_contacts=undesired, stand_still=self.commands.standing,
+        )
+
+    def _policy_frame(self, proprio: torch.Tensor, noisy: bool) -> torch.Tensor:
+        nj, oc = self.robot.num_joints, self.cfg.observations
+        quat, ang = proprio[:, 0:4], proprio[:, 4:7]
+        qj, vj = proprio[:, 7:7 + nj] - self.default_pos, proprio[:, 7 + nj:7 + 2 * nj]
+        grav = projected_gravity(quat)
+        if noisy and oc.noise:
+            u = lambda x, s: x + s * (2 * torch.rand(x.shape, device=x.device, generator=self.gen) - 1)  # noqa: E731
+            grav, ang = u(grav, oc.noise_projected_gravity), u(ang, oc.noise_ang_vel)
+            qj, vj = u(qj, oc.noise_joint_pos), u(vj, oc.noise_joint_vel)
+        phi = 2 * torch.pi * self.reference.phase
+        phase = torch.stack([torch.sin(phi), torch.cos(phi)], dim=1)
+        return torch.cat([phase, grav, ang, qj, vj, self.commands.command, self.actions], dim=1)
+
+    def _privileged_frame(self, state: RewardState | None = None) -> torch.Tensor:
+        """Noise-free, latency-free frame + true base velocity/height + contacts + randomization parameters."""
+        sim = self.sim
+        clean = self._policy_frame(self._proprio_now(), noisy=False)
+        lin_vel = quat_rotate_inverse(self.base_quat, sim.qvel[:, 0:3])
+        foot_pos = self._sensor_stack(self._foot_pos_s)
+        height = sim.qpos[:, 2:3] - foot_pos[:, :, 2].min(dim=1, keepdim=True).values
+        force = -self._sensor_stack(self._foot_force_s)
+        contact = (force[:, :, 2] > 5.0).float()
+        return torch.cat([clean, lin_vel, height, contact, force[:, :, 2] / 500.0, self.randomizer.privileged(),
+                          self.upper_body.rho.expand(self.num_envs, 1)], dim=1)
+
+    def _observations(self, proprio: torch.Tensor, privileged: torch.Tensor, successor: torch.Tensor | None = None) -> TensorDict:
+        frame = self._policy_frame(proprio, noisy=True)
+        self.history = torch.cat([self.history[:, 1:], frame.unsqueeze(1)], dim=1)
+        est_target = privileged[:, POLICY_DIM:POLICY_DIM + 4]
+        if successor is None:
+            successor = privileged
+        return TensorDict({
+            "policy": frame, "history": self.history.flatten(1), "critic": privileged,
+            "est_target": est_target, "successor": successor,
+        }, batch_size=[self.num_envs], device=self.device)
+
+    def _reset(self, mask: torch.Tensor) -> None:
+        """Reset worlds in ``mask``: new command, standing pose at the commanded height, fresh buffers."""
+        sim, n = self.sim, self.num_envs
+        self.commands.resample(mask)
+        self.reference.reset(mask)
+        self.upper_body.reset(mask)
+        self.randomizer.reset(mask)
+        height = self.commands.command[:, 3]
+        qpos = sim.qpos0.expand(n, -1).clone()
+        joints = self.default_pos.expand(n, -1).clone()
+        joints[:, self.leg_ids] = self.offsets(height)
+        qpos[:, self._qadr] = joints
+        qpos[:, 2] = height + 0.003  # q_off(z) puts the soles z below the pelvis
+        yaw = (2 * torch.rand(n, device=self.device, generator=self.gen) - 1) * torch.pi
+        qpos[:, 3] = torch.cos(yaw / 2)
+        qpos[:, 4:6] = 0
+        qpos[:, 6] = torch.sin(yaw / 2)
+        sim.reset_worlds(mask, qpos)
+        m1 = mask.unsqueeze(1)
+        for buf in (self.actions, self.last_actions, self.last_last_actions):
+            buf.copy_(torch.where(m1, torch.zeros_like(buf), buf))
+        self.joint_vel_prev.copy_(torch.where(m1, torch.zeros_like(self.joint_vel_prev), self.joint_vel_prev))
+        self.root_vel_prev.copy_(torch.where(m1, torch.zeros_like(self.root_vel_prev), self.root_vel_prev))
+        self.episode_length_buf.copy_(torch.where(mask, 0, self.episode_length_buf))
+        self.action_delay.fill(mask, joints + self.randomizer.joint_pos_offset)
+        self.proprio.fill(mask, self._proprio_now())
+        self.history.copy_(torch.where(mask.view(-1, 1, 1), torch.zeros_like(self.history), self.history))
+
+    def _episode_log(self, dones: torch.Tensor, state: RewardState) -> dict[str, torch.Tensor]:
+        """extras['log']: per-term episode means of finished worlds (per second), curriculum, randomization."""
+        out: dict[str, torch.Tensor] = {}
+        finished = dones.float().sum()
+        lengths = (self.episode_length_buf.float() * dones.float()).sum() / finished.clamp(min=1)
+        any_done = finished > 0
+        for k, v in self.rewards.reset_episode_sums(dones).items():
+            # hold the latest finished-episode mean so steps without a finished episode don't log zeros
+            held = self._ep_log.setdefault(k, torch.zeros((), device=self.device))
+            held.copy_(torch.where(any_done, v / self.cfg.terminations.episode_length_s, held))
+            out[f"Episode_Reward/{k}"] = held.clone()
+        # curriculum: lin-vel tracking per step of finished episodes vs its maximum (weight * dt)
+        w = self.rewards.weights.get("lin_vel_tracking")
+        if w and self.cfg.curriculum.mode == "curriculum":
+            key = "Episode_Reward/lin_vel_tracking"
+            ratio = out[key] * self.cfg.terminations.episode_length_s / (lengths.clamp(min=1) * w)
+            self.upper_body.update_rho(ratio, any_done)
+        out["Curriculum/rho"] = self.upper_body.rho.clone()
+        out["Episode/terminations"] = (dones & (self.episode_length_buf < self.max_episode_length)).float().sum()
+        out["Sim/nonfinite_resets_total"] = self.nonfinite_count.float()
+        out["Sim/overflow_resets_total"] = self.overflow_count.float()
+        out["Metrics/base_height_error"] = (state.base_height - state.command[:, 3]).abs().mean()
+        out["Metrics/lin_vel_error"] = (state.base_lin_vel[:, :2] - state.command[:, :2]).norm(dim=1).mean()
+        for k, v in self.randomizer.log_stats().items():
+            out[k if "/" in k else f"Randomization/{k}"] = v
+        return out
+
+    # ------------------------------------------------------------------ extra API --------
+    def set_upper_body_targets(self, q: torch.Tensor, envs: torch.Tensor | None = None) -> None:
+        """External upper-body target interface (waist + arms, 15 joints; ``curriculum.mode=external``)."""
+        if self.cfg.curriculum.mode != "external":
+            raise RuntimeError("set_upper_body_targets needs curriculum.mode='external'")
+        self.upper_body.set_targets(q, envs)
+
+    def set_command(self, command: torch.Tensor, envs: torch.Tensor | None = None) -> None:
+        """Hold a command [vx, vy, wz, z_b*] for ``envs`` (all if None) instead of sampling."""
+        lo, hi = self.offsets.z_min, self.offsets.z_max
+        if ((command[..., 3] < lo) | (command[..., 3] > hi)).any():
+            raise ValueError(f"commanded base height outside the feasible range [{lo:.3f}, {hi:.3f}] m")
+        self.commands.set(command, envs)
+
+    def reset(self) -> TensorDict:
+        self._reset(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
+        self._obs = self._observations(self._proprio_now(), self._privileged_frame())
+        return self._obs
+
+    def get_state_dict(self) -> dict:
+        """Training state saved with checkpoints (the curriculum's rho)."""
+        return {"curriculum": self.upper_body.state_dict()}
+
+    def load_state_dict(self, state: dict) -> None:
+        if "curriculum" in state:
+            self.upper_body.load_state_dict(state["curriculum"])
+
+    def metadata(self) -> dict:
+        """What a deployment loop needs, for the exported policy."""
+        from lalo.env.observations import POLICY_LAYOUT
+
+        rob = self.robot
+        z = np.linspace(self.offsets.z_min, self.offsets.z_max, 64)
+        return {
+            "robot": rob.name, "joint_names": list(rob.joint_names), "leg_joint_ids": rob.ids("legs").tolist(),
+            "default_joint_pos": rob.default_pos.tolist(), "kp": rob.kp.tolist(), "kd": rob.kd.tolist(),
+            "effort_limit": rob.effort_limit.tolist(), "policy_dt": self.dt, "physics_dt": self.sim.physics_dt,
+            "action_scale": self.cfg.actions.scale, "action_clip": self.cfg.actions.clip, "offset": self.cfg.actions.offset,
+            "offset_table": {"z": z.tolist(), "q_leg": self.offsets(torch.tensor(z, dtype=torch.float32, device=self.device)).cpu().tolist()},
+            "observation_layout": [[k, d] for k, d in POLICY_LAYOUT], "observation_scales": "none (raw SI units)",
+            "joint_pos_obs": "q - default_joint_pos", "history_length": self.cfg.observations.history_length,
+            "gait_cycle_time": self.cfg.reference.cycle_time, "height_range": [self.offsets.z_min, self.offsets.z_max],
+        }
+
+
+def make_env(cfg: EnvConfig | dict | None = None, **overrides: Any) -> LaloEnv:
+    """Build a :class:`LaloEnv` from an :class:`EnvConfig`, a (Hydra) mapping, or keyword overrides.
+
+    >>> env = make_env(sim={"num_worlds": 4, "device": "cpu"})
+    """
+    if isinstance(cfg, EnvConfig):
+        return LaloEnv(cfg)
+    if cfg is not None and not isinstance(cfg, dict):
+        from omegaconf import OmegaConf
+
+        cfg = OmegaConf.to_container(cfg, resolve=True)  # type: ignore[assignment]
+    sim = dict((cfg or {}).get("sim", {}))
+    sim.update(overrides.pop("sim", {}))
+    merged = {**(cfg or {}), **overrides}
+    if sim:
+        from lalo.sim import SimConfig
+
+        merged["sim"] = SimConfig(**{k: tuple(v) if k == "batched_fields" else v for k, v in sim.items()})
+    return LaloEnv(env_config_from_dict(merged))

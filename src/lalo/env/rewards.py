@@ -1,0 +1,652 @@
+"""Reward terms of Table II ("Reward terms and weights") and the manager that sums them.
+
+Each table row is one small pure function ``term(s: RewardState, **params) -> Tensor[N]``
+returning the *unweighted* term r_i; the paper's constants are the keyword defaults. The
+:class:`RewardManager` multiplies each term by its weight mu_i (times the policy dt when
+``scale_by_dt``, as legged_gym / humanoid-gym do) and sums them: r_t = sum_i mu_i dt r_i.
+The total is not clipped.
+
+Where a row is ambiguous or inconsistent as printed, the docstring says how it is read
+("Interpretation:"); ``conf/reward/lalo.yaml`` and ``docs/rewards.md`` repeat it.
+
+All terms are vectorised over the N worlds, allocate only small temporaries, and never read
+a value back to the host (no ``.item()``, no data-dependent Python branching).
+
+Adding a term: write ``@reward_term def my_term(s: RewardState, k: float = 1.0) -> Tensor``
+here and add a ``my_term: {weight: ..., enabled: true, k: 1.0}`` row to the YAML.
+"""
+
+from __future__ import annotations
+
+import difflib
+import inspect
+import math
+import types
+import typing
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from torch import Tensor
+
+from lalo.env.reward_state import RewardState
+
+__all__ = [
+    "DEFAULT_CONFIG_PATH",
+    "REGISTRY",
+    "Joints",
+    "RewardConfigError",
+    "RewardFn",
+    "RewardManager",
+    "load_config",
+    "nonfinite_mask",
+    "reward_term",
+]
+
+RewardFn = Callable[..., Tensor]
+REGISTRY: dict[str, RewardFn] = {}
+"""Every reward term by name, in definition order (= Table II order)."""
+
+Joints = Literal["legs", "all"]
+"""Joint set of a regulariser: the 12 leg joints the policy drives, or all 27."""
+
+
+def reward_term(fn: RewardFn | None = None, *, name: str | None = None) -> Any:
+    """Register a reward term under ``name`` (default: the function's name).
+
+    Usable as ``@reward_term`` or ``@reward_term(name="...")``.
+    """
+
+    def register(f: RewardFn) -> RewardFn:
+        key = name or f.__name__
+        if key in REGISTRY:
+            raise ValueError(f"reward term {key!r} is already registered")
+        REGISTRY[key] = f
+        return f
+
+    return register(fn) if fn is not None else register
+
+
+# ------------------------------------------------------------------------------------------
+# helpers
+# ------------------------------------------------------------------------------------------
+def _f(x: Tensor, like: Tensor) -> Tensor:
+    """Bool/int tensor -> float tensor of ``like``'s dtype."""
+    return x.to(like.dtype)
+
+
+def _leg_pos(s: RewardState) -> Tensor:
+    """[N, 12] leg joint positions."""
+    return s.joint_pos.index_select(1, s.leg_ids)
+
+
+def _sel(s: RewardState, x: Tensor, joints: Joints) -> Tensor:
+    """Columns of a [N, 27] joint tensor for the joint set."""
+    return x.index_select(1, s.leg_ids) if joints == "legs" else x
+
+
+def _sel_limit(s: RewardState, lim: Tensor, joints: Joints) -> Tensor:
+    """Rows of a [27, ...] per-joint constant for the joint set."""
+    return lim.index_select(0, s.leg_ids) if joints == "legs" else lim
+
+
+def _fz(s: RewardState) -> Tensor:
+    """[N, 2] vertical contact force on each foot (world z)."""
+    return s.foot_force[..., 2]
+
+
+# ------------------------------------------------------------------------------------------
+# task: command tracking
+# ------------------------------------------------------------------------------------------
+@reward_term
+def lin_vel_tracking(s: RewardState, sigma: float = 4.0) -> Tensor:
+    """Linear velocity tracking: exp(-4 ||[v_x, v_y] - [v_x*, v_y*]||^2). Weight 1.2.
+
+    Base-frame planar velocity against the command. Range (0, 1].
+    """
+    err = (s.base_lin_vel[:, :2] - s.command[:, :2]).square().sum(-1)
+    return torch.exp(-sigma * err)
+
+
+@reward_term
+def ang_vel_tracking(s: RewardState, sigma: float = 4.0) -> Tensor:
+    """Angular velocity tracking: exp(-4 (w_z - w_z*)^2). Weight 1.1. Range (0, 1]."""
+    err = (s.base_ang_vel[:, 2] - s.command[:, 2]).square()
+    return torch.exp(-sigma * err)
+
+
+@reward_term
+def base_height_tracking(s: RewardState, sigma: float = 50.0) -> Tensor:
+    """Base height tracking: exp(-50 |h_b,rel - h_b,rel*|). Weight 2.0. Range (0, 1].
+
+    h_b,rel is the pelvis height above the supporting feet; h* is the command's z_b*.
+    """
+    return torch.exp(-sigma * (s.base_height - s.command[:, 3]).abs())
+
+
+_LS_TOO_SLOW, _LS_TOO_FAST, _LS_ON_TARGET, _LS_WRONG_SIGN = -1.0, 0.0, 1.2, -2.0
+
+
+@reward_term
+def low_speed_consistency(
+    s: RewardState,
+    slow_ratio: float = 0.5,
+    fast_ratio: float = 1.2,
+    command_threshold: float = 0.1,
+) -> Tensor:
+    """Low-speed consistency: r_ls(v_x, v_x*) * I(|v_x*| > 0.1). Weight 0.2.
+
+    Interpretation: r_ls as in humanoid-gym (the paper does not define it): with
+    |v_x| < 0.5|v_x*| -> -1 (too slow), |v_x| > 1.2|v_x*| -> 0 (too fast), otherwise +1.2;
+    sign(v_x) != sign(v_x*) -> -2 overrides. Zero when |v_x*| <= 0.1. Range [-2, 1.2].
+    """
+    v, c = s.base_lin_vel[:, 0], s.command[:, 0]
+    speed, cmd = v.abs(), c.abs()
+    r = torch.full_like(v, _LS_ON_TARGET)
+    r = torch.where(speed > fast_ratio * cmd, torch.full_like(v, _LS_TOO_FAST), r)
+    r = torch.where(speed < slow_ratio * cmd, torch.full_like(v, _LS_TOO_SLOW), r)
+    r = torch.where(torch.sign(v) != torch.sign(c), torch.full_like(v, _LS_WRONG_SIGN), r)
+    return r * _f(cmd > command_threshold, v)
+
+
+# ------------------------------------------------------------------------------------------
+# base stability
+# ------------------------------------------------------------------------------------------
+@reward_term
+def orientation(s: RewardState, sigma: float = 10.0) -> Tensor:
+    """Orientation stabilization: exp(-10 ||g_proj,xy||). Weight 1.0. Range (0, 1]."""
+    return torch.exp(-sigma * s.projected_gravity[:, :2].norm(dim=-1))
+
+
+@reward_term
+def velocity_mismatch(s: RewardState, lin_sigma: float = 10.0, ang_sigma: float = 5.0) -> Tensor:
+    """Velocity mismatch: 0.5 (exp(-10 v_z^2) + exp(-5 ||w_xy||)). Weight 0.5. Range (0, 1].
+
+    Base-frame vertical velocity and roll/pitch rates.
+    """
+    vz = s.base_lin_vel[:, 2].square()
+    wxy = s.base_ang_vel[:, :2].norm(dim=-1)
+    return 0.5 * (torch.exp(-lin_sigma * vz) + torch.exp(-ang_sigma * wxy))
+
+
+@reward_term
+def base_acceleration(s: RewardState, sigma: float = 1.0) -> Tensor:
+    """Base acceleration: exp(-||dv_root||). Weight 0.2. Range (0, 1].
+
+    dv_root = change of the world root linear velocity over one policy step (not / dt).
+    """
+    return torch.exp(-sigma * s.root_vel_delta.norm(dim=-1))
+
+
+# ------------------------------------------------------------------------------------------
+# contact and reference gait
+# ------------------------------------------------------------------------------------------
+@reward_term
+def feet_contact_consistency(s: RewardState, force_threshold: float = 5.0) -> Tensor:
+    """Feet contact consistency: 0.5 sum_f (I[c_f = s_f] - 0.5 I[c_f != s_f]). Weight 1.2.
+
+    Contact c_f = F_z,f > 5 N; s_f = reference stance. Range [-0.5, 1] (per foot +0.5 on
+    match, -0.25 on mismatch).
+    """
+    contact = _fz(s) > force_threshold
+    match = _f(contact == s.stance_mask, s.foot_force)
+    return 0.5 * (match - 0.5 * (1.0 - match)).sum(-1)
+
+
+@reward_term
+def joint_imitation(s: RewardState, sigma: float = 2.0) -> Tensor:
+    """Joint imitation: exp(-2 ||q_leg - q_leg^ref||). Weight 1.0. Range (0, 1].
+
+    q_ref is the absolute kinematic reference (the height offset included), L2 over 12 legs.
+    """
+    return torch.exp(-sigma * (_leg_pos(s) - s.leg_ref).norm(dim=-1))
+
+
+@reward_term
+def foot_height_tracking(s: RewardState, tolerance: float = 0.008) -> Tensor:
+    """Foot height tracking: sum_f I(h_f^ref - h_f < 0.008). Weight 1.0. Range {0, 1, 2}.
+
+    Interpretation: as printed, any foot above its reference scores, so a foot lifted high (or
+    a stance foot) would always count. We count swing feet (not ``stance_mask``) whose sole
+    height is within the tolerance of the reference: sum_f I(|h_f^ref - h_f| < tol) I(swing_f).
+    """
+    close = (s.foot_height_ref - s.foot_height).abs() < tolerance
+    return _f(close & ~s.stance_mask, s.foot_height).sum(-1)
+
+
+@reward_term
+def foot_slip(s: RewardState, force_threshold: float = 1.0) -> Tensor:
+    """Foot slip: sum_f ||v_foot,f^xy|| I[F_z,f > 1]. Weight -0.25. Range [0, inf) (m/s)."""
+    in_contact = _f(_fz(s) > force_threshold, s.foot_vel)
+    return (s.foot_vel[..., :2].norm(dim=-1) * in_contact).sum(-1)
+
+
+@reward_term
+def foot_stumble(s: RewardState, ratio: float = 3.0) -> Tensor:
+    """Foot stumble: I(exists f: ||F_xy,f|| > 3 |F_z,f|). Weight -1.5. Range {0, 1}."""
+    stumble = s.foot_force[..., :2].norm(dim=-1) > ratio * _fz(s).abs()
+    return _f(stumble.any(dim=-1), s.foot_force)
+
+
+@reward_term
+def contact_force(s: RewardState, max_force: float = 550.0) -> Tensor:
+    """Contact force: sum_f (||F_f|| - F_max)_+. Weight -0.005. Range [0, inf) (N).
+
+    Interpretation: the paper gives no F_max; 550 N ~ 0.75 x the weight of the 74 kg robot
+    (726 N) per foot. Unclipped, as printed.
+    """
+    return (s.foot_force.norm(dim=-1) - max_force).clamp(min=0.0).sum(-1)
+
+
+@reward_term
+def contact_momentum(s: RewardState, force_threshold: float = 50.0) -> Tensor:
+    """Contact momentum: sum_f |min(v_z,f, 0)| max(F_z,f - 50, 0). Weight -0.005. Range [0, inf).
+
+    Interpretation: printed without the absolute value the product is <= 0, so the negative
+    weight would *reward* hard landings; we use its magnitude (downward foot speed times
+    vertical force above 50 N), which the negative weight penalises.
+    """
+    down = (-s.foot_vel[..., 2]).clamp(min=0.0)
+    return (down * (_fz(s) - force_threshold).clamp(min=0.0)).sum(-1)
+
+
+# ------------------------------------------------------------------------------------------
+# posture and regularisation
+# ------------------------------------------------------------------------------------------
+@reward_term
+def hip_deviation(
+    s: RewardState, sigma: float = 50.0, deadband: float = 0.1, norm_coef: float = 0.01
+) -> Tensor:
+    """Hip-joint deviation: exp(-50 delta_hip) - 0.01 ||q_leg - q_leg^0||. Weight 0.5.
+
+    Interpretation: delta_hip = sum over hip roll and yaw of both legs of
+    clip(|q_j - q_j^0| - 0.1, 0, inf) (a 0.1 rad dead band per joint; humanoid-gym applies
+    it once to the sum of per-leg norms). q^0 = ``leg_nominal``, the height-conditioned offset
+    the actions are added to. Range (-inf, 1].
+    """
+    dq = _leg_pos(s) - s.leg_nominal
+    delta = (dq.index_select(1, s.hip_ids).abs() - deadband).clamp(min=0.0).sum(-1)
+    return torch.exp(-sigma * delta) - norm_coef * dq.norm(dim=-1)
+
+
+@reward_term
+def action_smoothness(s: RewardState) -> Tensor:
+    """Action smoothness: ||a_t - a_{t-1}||^2 + ||a_t + a_{t-2} - 2 a_{t-1}||^2. Weight -0.02.
+
+    On raw policy actions. Range [0, inf).
+    """
+    a, a1, a2 = s.actions, s.last_actions, s.last_last_actions
+    return (a - a1).square().sum(-1) + (a + a2 - 2.0 * a1).square().sum(-1)
+
+
+@reward_term
+def torque(s: RewardState, joints: Joints = "legs") -> Tensor:
+    """Torque penalty: ||tau||^2. Weight -1e-5. Range [0, inf) (N^2 m^2)."""
+    return _sel(s, s.joint_torque, joints).square().sum(-1)
+
+
+@reward_term
+def joint_vel(s: RewardState, joints: Joints = "legs") -> Tensor:
+    """Joint velocity: ||qdot||^2. Weight -1e-4. Range [0, inf)."""
+    return _sel(s, s.joint_vel, joints).square().sum(-1)
+
+
+@reward_term
+def joint_acc(s: RewardState, joints: Joints = "legs") -> Tensor:
+    """Joint acceleration: ||(qdot_t - qdot_{t-1}) / dt||^2. Weight -1e-7. Range [0, inf).
+
+    dt = the policy step ``s.dt`` (velocities are sampled once per policy step).
+    """
+    dqd = _sel(s, s.joint_vel, joints) - _sel(s, s.joint_vel_prev, joints)
+    return (dqd / s.dt).square().sum(-1)
+
+
+@reward_term
+def joint_vel_limit(s: RewardState, soft_ratio: float = 0.9, joints: Joints = "legs") -> Tensor:
+    """Velocity limit penalty: sum_j (|qdot_j| - k_v qdot_j^max)_+. Weight -0.1.
+
+    Interpretation: k_v is not given; 0.9 as in humanoid-gym. Unclipped. Range [0, inf).
+    """
+    excess = _sel(s, s.joint_vel, joints).abs() - soft_ratio * _sel_limit(
+        s, s.joint_vel_limits, joints
+    )
+    return excess.clamp(min=0.0).sum(-1)
+
+
+@reward_term
+def torque_limit(s: RewardState, soft_ratio: float = 0.9, joints: Joints = "legs") -> Tensor:
+    """Torque limit penalty: sum_j (|tau_j| - k_tau tau_j^max)_+. Weight -0.1.
+
+    Interpretation: k_tau is not given; 0.9 as in humanoid-gym. Range [0, inf).
+    """
+    excess = _sel(s, s.joint_torque, joints).abs() - soft_ratio * _sel_limit(
+        s, s.joint_torque_limits, joints
+    )
+    return excess.clamp(min=0.0).sum(-1)
+
+
+@reward_term
+def joint_pos_limit(s: RewardState, soft_ratio: float = 1.0, joints: Joints = "legs") -> Tensor:
+    """Position limit penalty: sum_j ((q_j - q_j^max)_+ + (q_j^min - q_j)_+). Weight -2.0.
+
+    ``soft_ratio`` < 1 shrinks each range about its midpoint (legged_gym's soft limits);
+    1.0 = the hard limits, as printed. Range [0, inf) (rad).
+    """
+    q = _sel(s, s.joint_pos, joints)
+    lim = _sel_limit(s, s.joint_pos_limits, joints)
+    mid = 0.5 * (lim[:, 0] + lim[:, 1])
+    half = 0.5 * soft_ratio * (lim[:, 1] - lim[:, 0])
+    upper = (q - (mid + half)).clamp(min=0.0)
+    lower = ((mid - half) - q).clamp(min=0.0)
+    return (upper + lower).sum(-1)
+
+
+@reward_term
+def stand_still(s: RewardState, height_tolerance: float | None = 0.01) -> Tensor:
+    """Stand-still: sum_j |q_j - q_j^stand| + I(|z - h^cmd| < 0.01). Weight -3.0.
+
+    Interpretation: as printed, the indicator would be *added* and, with the negative weight,
+    penalise good height tracking. We read it as a gate:
+        r = I[stand-still mode] * I(|h_b,rel - z_b*| < tol) * sum_legs |q_j - q_j^stand|,
+    with q^stand = ``leg_stand`` (q_off(z*) for the commanded height). In stand-still mode
+    the robot may first move to the commanded height unpenalised; once there it is pulled to
+    the stand pose and kept still. ``height_tolerance=None`` drops the height gate (penalty
+    whenever the command is stand-still). Range [0, inf) (rad).
+    """
+    dev = (_leg_pos(s) - s.leg_stand).abs().sum(-1)
+    active = s.stand_still
+    if height_tolerance is not None:
+        active = active & ((s.base_height - s.command[:, 3]).abs() < height_tolerance)
+    return dev * _f(active, dev)
+
+
+@reward_term
+def collision(s: RewardState) -> Tensor:
+    """Collision penalty: sum I[undesired contact]. Weight -1. Range {0, 1, 2, ...}.
+
+    Count of non-foot bodies in contact (``undesired_contacts``, filled by the env).
+    """
+    return s.undesired_contacts.to(s.base_lin_vel.dtype)
+
+
+# ------------------------------------------------------------------------------------------
+# manager
+# ------------------------------------------------------------------------------------------
+class RewardConfigError(ValueError):
+    """A reward configuration that cannot be built (bad term name, parameter or weight)."""
+
+
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[3] / "conf" / "reward" / "lalo.yaml"
+"""Table II as YAML in this checkout (``conf/reward/lalo.yaml``)."""
+
+
+def load_config(path: str | Path | None = None) -> dict[str, Any]:
+    """Read a reward config file (default :data:`DEFAULT_CONFIG_PATH`) as a plain dict,
+    for use without Hydra: ``RewardManager.from_config(load_config(), dt=0.01)``."""
+    import yaml
+
+    with open(path or DEFAULT_CONFIG_PATH) as f:
+        return yaml.safe_load(f)
+
+
+_RESERVED = ("weight", "enabled")
+
+
+def nonfinite_mask(total: Tensor) -> Tensor:
+    """[N] bool: worlds whose reward is NaN or +-inf (a device op; no host sync).
+
+    NaN policy: :meth:`RewardManager.compute` never inspects values on the host. The env is
+    expected, once per step, to do ``bad = nonfinite_mask(total)``, replace those rewards
+    (``total = torch.where(bad, 0, total)``), terminate/reset those worlds, and log
+    ``bad.sum()`` (a tensor) as a diagnostic.
+    """
+    return ~torch.isfinite(total)
+
+
+def _is_number(x: Any) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+def _check_value(term: str, param: str, value: Any, hint: Any) -> None:
+    """Check a parameter value against the term function's annotation."""
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin is Literal:
+        if value not in args:
+            raise RewardConfigError(
+                f"reward term {term!r}: parameter {param!r} must be one of {list(args)}, "
+                f"got {value!r}"
+            )
+        return
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return
+        non_none = [a for a in args if a is not type(None)]
+        hint = non_none[0] if len(non_none) == 1 else hint
+    if hint is float:
+        if not _is_number(value) or not math.isfinite(float(value)):
+            raise RewardConfigError(
+                f"reward term {term!r}: parameter {param!r} must be a finite number, "
+                f"got {value!r}{_yaml_float_hint(value)}"
+            )
+    elif hint is bool and not isinstance(value, bool):
+        raise RewardConfigError(
+            f"reward term {term!r}: parameter {param!r} must be true/false, got {value!r}"
+        )
+
+
+def _yaml_float_hint(value: Any) -> str:
+    if isinstance(value, str):
+        return " (YAML 1.1 reads '1e-5' as a string: write 1.0e-5)"
+    return ""
+
+
+def _suggest(word: str, options: list[str]) -> str:
+    close = difflib.get_close_matches(word, options, n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+@dataclass(frozen=True)
+class _ActiveTerm:
+    name: str
+    fn: RewardFn
+    params: dict[str, Any]
+    weight: float
+    """Weight as configured (mu_i)."""
+    scale: float
+    """Weight actually applied: mu_i * dt when scale_by_dt, else mu_i."""
+
+
+class RewardManager:
+    """Validates a reward configuration and computes the weighted reward each policy step.
+
+    Args:
+        terms: ``{name: {"weight": mu, "enabled": bool (optional), **params}}``; a plain dict
+            or an OmegaConf ``DictConfig`` (e.g. ``cfg.reward.terms``).
+        dt: policy step in seconds (0.01).
+        scale_by_dt: multiply every weight by ``dt`` (legged_gym / humanoid-gym convention).
+
+    A term with ``weight: 0`` or ``enabled: false`` is validated but never computed and does
+    not appear in the outputs. Construction raises :class:`RewardConfigError` (a
+    ``ValueError``) for an unknown term (with a close-match suggestion), an unknown or
+    ill-typed parameter, or a weight that is not a finite number.
+    """
+
+    def __init__(
+        self, terms: Mapping[str, Mapping[str, Any]], dt: float, scale_by_dt: bool = True
+    ) -> None:
+        if not _is_number(dt) or not math.isfinite(dt) or dt <= 0:
+            raise RewardConfigError(f"dt must be a positive number, got {dt!r}")
+        if not isinstance(scale_by_dt, bool):
+            raise RewardConfigError(f"scale_by_dt must be true/false, got {scale_by_dt!r}")
+        if not isinstance(terms, Mapping):
+            raise RewardConfigError(f"terms must be a mapping name -> settings, got {type(terms)}")
+        self.dt = float(dt)
+        self.scale_by_dt = scale_by_dt
+        self._terms: list[_ActiveTerm] = []
+        self._disabled: list[str] = []
+        for name, cfg in terms.items():
+            term = self._build(str(name), cfg)
+            if term is None:
+                self._disabled.append(str(name))
+            else:
+                self._terms.append(term)
+        self._sums: dict[str, Tensor] = {}
+
+    @classmethod
+    def from_config(cls, cfg: Mapping[str, Any], dt: float) -> RewardManager:
+        """Build from the ``reward`` config group: ``{scale_by_dt: bool, terms: {...}}``."""
+        unknown = set(cfg.keys()) - {"scale_by_dt", "terms"}
+        if unknown:
+            raise RewardConfigError(
+                f"unknown reward config keys {sorted(unknown)}; expected 'scale_by_dt', 'terms'"
+            )
+        if "terms" not in cfg:
+            raise RewardConfigError("reward config needs a 'terms' mapping")
+        return cls(cfg["terms"], dt=dt, scale_by_dt=cfg.get("scale_by_dt", True))
+
+    def _build(self, name: str, cfg: Any) -> _ActiveTerm | None:
+        known = list(REGISTRY)
+        if name not in REGISTRY:
+            raise RewardConfigError(
+                f"unknown reward term {name!r}{_suggest(name, known)}. "
+                f"Known terms: {', '.join(known)}"
+            )
+        if not isinstance(cfg, Mapping):
+            raise RewardConfigError(
+                f"reward term {name!r}: settings must be a mapping with 'weight', got {cfg!r}"
+            )
+        fn = REGISTRY[name]
+        if "weight" not in cfg:
+            raise RewardConfigError(f"reward term {name!r}: missing 'weight'")
+        weight = cfg["weight"]
+        if not _is_number(weight) or not math.isfinite(float(weight)):
+            raise RewardConfigError(
+                f"reward term {name!r}: weight must be a finite number, got {weight!r}"
+                f"{_yaml_float_hint(weight)}"
+            )
+        enabled = cfg.get("enabled", True)
+        if not isinstance(enabled, bool):
+            raise RewardConfigError(
+                f"reward term {name!r}: 'enabled' must be true/false, got {enabled!r}"
+            )
+        sig = inspect.signature(fn)
+        hints = typing.get_type_hints(fn)
+        accepted = list(sig.parameters)[1:]
+        params: dict[str, Any] = {}
+        for key, value in cfg.items():
+            key = str(key)
+            if key in _RESERVED:
+                continue
+            if key not in accepted:
+                what = f"accepted: {', '.join(accepted)}" if accepted else "it takes none"
+                raise RewardConfigError(
+                    f"reward term {name!r}: unknown parameter {key!r}"
+                    f"{_suggest(key, accepted)}; {what}"
+                )
+            _check_value(name, key, value, hints.get(key))
+            params[key] = value
+        if not enabled or weight == 0:
+            return None
+        scale = float(weight) * (self.dt if self.scale_by_dt else 1.0)
+        return _ActiveTerm(name, fn, params, float(weight), scale)
+
+    # --------------------------------------------------------------------------------------
+    @property
+    def active_terms(self) -> tuple[str, ...]:
+        """Names of the terms computed each step, in configuration order."""
+        return tuple(t.name for t in self._terms)
+
+    @property
+    def disabled_terms(self) -> tuple[str, ...]:
+        """Configured terms that are off (``enabled: false`` or weight 0)."""
+        return tuple(self._disabled)
+
+    @property
+    def weights(self) -> dict[str, float]:
+        """Applied weight per active term (mu_i * dt when ``scale_by_dt``)."""
+        return {t.name: t.scale for t in self._terms}
+
+    def compute(
+        self, state: RewardState, accumulate: bool = True
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """Weighted reward for one policy step.
+
+        Returns ``(total [N], {name: weighted term [N]})`` with
+        ``total = sum(terms.values())``, each term = applied weight * r_i. No host sync and no
+        value checks (see :func:`nonfinite_mask`). With ``accumulate`` the weighted terms are
+        added to the per-env episode sums (non-finite entries are added as 0 so one blown-up
+        world cannot turn the logged means into NaN).
+        """
+        total = torch.zeros(state.num_envs, dtype=state.base_lin_vel.dtype, device=state.device)
+        terms: dict[str, Tensor] = {}
+        for t in self._terms:
+            value = t.fn(state, **t.params) * t.scale
+            terms[t.name] = value
+            total = total + value
+        if accumulate:
+            self._accumulate(terms)
+        return total, terms
+
+    nonfinite_mask = staticmethod(nonfinite_mask)
+
+    # --------------------------------------------------------------------------------------
+    # episode sums (for logging)
+    # --------------------------------------------------------------------------------------
+    def _accumulate(self, terms: Mapping[str, Tensor]) -> None:
+        for name, value in terms.items():
+            finite = torch.where(torch.isfinite(value), value, torch.zeros_like(value))
+            acc = self._sums.get(name)
+            if acc is None or acc.shape != value.shape or acc.device != value.device:
+                self._sums[name] = finite.clone()
+            else:
+                acc.add_(finite)
+
+    @property
+    def episode_sums(self) -> dict[str, Tensor]:
+        """Per-env running sums of each weighted term since its last reset ({} before the
+        first :meth:`compute`). Live tensors: do not modify."""
+        return self._sums
+
+    def _as_mask(self, envs: Tensor, like: Tensor) -> Tensor:
+        if envs.dtype == torch.bool:
+            return envs.to(like.device)
+        mask = torch.zeros(like.shape[0], dtype=torch.bool, device=like.device)
+        return mask.index_fill_(0, envs.to(like.device, torch.long), True)
+
+    def episode_means(self, envs: Tensor | None = None) -> dict[str, Tensor]:
+        """Mean episode sum per term over the selected envs (bool mask [N] or env ids), as
+        0-d tensors (no host sync); 0 where none is selected. ``None`` = all envs."""
+        out: dict[str, Tensor] = {}
+        for name, acc in self._sums.items():
+            if envs is None:
+                out[name] = acc.mean()
+            else:
+                m = self._as_mask(envs, acc).to(acc.dtype)
+                out[name] = (acc * m).sum() / m.sum().clamp(min=1.0)
+        return out
+
+    def reset_episode_sums(self, envs: Tensor | None = None) -> dict[str, Tensor]:
+        """Zero the episode sums of the selected envs (bool mask or ids; ``None`` = all) and
+        return their means from before the reset (as :meth:`episode_means`).
+
+        Typical use on reset: ``extras["log"].update({f"rew_{k}": v / episode_length_s for k,
+        v in mgr.reset_episode_sums(done).items()})``.
+        """
+        means = self.episode_means(envs)
+        for acc in self._sums.values():
+            if envs is None:
+                acc.zero_()
+            else:
+                acc.masked_fill_(self._as_mask(envs, acc), 0.0)
+        return means
+
+    def __repr__(self) -> str:
+        lines = [f"RewardManager(dt={self.dt}, scale_by_dt={self.scale_by_dt})"]
+        for t in self._terms:
+            params = ", ".join(f"{k}={v}" for k, v in t.params.items())
+            lines.append(f"  {t.name:26s} w={t.weight:+.3g} (applied {t.scale:+.3g}) {params}")
+        if self._disabled:
+            lines.append(f"  disabled: {', '.join(self._disabled)}")
+        return "\n".join(lines)

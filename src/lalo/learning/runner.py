@@ -1,0 +1,496 @@
+"""PPO runner with the history estimator (paper §III-C/D, Table IV), built on rsl-rl 5.5.1.
+
+What is added to :class:`rsl_rl.runners.OnPolicyRunner` / :class:`rsl_rl.algorithms.PPO`:
+
+* :class:`LaloPPO` owns a :class:`~lalo.learning.estimator.HistoryEstimator`.  In :meth:`LaloPPO.act` the detached
+  estimate ``[v̂, ẑ, z]`` is computed from the "history" group and injected as the extra observation group
+  ``"estimate"``; the actor (a plain :class:`rsl_rl.models.MLPModel` on ``["policy", "estimate"]``, 78 + 36 = 114
+  inputs) therefore never holds a reference to the estimator, the estimator is not in PPO's optimiser and no
+  gradient crosses between them.  The estimate is stored in the rollout, so PPO's ratio is evaluated on exactly the
+  inputs the actions were sampled from.
+* The "successor" group returned by ``env.step`` describes the state reached from the observation the action was
+  computed from; :meth:`LaloPPO.process_env_step` stores it with that (previous) transition.
+* The estimator takes one optimiser step on every PPO mini-batch, on the same mini-batch
+  (:class:`EstimatorRolloutStorage` calls a hook from rsl-rl's own mini-batch generator).
+* :class:`LaloRunner` adds estimator weights/optimiser and the env's ``extra_state`` to checkpoints, writes them
+  atomically without overwriting, resumes the iteration count, logs ``Estimator/...`` scalars and exports the
+  deployable policy (history → actions).
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+import warnings
+from collections.abc import Callable, Generator, Mapping
+from typing import Any
+
+import torch
+import torch.nn as nn
+from rsl_rl.algorithms import PPO
+from rsl_rl.env import VecEnv
+from rsl_rl.extensions import resolve_rnd_config, resolve_symmetry_config
+from rsl_rl.models import MLPModel
+from rsl_rl.runners import OnPolicyRunner
+from rsl_rl.storage import RolloutStorage
+from rsl_rl.utils import resolve_class, resolve_obs_groups
+from tensordict import TensorDict
+
+from lalo.learning.estimator import EST_TARGET_DIM, EstimatorConfig, HistoryEstimator
+
+__all__ = [
+    "POLICY_GROUP",
+    "HISTORY_GROUP",
+    "CRITIC_GROUP",
+    "EST_TARGET_GROUP",
+    "SUCCESSOR_GROUP",
+    "ESTIMATE_GROUP",
+    "CHECKPOINT_VERSION",
+    "CheckpointError",
+    "EstimatorRolloutStorage",
+    "LaloPPO",
+    "LaloInferencePolicy",
+    "LaloRunner",
+    "default_train_cfg",
+    "load_checkpoint",
+]
+
+POLICY_GROUP = "policy"
+HISTORY_GROUP = "history"
+CRITIC_GROUP = "critic"
+EST_TARGET_GROUP = "est_target"
+SUCCESSOR_GROUP = "successor"
+ESTIMATE_GROUP = "estimate"
+"""Observation group injected by :class:`LaloPPO` (never produced by the env)."""
+REQUIRED_ENV_GROUPS = (POLICY_GROUP, HISTORY_GROUP, CRITIC_GROUP, EST_TARGET_GROUP, SUCCESSOR_GROUP)
+
+CHECKPOINT_VERSION = 1
+_REQUIRED_CHECKPOINT_KEYS = ("actor_state_dict", "critic_state_dict", "estimator_state_dict", "iter")
+
+
+def default_train_cfg(
+    *,
+    num_steps_per_env: int = 24,
+    num_mini_batches: int = 4,
+    max_iterations: int = 10000,
+    save_interval: int = 100,
+    init_std: float = 1.0,
+    estimator: EstimatorConfig | Mapping[str, Any] | None = None,
+    experiment_name: str = "lalo",
+    run_name: str = "",
+    logger: str | dict = "tensorboard",
+    seed: int = 1,
+) -> dict[str, Any]:
+    """rsl-rl 5.5.1 ``train_cfg`` for :class:`LaloRunner` with the PPO settings of paper Table IV.
+
+    ``max_iterations``, ``experiment_name`` and ``seed`` are not read by rsl-rl; they are carried for launch scripts.
+    """
+    est_cfg = EstimatorConfig.from_dict(estimator)
+    return {
+        "num_steps_per_env": num_steps_per_env,
+        "max_iterations": max_iterations,
+        "save_interval": save_interval,
+        "experiment_name": experiment_name,
+        "run_name": run_name,
+        "logger": copy.deepcopy(logger),
+        "seed": seed,
+        "check_for_nan": True,
+        "obs_groups": {"actor": [POLICY_GROUP, ESTIMATE_GROUP], "critic": [CRITIC_GROUP]},
+        "actor": {
+            "class_name": "MLPModel",
+            "hidden_dims": [512, 256, 256],  # Table IV
+            "activation": "elu",
+            "obs_normalization": True,
+            "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": init_std, "std_type": "scalar"},
+        },
+        "critic": {  # asymmetric critic on the privileged "critic" group
+            "class_name": "MLPModel",
+            "hidden_dims": [512, 256, 256],
+            "activation": "elu",
+            "obs_normalization": True,
+        },
+        "algorithm": {
+            "class_name": "lalo.learning.runner:LaloPPO",
+            "value_loss_coef": 1.0,  # Table IV
+            "num_learning_epochs": 5,
+            "num_mini_batches": num_mini_batches,
+            "clip_param": 0.2,
+            "entropy_coef": 0.003,
+            "gamma": 0.99,
+            "lam": 0.95,
+            "desired_kl": 0.01,
+            "learning_rate": 1.0e-3,
+            "schedule": "adaptive",
+            "max_grad_norm": 1.0,
+            "use_clipped_value_loss": True,
+            "normalize_advantage_per_mini_batch": False,
+            "optimizer": "adam",
+            "estimator_cfg": est_cfg.to_dict(),
+        },
+    }
+
+
+class EstimatorRolloutStorage(RolloutStorage):
+    """:class:`RolloutStorage` whose feed-forward mini-batch generator calls ``batch_hook`` on every mini-batch."""
+
+    batch_hook: Callable[[RolloutStorage.Batch], None] | None = None
+
+    def mini_batch_generator(
+        self, num_mini_batches: int, num_epochs: int = 8
+    ) -> Generator[RolloutStorage.Batch, None, None]:
+        for batch in super().mini_batch_generator(num_mini_batches, num_epochs):
+            if self.batch_hook is not None:
+                self.batch_hook(batch)
+            yield batch
+
+
+class LaloPPO(PPO):
+    """PPO (rsl-rl) + history estimator trained on the same mini-batches with its own optimiser."""
+
+    storage: EstimatorRolloutStorage
+
+    def __init__(
+        self,
+        actor: MLPModel,
+        critic: MLPModel,
+        storage: EstimatorRolloutStorage,
+        estimator: HistoryEstimator,
+        **kwargs: Any,
+    ) -> None:
+        if actor.is_recurrent or critic.is_recurrent:
+            raise NotImplementedError("LaloPPO supports feed-forward actor/critic models only.")
+        if kwargs.get("symmetry_cfg") is not None:
+            raise NotImplementedError("Symmetry augmentation is not supported by LaloPPO (estimate group).")
+        super().__init__(actor, critic, storage, **kwargs)
+        self.estimator = estimator.to(self.device)
+        self.storage.batch_hook = self._estimator_step
+        self.estimator_stats: dict[str, float] = {}
+        """Mean estimator losses/MSEs of the last :meth:`update`."""
+        self.estimator_log_hook: Callable[[dict[str, float]], None] | None = None
+        """Called with :attr:`estimator_stats` at the end of :meth:`update` (set by :class:`LaloRunner`)."""
+        self._est_sums: dict[str, torch.Tensor] = {}
+        self._est_steps = 0
+
+    # ------------------------------------------------------------------ rollout
+    def augment_obs(self, obs: TensorDict, clone: bool = True) -> TensorDict:
+        """Return ``obs`` plus the detached ``"estimate"`` group computed from ``"history"`` (no host sync).
+
+        With ``clone`` the env tensors are copied, so envs that update their observation buffers in place do not
+        corrupt the transition stored after ``env.step``.
+        """
+        out = obs.clone() if clone else obs.copy()
+        with torch.no_grad():
+            out[ESTIMATE_GROUP] = self.estimator.estimate(obs[HISTORY_GROUP])
+        return out
+
+    def act(self, obs: TensorDict) -> torch.Tensor:
+        """Sample actions from π(a | o_t, v̂, ẑ, z) and record the transition."""
+        return super().act(self.augment_obs(obs))
+
+    def process_env_step(
+        self, obs: TensorDict, rewards: torch.Tensor, dones: torch.Tensor, extras: dict[str, Any]
+    ) -> None:
+        """Record one step; the successor observation returned by ``env.step`` pairs with the previous obs."""
+        self.transition.observations[SUCCESSOR_GROUP] = obs[SUCCESSOR_GROUP]  # type: ignore[index]
+        super().process_env_step(obs, rewards, dones, extras)
+
+    def compute_returns(self, obs: TensorDict) -> None:
+        super().compute_returns(self.augment_obs(obs, clone=False))
+
+    # ------------------------------------------------------------------ update
+    def _estimator_step(self, batch: RolloutStorage.Batch) -> None:
+        obs: TensorDict = batch.observations  # type: ignore[assignment]
+        if self.estimator.cfg.lr_follows_ppo:
+            for group in self.estimator.optimizer.param_groups:
+                group["lr"] = self.learning_rate
+        stats = self.estimator.update(obs[HISTORY_GROUP], obs[EST_TARGET_GROUP], obs[SUCCESSOR_GROUP])
+        for key, value in stats.items():
+            self._est_sums[key] = self._est_sums[key] + value if key in self._est_sums else value
+        self._est_steps += 1
+
+    def update(self) -> dict[str, float]:
+        """PPO update (rsl-rl) with one estimator step per mini-batch; estimator stats go to ``estimator_stats``."""
+        self._est_sums, self._est_steps = {}, 0
+        loss_dict = super().update()
+        expected = self.num_learning_epochs * self.num_mini_batches
+        if self._est_steps != expected:  # guards against rsl-rl changing how PPO.update draws mini-batches
+            raise RuntimeError(f"estimator took {self._est_steps} steps in PPO.update, expected {expected}")
+        # Normaliser statistics are refreshed after the epochs, as rsl-rl does for the actor and critic.
+        obs = self.storage.observations.flatten(0, 1)
+        self.estimator.update_normalization(obs[HISTORY_GROUP], obs[SUCCESSOR_GROUP])
+        keys = list(self._est_sums)
+        means = (torch.stack([self._est_sums[k] for k in keys]) / expected).tolist() if keys else []  # one sync
+        self.estimator_stats = dict(zip(keys, means))
+        if self.estimator_log_hook is not None:
+            self.estimator_log_hook(self.estimator_stats)
+        return loss_dict
+
+    # ------------------------------------------------------------------ modes / io
+    def train_mode(self) -> None:
+        super().train_mode()
+        self.estimator.train()
+
+    def eval_mode(self) -> None:
+        super().eval_mode()
+        self.estimator.eval()
+
+    def save(self) -> dict:
+        saved = super().save()
+        saved["estimator_state_dict"] = self.estimator.state_dict()
+        saved["estimator_optimizer_state_dict"] = self.estimator.optimizer.state_dict()
+        return saved
+
+    def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
+        """Load like :meth:`PPO.load`; ``load_cfg["estimator"]`` defaults to ``load_cfg["actor"]``."""
+        load_iteration = super().load(loaded_dict, load_cfg, strict)
+        cfg = load_cfg if load_cfg is not None else {"actor": True, "optimizer": True}
+        if cfg.get("estimator", cfg.get("actor", False)):
+            self.estimator.load_state_dict(loaded_dict["estimator_state_dict"], strict=strict)
+        if cfg.get("optimizer") and "estimator_optimizer_state_dict" in loaded_dict:
+            self.estimator.optimizer.load_state_dict(loaded_dict["estimator_optimizer_state_dict"])
+        return load_iteration
+
+    def broadcast_parameters(self) -> None:
+        super().broadcast_parameters()
+        for tensor in self.estimator.state_dict().values():
+            torch.distributed.broadcast(tensor, src=0)
+
+    # ------------------------------------------------------------------ construction
+    @staticmethod
+    def construct_algorithm(obs: TensorDict, env: VecEnv, cfg: dict, device: str) -> LaloPPO:
+        """rsl-rl's :meth:`PPO.construct_algorithm` plus the estimator and the ``"estimate"`` group."""
+        alg_class, alg_cfg = resolve_class(cfg["algorithm"])
+        actor_class, actor_cfg = resolve_class(cfg["actor"])
+        critic_class, critic_cfg = resolve_class(cfg["critic"])
+        if not (isinstance(alg_class, type) and issubclass(alg_class, LaloPPO)):
+            raise TypeError(f"cfg['algorithm']['class_name'] must resolve to LaloPPO (or a subclass), got {alg_class}")
+
+        # Estimator from the env's observation shapes
+        est_cfg = EstimatorConfig.from_dict(alg_cfg.pop("estimator_cfg", None))
+        _check_env_obs(obs, est_cfg)
+        estimator = HistoryEstimator(obs[HISTORY_GROUP].shape[-1], obs[SUCCESSOR_GROUP].shape[-1], est_cfg)
+        print(f"Estimator: {estimator}")
+
+        # Shapes of the injected group (values are computed in act())
+        obs = obs.copy()
+        obs[ESTIMATE_GROUP] = torch.zeros(obs.batch_size[0], estimator.estimate_dim, device=obs.device)
+
+        # Resolve observation groups (rsl-rl)
+        default_sets = ["actor", "critic"]
+        if alg_cfg.get("rnd_cfg") is not None:
+            default_sets.append("rnd_state")
+        cfg["obs_groups"] = resolve_obs_groups(obs, cfg["obs_groups"], default_sets)
+        if ESTIMATE_GROUP not in cfg["obs_groups"]["actor"]:
+            warnings.warn(f"obs_groups['actor'] does not contain '{ESTIMATE_GROUP}': the policy ignores the estimator.")
+        alg_cfg = resolve_rnd_config(alg_cfg, obs, cfg["obs_groups"], env)
+        alg_cfg = resolve_symmetry_config(alg_cfg, env)
+
+        actor: MLPModel = actor_class(obs, cfg["obs_groups"], "actor", env.num_actions, **actor_cfg).to(device)
+        print(f"Actor Model: {actor}")
+        if alg_cfg.pop("share_cnn_encoders", None):
+            critic_cfg["cnns"] = actor.cnns
+        critic: MLPModel = critic_class(obs, cfg["obs_groups"], "critic", 1, **critic_cfg).to(device)
+        print(f"Critic Model: {critic}")
+
+        storage = EstimatorRolloutStorage("rl", env.num_envs, cfg["num_steps_per_env"], obs, [env.num_actions], device)
+        alg: LaloPPO = alg_class(
+            actor, critic, storage, estimator=estimator, device=device, **alg_cfg, multi_gpu_cfg=cfg["multi_gpu"]
+        )
+        alg.compile(cfg.get("torch_compile_mode"))
+        return alg
+
+
+def _check_env_obs(obs: TensorDict, est_cfg: EstimatorConfig) -> None:
+    missing = [g for g in REQUIRED_ENV_GROUPS if g not in obs.keys()]
+    if missing:
+        raise ValueError(f"The env observations lack group(s) {missing}; got {list(obs.keys())}.")
+    if ESTIMATE_GROUP in obs.keys():
+        raise ValueError(f"The env must not provide the '{ESTIMATE_GROUP}' group: it is computed by LaloPPO.")
+    frame, history = obs[POLICY_GROUP].shape[-1], obs[HISTORY_GROUP].shape[-1]
+    if history != est_cfg.history_length * frame:
+        raise ValueError(
+            f"'{HISTORY_GROUP}' has {history} columns but EstimatorConfig.history_length ({est_cfg.history_length})"
+            f" x '{POLICY_GROUP}' ({frame}) = {est_cfg.history_length * frame}."
+        )
+    if obs[EST_TARGET_GROUP].shape[-1] != EST_TARGET_DIM:
+        raise ValueError(f"'{EST_TARGET_GROUP}' must have {EST_TARGET_DIM} columns, got {obs[EST_TARGET_GROUP].shape}.")
+    # The exported policy reads the current observation from the newest history frame (one host sync, at setup).
+    if not torch.equal(obs[POLICY_GROUP], obs[HISTORY_GROUP][:, -frame:]):
+        warnings.warn(
+            f"'{POLICY_GROUP}' differs from the newest frame of '{HISTORY_GROUP}'; the exported policy (history input)"
+            " would not reproduce the training-time policy (see docs/dev/contracts.md)."
+        )
+
+
+class LaloInferencePolicy(nn.Module):
+    """Deterministic policy on env observations: ``actions = μ(actor([policy, estimator(history)]))``."""
+
+    def __init__(self, estimator: HistoryEstimator, actor: MLPModel) -> None:
+        super().__init__()
+        self.estimator = estimator
+        self.actor = actor
+
+    @torch.no_grad()
+    def forward(self, obs: TensorDict) -> torch.Tensor:
+        obs = obs.copy()
+        obs[ESTIMATE_GROUP] = self.estimator.estimate(obs[HISTORY_GROUP])
+        return self.actor(obs)
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is unreadable or does not contain a LaloRunner state."""
+
+
+def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device | None = None) -> dict[str, Any]:
+    """Read a :class:`LaloRunner` checkpoint, raising a clear error that names ``path`` on any problem.
+
+    Note:
+        Uses ``torch.load(weights_only=False)`` like rsl-rl (the file may hold env state / infos);
+        only load checkpoints you trust.
+    """
+    path = os.fspath(path)
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"Checkpoint not found: {path!r}")
+    try:
+        ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as exc:  # truncated zip, bad pickle, ...
+        raise CheckpointError(f"Checkpoint {path!r} is corrupt or unreadable: {type(exc).__name__}: {exc}") from exc
+    if not isinstance(ckpt, dict):
+        raise CheckpointError(f"Checkpoint {path!r} does not contain a dict (got {type(ckpt).__name__}).")
+    missing = [k for k in _REQUIRED_CHECKPOINT_KEYS if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"Checkpoint {path!r} is not a LaloRunner checkpoint: missing {missing}.")
+    return ckpt
+
+
+class LaloRunner(OnPolicyRunner):
+    """:class:`OnPolicyRunner` for :class:`LaloPPO`.
+
+    The env must return the observation groups of docs/dev/contracts.md ("policy", "history", "critic",
+    "est_target", "successor"); if it defines ``get_state_dict() -> dict`` / ``load_state_dict(dict)`` (e.g. the
+    curriculum ρ) that state is checkpointed as ``extra_state``.
+    """
+
+    alg: LaloPPO
+
+    def __init__(self, env: VecEnv, train_cfg: dict, log_dir: str | None = None, device: str = "cpu") -> None:
+        super().__init__(env, train_cfg, log_dir, device)
+        if not isinstance(self.alg, LaloPPO):
+            raise TypeError(f"LaloRunner requires a LaloPPO algorithm, got {type(self.alg).__name__}")
+        self.alg.estimator_log_hook = self._log_estimator_stats
+        # True once ``current_learning_iteration`` is the index of a completed (or loaded) iteration.
+        self._iteration_completed = False
+        self._last_save: tuple[str, int, str] | None = None  # (requested path, iteration, written path)
+
+    @property
+    def estimator(self) -> HistoryEstimator:
+        return self.alg.estimator
+
+    def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
+        """Run ``num_learning_iterations`` iterations, continuing after the last completed/loaded one."""
+        if num_learning_iterations <= 0:
+            return
+        if self._iteration_completed:
+            # rsl-rl keeps the index of the last finished iteration; continue with the next one.
+            self.current_learning_iteration += 1
+        super().learn(num_learning_iterations, init_at_random_ep_len)
+        self._iteration_completed = True
+        writer = self.logger.writer
+        if writer is not None and hasattr(writer, "flush"):
+            writer.flush()
+
+    def _log_estimator_stats(self, stats: dict[str, float]) -> None:
+        # Entries with a "/" in ep_extras are written verbatim by rsl-rl's Logger.log (and printed).
+        if self.logger.writer is not None:
+            self.logger.ep_extras.append({f"Estimator/{k}": torch.tensor(v) for k, v in stats.items()})
+
+    # ------------------------------------------------------------------ checkpoints
+    def save(self, path: str, infos: dict | None = None) -> str:  # type: ignore[override]
+        """Write a checkpoint atomically; never overwrite an existing file.
+
+        Returns:
+            The path written. If ``path`` exists (and was not written by this runner for the same iteration) a
+            free name ``<stem>.<k><ext>`` is used instead, with a warning.
+        """
+        it = self.current_learning_iteration
+        if self._last_save is not None and self._last_save[:2] == (path, it) and os.path.isfile(self._last_save[2]):
+            return self._last_save[2]  # rsl-rl's final save after the loop repeats the last periodic save
+        target = _free_path(path)
+        if target != path:
+            warnings.warn(f"Checkpoint {path!r} exists; not overwriting, saving to {target!r} instead.")
+        saved = self.alg.save()
+        saved["iter"] = it
+        saved["infos"] = infos
+        saved["extra_state"] = self._env_state()
+        saved["lalo_checkpoint_version"] = CHECKPOINT_VERSION
+        _atomic_torch_save(saved, target)
+        self._last_save = (path, it, target)
+        self.logger.save_model(target, it)
+        return target
+
+    def load(
+        self, path: str, load_cfg: dict | None = None, strict: bool = True, map_location: str | None = None
+    ) -> dict | None:
+        """Load a checkpoint (weights, optimisers, normalisers, iteration, env ``extra_state``)."""
+        ckpt = load_checkpoint(path, map_location=map_location if map_location is not None else self.device)
+        try:
+            load_iteration = self.alg.load(ckpt, load_cfg, strict)
+        except (KeyError, RuntimeError, ValueError) as exc:
+            raise CheckpointError(f"Checkpoint {path!r} does not match this runner: {exc}") from exc
+        if load_iteration:
+            self.current_learning_iteration = int(ckpt["iter"])
+            self._iteration_completed = True
+        extra_state = ckpt.get("extra_state")
+        if extra_state is not None and (load_cfg is None or load_cfg.get("extra_state", True)):
+            if callable(getattr(self.env, "load_state_dict", None)):
+                self.env.load_state_dict(extra_state)  # type: ignore[attr-defined]
+            else:
+                warnings.warn(f"Checkpoint {path!r} has env extra_state but the env has no load_state_dict().")
+        return ckpt.get("infos")
+
+    def _env_state(self) -> dict | None:
+        get_state = getattr(self.env, "get_state_dict", None)
+        return get_state() if callable(get_state) else None
+
+    # ------------------------------------------------------------------ inference / export
+    def get_inference_policy(self, device: str | None = None) -> LaloInferencePolicy:  # type: ignore[override]
+        """Deterministic policy ``obs (TensorDict) -> actions`` using the estimator (eval mode)."""
+        self.alg.eval_mode()
+        return LaloInferencePolicy(self.alg.estimator, self.alg.get_policy()).to(device)
+
+    def export_policy_to_jit(self, path: str, filename: str = "policy.pt") -> None:
+        """Export the deployable policy (history → actions) to TorchScript; see :mod:`lalo.learning.export`."""
+        from lalo.learning.export import export_torchscript
+
+        export_torchscript(self, os.path.join(path, filename))
+
+    def export_policy_to_onnx(self, path: str, filename: str = "policy.onnx", verbose: bool = False) -> None:
+        """Export the deployable policy (history → actions) to ONNX; see :mod:`lalo.learning.export`."""
+        from lalo.learning.export import export_onnx
+
+        export_onnx(self, os.path.join(path, filename), verbose=verbose)
+
+
+def _free_path(path: str) -> str:
+    if not os.path.exists(path):
+        return path
+    stem, ext = os.path.splitext(path)
+    k = 1
+    while os.path.exists(f"{stem}.{k}{ext}"):
+        k += 1
+    return f"{stem}.{k}{ext}"
+
+
+def _atomic_torch_save(obj: Any, path: str) -> None:
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    tmp = os.path.join(directory, f".{os.path.basename(path)}.tmp.{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.remove(tmp)
