@@ -5,9 +5,9 @@ defaults:
   - reward: lalo         # Table II
   - randomization: lalo  # Table III
   - agent: ppo           # Table IV (PPO + history estimator)
+  - _self_
   - variant: lalo        # ablation arm of §IV-B: lalo | fixed_offset_ref | fixed_offset_no_ref
   - experiment: null     # optional bundles of overrides (conf/experiment/*.yaml)
-  - _self_
 
 seed: 1
 device: auto             # auto = cuda if available, else cpu

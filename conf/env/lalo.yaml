@@ -3,8 +3,8 @@ robot: tiangong2pro
 scene: flat
 sim:
   decimation: 5          # 5 x 2 ms physics steps (PD at 500 Hz) per 10 ms policy step (100 Hz)
-  nconmax: 24
-  njmax: 96
+  nconmax: 32
+  njmax: 160
   use_graph: true
 commands:
   resample_interval_s: [4.0, 8.0]

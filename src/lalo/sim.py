@@ -23,6 +23,19 @@ import mujoco_warp as mjw  # noqa: E402
 
 log = logging.getLogger(__name__)
 
+def _fatal_overflow_mask() -> int:
+    """Overflow bits that mean dropped contacts/constraints (physics is wrong): all but the
+    solver/line-search iteration limits, which are convergence notices."""
+    from mujoco_warp._src.types import OverflowType as O
+
+    bits = int(O.ALL)
+    for name in ("ITERATIONS", "LS_ITERATIONS"):
+        bits &= ~int(getattr(O, name, 0))
+    return bits
+
+
+FATAL_OVERFLOW = _fatal_overflow_mask()
+
 # Model fields given a per-world leading dimension so that randomization can write them.
 DEFAULT_BATCHED_FIELDS = (
     "geom_friction", "geom_solref", "body_mass", "body_ipos", "body_inertia", "dof_armature",
@@ -37,8 +50,8 @@ class SimConfig:
     num_worlds: int = 16
     device: str = "cpu"
     decimation: int = 5
-    nconmax: int = 24       # contacts per world: 8 sole spheres + a few undesired
-    njmax: int = 96         # constraint rows per world (pyramidal: 4 per contact, + limits)
+    nconmax: int = 32       # contacts per world (pool): 8 sole spheres + undesired contacts of a fall
+    njmax: int = 160        # constraint rows per world (pyramidal: 4 per contact, + limits)
     use_graph: bool = True  # CUDA graph of the decimation loop (ignored on CPU)
     batched_fields: tuple[str, ...] = DEFAULT_BATCHED_FIELDS
 

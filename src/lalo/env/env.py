@@ -31,7 +31,7 @@ from lalo.env.reward_state import RewardState
 from lalo.env.rewards import RewardManager
 from lalo.kinematics.offset import HeightOffsetTable
 from lalo.robot import load_robot
-from lalo.sim import Simulator
+from lalo.sim import FATAL_OVERFLOW, Simulator
 
 log = logging.getLogger(__name__)
 CONF_DIR = Path(__file__).resolve().parents[3] / "conf"
@@ -170,7 +170,7 @@ class LaloEnv(VecEnv):
         state = self._reward_state(ref)
         reward, _ = self.rewards.compute(state)
         bad = ~torch.isfinite(sim.qpos).all(1) | ~torch.isfinite(sim.qvel).all(1) | (sim.qvel.abs() > 1e3).any(1)
-        overflow = sim.overflow != 0
+        overflow = (sim.overflow & FATAL_OVERFLOW) != 0  # dropped contacts/rows: counted, reset
         self.nonfinite_count += bad.sum()
         self.overflow_count += overflow.sum()
         reward = torch.where(bad | overflow | ~torch.isfinite(reward), torch.zeros_like(reward), reward)

@@ -35,9 +35,10 @@ Interpretations (also in ``docs/randomization.md``):
   biasprm[2] = -kd fkd ftau (MuJoCo position actuator); the effort limit is not scaled.
 * Latency: sampled as an integer number of physics steps, uniform over
   ``ceil(lo / dt) .. floor(hi / dt)`` (10-50 ms at 2 ms -> 5..25).
-* Pushes: XY velocity U[lo, hi] per axis added to the world-frame linear velocity of the base;
-  angular velocity of magnitude U[0, 0.6] about a uniformly random axis added to the
-  body-frame angular velocity (qvel[3:6] of the free joint).
+* Pushes: per world every U[8, 12] s (``pushes.interval_s``, counted in ``episode_step``):
+  XY velocity U[lo, hi] per axis added to the world-frame linear velocity of the base
+  (qvel[0:2] of the free joint); angular velocity of magnitude U[0, 0.6] about a uniformly
+  random axis added to the body-frame angular velocity (qvel[3:6]).
 
 Nothing in ``reset``/``step``/``privileged``/``log_stats`` reads values back to the host.
 """
@@ -136,23 +137,26 @@ class _Spec:
     timings: tuple[str, ...]
 
 
-# Table III, in the table's order.
+# Table III, in the table's order: title, row class, unit, default range, default operator,
+# allowed operators, default timing, allowed timings.
+_ABS, _ADD, _SCL = ("absolute",), ("additive",), ("scaling",)
+_SR, _RS, _S, _I = ("startup", "reset"), ("reset", "startup"), ("startup",), ("interval",)
 _SPECS: dict[str, _Spec] = {
-    "ground_friction": _Spec("Ground Friction", Row, "-", (0.1, 3.0), "absolute", ("absolute", "scaling"), "startup", ("startup", "reset")),
-    "restitution": _Spec("Restitution Coefficient", RestitutionRow, "-", (0.0, 1.0), "absolute", ("absolute",), "startup", ("startup", "reset")),
-    "push_lin_vel_xy": _Spec("External Push Velocity (XY)", Row, "m/s", (-0.5, 0.5), "additive", ("additive",), "interval", ("interval",)),
-    "push_ang_vel": _Spec("External Push Angular Velocity", Row, "rad/s", (0.0, 0.6), "additive", ("additive",), "interval", ("interval",)),
-    "base_mass_offset": _Spec("Base Mass Offset", Row, "kg", (-5.0, 10.0), "additive", ("additive",), "startup", ("startup",)),
-    "hand_mass_offset": _Spec("Hand Mass Offset", Row, "kg", (-0.1, 0.3), "additive", ("additive",), "startup", ("startup",)),
-    "base_com_offset": _Spec("Base CoM Offset", Row, "m", (-0.03, 0.03), "additive", ("additive",), "startup", ("startup",)),
-    "link_mass_scaling": _Spec("Link Mass Scaling", Row, "-", (0.8, 1.0), "scaling", ("scaling",), "startup", ("startup",)),
-    "joint_pos_offset": _Spec("Joint Position Offset", Row, "rad", (-0.05, 0.05), "additive", ("additive",), "reset", ("reset", "startup")),
-    "joint_friction": _Spec("Joint Friction", Row, "-", (0.01, 1.15), "absolute", OPERATORS, "startup", ("startup", "reset")),
-    "joint_armature": _Spec("Joint Armature", Row, "-", (0.008, 0.06), "absolute", OPERATORS, "startup", ("startup",)),
-    "pd_factors": _Spec("PD Factors", FactorRow, "-", (0.9, 1.1), "scaling", ("scaling",), "reset", ("reset", "startup")),
-    "torque_scaling": _Spec("Torque Output Scaling", FactorRow, "-", (0.8, 1.2), "scaling", ("scaling",), "reset", ("reset", "startup")),
-    "action_latency": _Spec("Action Latency", Row, "ms", (10.0, 50.0), "absolute", ("absolute",), "reset", ("reset", "startup")),
-    "obs_latency": _Spec("Motor/IMU Observation Latency", Row, "ms", (10.0, 50.0), "absolute", ("absolute",), "reset", ("reset", "startup")),
+    "ground_friction": _Spec("Ground Friction", Row, "-", (0.1, 3.0), "absolute", _ABS + _SCL, "startup", _SR),
+    "restitution": _Spec("Restitution Coefficient", RestitutionRow, "-", (0.0, 1.0), "absolute", _ABS, "startup", _SR),
+    "push_lin_vel_xy": _Spec("External Push Velocity (XY)", Row, "m/s", (-0.5, 0.5), "additive", _ADD, "interval", _I),
+    "push_ang_vel": _Spec("External Push Angular Velocity", Row, "rad/s", (0.0, 0.6), "additive", _ADD, "interval", _I),
+    "base_mass_offset": _Spec("Base Mass Offset", Row, "kg", (-5.0, 10.0), "additive", _ADD, "startup", _S),
+    "hand_mass_offset": _Spec("Hand Mass Offset", Row, "kg", (-0.1, 0.3), "additive", _ADD, "startup", _S),
+    "base_com_offset": _Spec("Base CoM Offset", Row, "m", (-0.03, 0.03), "additive", _ADD, "startup", _S),
+    "link_mass_scaling": _Spec("Link Mass Scaling", Row, "-", (0.8, 1.0), "scaling", _SCL, "startup", _S),
+    "joint_pos_offset": _Spec("Joint Position Offset", Row, "rad", (-0.05, 0.05), "additive", _ADD, "reset", _RS),
+    "joint_friction": _Spec("Joint Friction", Row, "-", (0.01, 1.15), "absolute", OPERATORS, "startup", _SR),
+    "joint_armature": _Spec("Joint Armature", Row, "-", (0.008, 0.06), "absolute", OPERATORS, "startup", _S),
+    "pd_factors": _Spec("PD Factors", FactorRow, "-", (0.9, 1.1), "scaling", _SCL, "reset", _RS),
+    "torque_scaling": _Spec("Torque Output Scaling", FactorRow, "-", (0.8, 1.2), "scaling", _SCL, "reset", _RS),
+    "action_latency": _Spec("Action Latency", Row, "ms", (10.0, 50.0), "absolute", _ABS, "reset", _RS),
+    "obs_latency": _Spec("Motor/IMU Observation Latency", Row, "ms", (10.0, 50.0), "absolute", _ABS, "reset", _RS),
 }
 ROW_NAMES: tuple[str, ...] = tuple(_SPECS)
 """Config rows in Table III order."""
@@ -214,7 +218,8 @@ class RandomizationConfig:
         for key, val in d.items():
             key = str(key)
             if key not in _TOP_KEYS:
-                raise ValueError(f"randomization: unknown row {key!r}{_suggest(key, _TOP_KEYS)}; rows: {', '.join(ROW_NAMES)}")
+                raise ValueError(
+                    f"randomization: unknown row {key!r}{_suggest(key, _TOP_KEYS)}; rows: {', '.join(ROW_NAMES)}")
             if key == "enabled":
                 cfg.enabled = _bool(val, "randomization.enabled")
             elif key == "max_latency_ms":
@@ -542,9 +547,10 @@ class Randomizer:
                     t = None
                 self._fields[f] = t
         for f in ("body_subtreemass", "body_invweight0", "dof_invweight0"):
-            if c.is_on("base_mass_offset") or c.is_on("link_mass_scaling") or c.is_on("joint_armature"):
+            if any(c.is_on(r) for r in (*self._rows_of["inertia"], "joint_armature")):
                 if sim.model_field(f).shape[0] != n:
-                    raise ValueError(f"randomization: set_const output {f!r} must be batched (SimConfig.batched_fields)")
+                    raise ValueError(
+                        f"randomization: set_const output {f!r} must be batched (SimConfig.batched_fields)")
         self._active = {r: c.is_on(r) for r in ROW_NAMES}  # rows whose values are written to the model
         # rows resampled at reset, and the groups to rewrite then (none of them needs set_const)
         self._reset_rows = tuple(r for r in ROW_NAMES if c.is_on(r) and getattr(c, r).sampled == "reset")
@@ -572,6 +578,8 @@ class Randomizer:
         self.push_active = torch.zeros(n, dtype=torch.bool, device=dev)
         self.time_since_push = z(n)
         self.next_push_step = torch.zeros(n, dtype=torch.long, device=dev)
+        self._last_push_step = torch.zeros(n, dtype=torch.long, device=dev)
+        self._active_steps = round(c.pushes.active_s / self.policy_dt)
         self.num_pushes = torch.zeros((), device=dev)
         self._pushed = torch.zeros(n, dtype=torch.bool, device=dev)
         self._all = torch.ones(n, dtype=torch.bool, device=dev)
@@ -644,7 +652,8 @@ class Randomizer:
             scale = torch.ones(n, nom["body_mass"].shape[0], device=self.device)
             scale[:, self._links_t] = self.link_mass_scale
             scale[:, self._base] = (self._m_base + self.base_mass_offset) / self._m_base
-            scale[:, self._hands_t] = (nom["body_mass"][self._hands_t] + self.hand_mass_offset) / nom["body_mass"][self._hands_t]
+            m_hand = nom["body_mass"][self._hands_t]
+            scale[:, self._hands_t] = (m_hand + self.hand_mass_offset) / m_hand
             ipos = nom["body_ipos"].expand(n, -1, -1).clone()
             ipos[:, self._base] += self.base_com_offset
             F["body_mass"].copy_(nom["body_mass"] * scale)
@@ -704,45 +713,42 @@ class Randomizer:
         self.next_push_step.copy_(torch.where(mask, nxt, self.next_push_step))
         for t in (self.push_lin_vel, self.push_ang_vel):
             t.copy_(torch.where(mask[:, None], torch.zeros_like(t), t))
+        self._last_push_step.copy_(torch.where(mask, torch.zeros_like(self._last_push_step), self._last_push_step))
         self.time_since_push.copy_(torch.where(mask, torch.zeros_like(self.time_since_push), self.time_since_push))
         self._pushed.copy_(self._pushed & ~mask)
         self.push_active.copy_(self.push_active & ~mask)
 
     def step(self, episode_step: Tensor) -> None:
         """Once per policy step: push the worlds whose timer fired (``episode_step >=
-        next_push_step``; next one U[interval_s] later) by adding a random velocity to the
+        next_push_step``; the next one U[interval_s] later) by adding a random velocity to the
         base free joint (Table III push rows). ``episode_step``: long [N], 0 at reset."""
         n, dev = self.num_worlds, self.device
-        self.time_since_push.add_(self.policy_dt)
-        if not self.cfg.is_on("pushes"):
-            self.num_pushes.zero_()
-            self.push_active.copy_(self._pushed & (self.time_since_push < self.cfg.pushes.active_s))
-            return
         ep = episode_step.to(device=dev, dtype=torch.long)
-        fire = ep >= self.next_push_step
-        lin, ang = torch.zeros(n, 2, device=dev), torch.zeros(n, 3, device=dev)
-        if self.cfg.is_on("push_lin_vel_xy"):
-            r = self.cfg.push_lin_vel_xy
-            lin = self._u(r.lo, r.hi, n, 2)
-        if self.cfg.is_on("push_ang_vel"):
-            r = self.cfg.push_ang_vel
-            axis = torch.randn(n, 3, generator=self.gen, device=dev)
-            axis = axis / axis.norm(dim=-1, keepdim=True).clamp(min=1e-6)
-            ang = axis * self._u(r.lo, r.hi, n, 1)
-        a = self._vadr
-        q = self.sim.qvel
-        f = fire[:, None]
-        q[:, a:a + 2].copy_(torch.where(f, q[:, a:a + 2] + lin, q[:, a:a + 2]))
-        q[:, a + 3:a + 6].copy_(torch.where(f, q[:, a + 3:a + 6] + ang, q[:, a + 3:a + 6]))
-        self.push_lin_vel.copy_(torch.where(f, lin, self.push_lin_vel))
-        self.push_ang_vel.copy_(torch.where(f, ang, self.push_ang_vel))
-        self.time_since_push.copy_(torch.where(fire, torch.zeros_like(self.time_since_push), self.time_since_push))
-        self._pushed.copy_(self._pushed | fire)
-        self.push_active.copy_(self._pushed & (self.time_since_push < self.cfg.pushes.active_s))
-        a, b = self._push_steps
-        nxt = ep + torch.randint(a, b + 1, (n,), generator=self.gen, device=dev)
-        self.next_push_step.copy_(torch.where(fire, nxt, self.next_push_step))
-        self.num_pushes.copy_(fire.sum())
+        if self.cfg.is_on("pushes"):
+            fire = ep >= self.next_push_step
+            lin, ang = torch.zeros(n, 2, device=dev), torch.zeros(n, 3, device=dev)
+            if self.cfg.is_on("push_lin_vel_xy"):
+                r = self.cfg.push_lin_vel_xy
+                lin = self._u(r.lo, r.hi, n, 2)
+            if self.cfg.is_on("push_ang_vel"):
+                r = self.cfg.push_ang_vel
+                axis = torch.randn(n, 3, generator=self.gen, device=dev)
+                axis = axis / axis.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+                ang = axis * self._u(r.lo, r.hi, n, 1)
+            a, q, f = self._vadr, self.sim.qvel, fire[:, None]
+            q[:, a:a + 2].copy_(torch.where(f, q[:, a:a + 2] + lin, q[:, a:a + 2]))
+            q[:, a + 3:a + 6].copy_(torch.where(f, q[:, a + 3:a + 6] + ang, q[:, a + 3:a + 6]))
+            self.push_lin_vel.copy_(torch.where(f, lin, self.push_lin_vel))
+            self.push_ang_vel.copy_(torch.where(f, ang, self.push_ang_vel))
+            self._last_push_step.copy_(torch.where(fire, ep, self._last_push_step))
+            self._pushed.copy_(self._pushed | fire)
+            lo, hi = self._push_steps
+            nxt = ep + torch.randint(lo, hi + 1, (n,), generator=self.gen, device=dev)
+            self.next_push_step.copy_(torch.where(fire, nxt, self.next_push_step))
+            self.num_pushes.copy_(fire.sum())
+        since = ep - self._last_push_step
+        self.time_since_push.copy_(since.to(torch.float32) * self.policy_dt)
+        self.push_active.copy_(self._pushed & (since < self._active_steps))
 
     _PARAM_GROUPS = {
         "ground_friction": ("contact", "ground_friction"), "restitution": ("contact", "restitution"),

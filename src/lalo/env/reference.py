@@ -42,13 +42,15 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import torch
 from torch import Tensor
 
 from lalo.kinematics.leg_ik import LegKinematics
-from lalo.robot import Robot
+
+if TYPE_CHECKING:  # pragma: no cover
+    from lalo.robot import Robot
 
 __all__ = ["GaitReference", "GaitReferenceConfig", "GaitReferenceOutput", "swing_height", "swing_xy_profile"]
 
@@ -156,12 +158,12 @@ class GaitReference:
             new = torch.rand(self.num_envs, generator=self.generator, device=self.device, dtype=self.dtype)
         else:
             new = torch.zeros(self.num_envs, device=self.device, dtype=self.dtype)
-        self._phase0 = torch.where(m, new, self._phase0)
-        self._steps = torch.where(m, torch.zeros_like(self._steps), self._steps)
+        self._phase0.copy_(torch.where(m, new, self._phase0))  # in place: CUDA-graph friendly
+        self._steps.masked_fill_(m, 0)
 
     def advance(self, steps: int | Tensor = 1) -> None:
         """t <- t + steps (policy steps; int or LongTensor [N])."""
-        self._steps = self._steps + steps
+        self._steps.add_(steps)
 
     @property
     def phase(self) -> Tensor:
@@ -178,12 +180,16 @@ class GaitReference:
         return self._steps
 
     # -- reference ---------------------------------------------------------------------------
-    def update(self, command: Tensor, dt_steps: int | Tensor = 1, standing: Tensor | None = None) -> GaitReferenceOutput:
+    def update(
+        self, command: Tensor, dt_steps: int | Tensor = 1, standing: Tensor | None = None
+    ) -> GaitReferenceOutput:
         """Advance the phase by ``dt_steps`` policy steps, then :meth:`compute`."""
         self.advance(dt_steps)
         return self.compute(command, standing)
 
-    def compute(self, command: Tensor, standing: Tensor | None = None, phase: Tensor | None = None) -> GaitReferenceOutput:
+    def compute(
+        self, command: Tensor, standing: Tensor | None = None, phase: Tensor | None = None
+    ) -> GaitReferenceOutput:
         """Reference for ``command [N, 4]`` = [v_x*, v_y*, ω_z*, z_b*] at the current phase
         (or ``phase [N]``); ``standing [N]`` bool forces the stand-still reference."""
         c = self.cfg

@@ -38,14 +38,15 @@ and every joint is clamped to its range; ``reachable`` reports, per leg, whether
 from __future__ import annotations
 
 import dataclasses
-from typing import NamedTuple
+import functools
+from typing import TYPE_CHECKING, NamedTuple
 
-import mujoco
 import numpy as np
 import torch
 from torch import Tensor
 
-from lalo.robot import Robot, load_robot
+if TYPE_CHECKING:  # pragma: no cover
+    from lalo.robot import Robot
 
 __all__ = ["LegGeometry", "LegIKResult", "LegKinematics", "rot_x", "rot_y", "rot_z"]
 
@@ -105,6 +106,10 @@ class LegGeometry:
     @classmethod
     def from_robot(cls, robot: Robot | None = None) -> "LegGeometry":
         """Read the leg from the MJCF and check it has the structure the analytic IK assumes."""
+        import mujoco
+
+        from lalo.robot import load_robot
+
         robot = robot or load_robot()
         m = mujoco.MjModel.from_xml_path(str(robot.mjcf))
         legs = [robot.joint_names[i] for i in robot.ids("legs")]
@@ -158,14 +163,27 @@ class LegKinematics:
     def __init__(self, geometry: LegGeometry | None = None, robot: Robot | None = None, yaw_iters: int = 8):
         self.geom = geometry or LegGeometry.from_robot(robot)
         self.yaw_iters = int(yaw_iters)
-        self._cache: dict[tuple, tuple[Tensor, Tensor, Tensor]] = {}
+        self._cache: dict[tuple, dict[str, Tensor]] = {}
 
-    def _consts(self, like: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def _consts(self, like: Tensor) -> dict[str, Tensor]:
+        """Constant tensors on ``like``'s device/dtype, made once (no per-call host->device copies)."""
         key = (like.device, like.dtype)
         if key not in self._cache:
-            lim = torch.tensor(self.geom.limits, dtype=like.dtype, device=like.device)
-            mirror = torch.tensor([1.0] * 6 + list(MIRROR), dtype=like.dtype, device=like.device)
-            self._cache[key] = (lim[:, 0], lim[:, 1], mirror)
+            g = self.geom
+            mk = functools.partial(torch.tensor, dtype=like.dtype, device=like.device)
+            lim = mk(g.limits)
+            mirror_y = mk([[1.0, 1.0, 1.0], [1.0, -1.0, 1.0]])  # (left, right) x (x, y, z)
+            self._cache[key] = {
+                "lo": lim[:, 0], "hi": lim[:, 1],
+                "mirror_q": mk([[1.0] * 6, list(MIRROR)]),  # [2, 6]
+                "mirror_y": mirror_y, "sign_y": mk([1.0, -1.0]),
+                "ankle_off": mk([-g.hip_roll_pos[0], -g.hip_roll_pos[1], g.sole - g.hip_roll_pos[2]]),
+                "p_hr": mk(g.hip_roll_pos) * mirror_y, "p_hp": mk(g.hip_pitch_pos) * mirror_y,
+                "p_yw": mk([0.0, 0.0, -g.thigh_upper]).expand(2, 3),
+                "p_kn": mk([0.0, 0.0, -(g.thigh - g.thigh_upper)]).expand(2, 3),
+                "p_an": mk([0.0, 0.0, -g.shank]).expand(2, 3),
+                "p_so": mk([0.0, 0.0, -g.sole]).expand(2, 3),
+            }
         return self._cache[key]
 
     # ------------------------------------------------------------------------------------
@@ -174,24 +192,21 @@ class LegKinematics:
         ``hip_yaw [..., 2]`` or None (= 0). Returns ``(q [..., 12], reachable [..., 2])``."""
         if sole_pos.shape[-2:] != (2, 3):
             raise ValueError(f"sole_pos must be [..., 2, 3], got {tuple(sole_pos.shape)}")
-        lo, hi, mirror = self._consts(sole_pos)
-        m6 = mirror[6:]
-        sign_y = torch.tensor([1.0, -1.0], dtype=sole_pos.dtype, device=sole_pos.device)
+        c = self._consts(sole_pos)
         # mirror the right leg onto the left one: (x, y, z) -> (x, -y, z), yaw -> -yaw
-        p = sole_pos * torch.stack([torch.ones_like(sign_y), sign_y, torch.ones_like(sign_y)], -1)
-        yaw = None if hip_yaw is None else hip_yaw * sign_y
-        q6, ok = self._ik_left(p, yaw)  # [..., 2, 6], [..., 2]
-        q6 = q6 * torch.stack([torch.ones_like(m6), m6])  # un-mirror the right leg
-        q = q6.flatten(-2)
+        p = sole_pos * c["mirror_y"]
+        yaw = None if hip_yaw is None else hip_yaw * c["sign_y"]
+        q6, ok = self._ik_left(p + c["ankle_off"], yaw)  # [..., 2, 6], [..., 2]
+        q = (q6 * c["mirror_q"]).flatten(-2)  # un-mirror the right leg
+        lo, hi = c["lo"], c["hi"]
         within = ((q >= lo - 1e-9) & (q <= hi + 1e-9)).unflatten(-1, (2, 6)).all(-1)
         return LegIKResult(torch.clamp(q, lo, hi), ok & within)
 
-    def _ik_left(self, p: Tensor, yaw: Tensor | None) -> tuple[Tensor, Tensor]:
+    def _ik_left(self, d: Tensor, yaw: Tensor | None) -> tuple[Tensor, Tensor]:
+        """Left-leg IK for ``d`` = hip_roll origin -> ankle point (flat sole: ankle = sole + s e_z)."""
         g = self.geom
         l1, l2 = g.thigh, g.shank
         ly, lz = g.hip_pitch_pos[1], -g.hip_pitch_pos[2]
-        off = torch.tensor([-g.hip_roll_pos[0], -g.hip_roll_pos[1], g.sole - g.hip_roll_pos[2]], dtype=p.dtype, device=p.device)
-        d = p + off  # hip_roll origin -> ankle point (flat sole: ankle = sole + s e_z)
         dx, dy, dz = d.unbind(-1)
         rho2 = dy * dy + dz * dz
         rho = torch.sqrt(rho2)
@@ -200,7 +215,7 @@ class LegKinematics:
         # workspace |w|^2 in [w_min^2, (L1 + L2)^2]; w_min from the knee limit
         w_min2 = l1 * l1 + l2 * l2 + 2 * l1 * l2 * float(np.cos(kmax))
         w_max2 = (l1 + l2) ** 2
-        tol = 1e-9 if p.dtype == torch.float64 else 1e-5  # relative, on |w|^2
+        tol = 1e-9 if d.dtype == torch.float64 else 1e-5  # relative, on |w|^2
 
         def roll_and_w(lat: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
             """hip_roll putting the ankle at lateral offset ``lat`` of the hip-pitch plane, and
@@ -260,18 +275,9 @@ class LegKinematics:
     def fk(self, q: Tensor) -> tuple[Tensor, Tensor]:
         """Leg FK: ``q [..., 12]`` -> sole positions ``[..., 2, 3]`` and rotations
         ``[..., 2, 3, 3]`` in the pelvis frame (for tests and the reference)."""
-        g = self.geom
+        c = self._consts(q)
         q6 = q.unflatten(-1, (2, 6))
-        mirror_y = torch.tensor([[1.0, 1.0, 1.0], [1.0, -1.0, 1.0]], dtype=q.dtype, device=q.device)
-
-        def vec(v) -> Tensor:  # [2, 3] (left, right = y mirrored)
-            return torch.tensor(v, dtype=q.dtype, device=q.device) * mirror_y
-
-        p_hr, p_hp = vec(g.hip_roll_pos), vec(g.hip_pitch_pos)
-        p_yw = vec((0.0, 0.0, -g.thigh_upper))
-        p_kn = vec((0.0, 0.0, -(g.thigh - g.thigh_upper)))
-        p_an = vec((0.0, 0.0, -g.shank))
-        p_so = vec((0.0, 0.0, -g.sole))
+        p_hr, p_hp, p_yw, p_kn, p_an, p_so = (c[k] for k in ("p_hr", "p_hp", "p_yw", "p_kn", "p_an", "p_so"))
         r, hp, y, k, ap, ar = q6.unbind(-1)
         R = rot_x(r)
         pos = p_hr + (R @ p_hp.unsqueeze(-1)).squeeze(-1)

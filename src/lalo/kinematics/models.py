@@ -137,7 +137,9 @@ class PinModel:
             raise KeyError(f"pinocchio model has no frame {name!r}")
         return self.model.getFrameId(name)
 
-    def pin_q(self, q: np.ndarray, base_pos: np.ndarray | None = None, base_quat: np.ndarray | None = None) -> np.ndarray:
+    def pin_q(
+        self, q: np.ndarray, base_pos: np.ndarray | None = None, base_quat: np.ndarray | None = None
+    ) -> np.ndarray:
         """lalo joint vector(s) ``[..., 27]`` (+ base pose, quat **wxyz**) -> pinocchio ``q [..., nq]``."""
         q = np.asarray(q, dtype=np.float64)
         batch = q.shape[:-1]
@@ -223,7 +225,7 @@ class PkModel:
     ``perm``: column ``j`` of the chain's joint vector is lalo joint ``perm[j]``; use
     :meth:`pk_q` to reorder a ``[N, 27]`` lalo joint tensor. The chain is cast to ``dtype``
     (default float64; note pytorch-kinematics builds its link offsets in float32, so the
-    constant offsets carry ~1e-8 m of rounding, see tests/kinematics/test_fk.py).
+    constant offsets carry up to ~4e-8 m of rounding at the hands, see tests/kinematics/test_fk.py).
     """
 
     def __init__(self, robot: Robot | None = None, dtype: torch.dtype = torch.float64, device="cpu"):

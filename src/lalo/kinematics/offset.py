@@ -12,8 +12,13 @@ agreement ~1e-12 rad, a mismatch > 1e-6 rad raises), and evaluated in torch by c
 interpolation between nodes (1 mm spacing by default, node slopes dq/dz from the sole
 Jacobians; interpolation error < 1e-8 rad even near the straight-leg end, where linear
 interpolation would give 4e-5 rad). The flat-sole constraints ankle_pitch = -(hip_pitch +
-knee), ankle_roll = -hip_roll are linear, so interpolated poses keep the soles exactly flat. Building takes ~0.1 s, so it is
-computed on first use and memoised per process (keyed by a hash of the MJCF), no file cache.
+knee), ankle_roll = -hip_roll are linear, so interpolated poses keep the soles exactly flat.
+Building takes ~0.1-0.3 s, so it is computed on first use and memoised per process (keyed by
+a hash of the MJCF); there is no file cache.
+
+Walking envelope of the reference built on these poses (hip_yaw 0, T_c 0.64 s, band 0.1): the
+rear stance foot hits the ankle-pitch limit (-1.222 rad) below ~0.7 m -- |v_x*| <= ~0.25 m/s
+is reachable at 0.60 m, ~0.5 m/s at 0.65 m, 1.0 m/s from 0.70 m; see lalo.env.reference.
 
 Feasible range (Tiangong 2.0 Pro): kinematically z in [0.482, 0.989] m -- the knee limit
 2.391 rad folds the leg to 0.482 m, straight legs reach 0.989 m (a singularity: dz/dknee -> 0).
@@ -152,11 +157,17 @@ class HeightOffsetTable:
         base = _build(str(robot.mjcf), digest, robot.root.as_posix(), float(z_min), float(z_max), float(spacing))
         return base.to(device, dtype)
 
+    @classmethod
+    def for_robot(cls, robot: Robot | None = None, **kwargs) -> "HeightOffsetTable":
+        """Alias of :meth:`from_robot` (used by lalo.eval.stand and lalo.cli.showcase)."""
+        return cls.from_robot(robot, **kwargs)
+
     def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> "HeightOffsetTable":
         """A table whose default device/dtype (for :meth:`nodes`) is ``device``/``dtype``.
         The nodes are shared; tensors are materialised per (device, dtype) on first use."""
         return HeightOffsetTable(
-            self.z_min, self.z_max, self.spacing, self.q_nodes, self.dq_nodes, self.foot_y, self.z_kin_min, self.z_kin_max,
+            self.z_min, self.z_max, self.spacing, self.q_nodes, self.dq_nodes, self.foot_y,
+            self.z_kin_min, self.z_kin_max,
             self.info, torch.device(device) if device is not None else self.device,
             dtype if dtype is not None else self.dtype, self._tensors,
         )
