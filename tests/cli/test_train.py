@@ -1,0 +1,73 @@
+"""lalo-train end to end on the CPU: config -> env -> runner -> checkpoint -> export -> reload,
+resume, the ablation variants and bad overrides."""
+from __future__ import annotations
+
+import glob
+import os
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from lalo.cli.train import CONF_DIR, build_train_cfg, resolve_checkpoint, train
+
+
+def _cfg(*overrides: str):
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+def test_variants_differ_only_as_the_paper_says():
+    ours, fixed_ref, base = (_cfg(f"variant={v}") for v in ("lalo", "fixed_offset_ref", "fixed_offset_no_ref"))
+    assert ours.env.actions.offset == "ik" and fixed_ref.env.actions.offset == "fixed" == base.env.actions.offset
+    assert ours.env.reference.enabled and fixed_ref.env.reference.enabled and not base.env.reference.enabled
+    assert ours.reward == fixed_ref.reward
+    assert not base.reward.terms.joint_imitation.enabled and not base.reward.terms.foot_height_tracking.enabled
+    assert ours.agent == fixed_ref.agent == base.agent and ours.randomization == base.randomization
+
+
+def test_table_iv_in_agent_config():
+    t = build_train_cfg(_cfg())
+    a = t["algorithm"]
+    assert (a["value_loss_coef"], a["num_learning_epochs"], a["clip_param"], a["entropy_coef"]) == (1.0, 5, 0.2, 0.003)
+    assert (a["gamma"], a["lam"], a["desired_kl"], a["learning_rate"], a["schedule"]) == (0.99, 0.95, 0.01, 1e-3, "adaptive")
+    assert t["actor"]["hidden_dims"] == [512, 256, 256]
+
+
+def test_bad_agent_override_is_named():
+    with pytest.raises(ValueError, match="clip_parm"):
+        build_train_cfg(_cfg("+agent.algorithm.clip_parm=0.3"))
+
+
+def test_train_checkpoint_export_reload_resume(tmp_path):
+    import lalo
+
+    run = str(tmp_path / "run")
+    train(_cfg("experiment=smoke", "num_envs=2"), run)
+    ckpts = sorted(glob.glob(os.path.join(run, "model_*.pt")))
+    assert ckpts, "no checkpoint written"
+    assert os.path.isfile(os.path.join(run, "config.yaml"))
+    assert glob.glob(os.path.join(run, "events.out.tfevents.*")), "no TensorBoard log"
+    # the exported policy runs from the env's history with the metadata a deployment loop needs
+    policy = lalo.load_exported_policy(os.path.join(run, "exported"))
+    meta = policy.metadata
+    for key in ("joint_names", "default_joint_pos", "kp", "kd", "offset_table", "observation_layout", "history_length", "action_scale"):
+        assert key in meta
+    env = lalo.make_env(sim={"num_worlds": 2, "device": "cpu"})
+    actions = policy(env.get_observations()["history"])
+    assert actions.shape == (2, 12) and torch.isfinite(actions).all()
+    # resume continues the iteration count
+    ckpt = resolve_checkpoint(run)
+    it0 = torch.load(ckpt, weights_only=False)["iter"]
+    run2 = str(tmp_path / "run2")
+    train(_cfg("experiment=smoke", "num_envs=2", f"resume={run}"), run2)
+    its = [torch.load(f, weights_only=False)["iter"] for f in glob.glob(os.path.join(run2, "model_*.pt"))]
+    assert max(its) > it0
+    assert len(glob.glob(os.path.join(run, "model_*.pt"))) == len(ckpts), "resume must not touch the old run"
+
+
+def test_resume_missing_checkpoint(tmp_path):
+    with pytest.raises(FileNotFoundError, match="no model_"):
+        resolve_checkpoint(str(tmp_path))
+    with pytest.raises(FileNotFoundError, match="no such"):
+        resolve_checkpoint(str(tmp_path / "nope.pt"))

@@ -1,0 +1,169 @@
+"""LaloEnv end to end on Warp's CPU device: observation groups, actions, latency, terminations,
+resets, NaN recovery, commands, curriculum and the external upper-body interface."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+import lalo
+from lalo.env.config import EnvConfigError, env_config_from_dict
+from lalo.env.observations import POLICY_DIM, ActionDelay, ProprioceptionDelay
+
+N = 4
+
+
+@pytest.fixture(scope="module")
+def env():
+    return lalo.make_env(sim={"num_worlds": N, "device": "cpu"}, seed=3)
+
+
+def test_observation_groups(env):
+    obs = env.get_observations()
+    assert obs["policy"].shape == (N, 78) == (N, POLICY_DIM)
+    assert obs["history"].shape == (N, 6 * 78)
+    assert torch.equal(obs["history"][:, -78:], obs["policy"])
+    assert obs["est_target"].shape == (N, 4)
+    assert obs["critic"].shape[1] > 78 + 4 and obs["successor"].shape == obs["critic"].shape
+    # est_target = true base velocity (3) and true base height (1)
+    assert torch.allclose(obs["est_target"][:, 3], obs["critic"][:, 78 + 3])
+    assert (obs["est_target"][:, 3] > 0.5).all()
+
+
+def test_step_rewards_and_logs(env):
+    obs, rew, dones, extras = env.step(torch.zeros(N, 12))
+    assert rew.shape == (N,) and torch.isfinite(rew).all()
+    assert dones.dtype == torch.bool and extras["time_outs"].shape == (N,)
+    log = extras["log"]
+    for term in env.rewards.active_terms:
+        assert f"Episode_Reward/{term}" in log
+    assert "Curriculum/rho" in log and "Sim/nonfinite_resets_total" in log
+    # command in the observation, phase features on the unit circle
+    assert torch.allclose(obs["policy"][:, 62:66], env.commands.command)
+    assert torch.allclose(obs["policy"][:, :2].norm(dim=1), torch.ones(N), atol=1e-5)
+
+
+def test_ik_offset_is_the_pd_target_for_zero_action(env):
+    env.step(torch.zeros(N, 12))
+    q_off = env.offsets(env.commands.command[:, 3])
+    assert torch.allclose(env.q_target[:, :12], q_off, atol=1e-6)
+    a = torch.full((N, 12), 0.4)
+    env.step(a)
+    assert torch.allclose(env.q_target[:, :12], env.offsets(env.commands.command[:, 3]) + env.cfg.actions.scale * a, atol=1e-6)
+
+
+def test_fixed_offset_variant():
+    e = lalo.make_env(sim={"num_worlds": 2, "device": "cpu"}, actions={"offset": "fixed"})
+    e.step(torch.zeros(2, 12))
+    assert torch.allclose(e.q_target[:, :12], e.default_pos[:12].expand(2, -1))
+
+
+def test_action_delay_resolves_physics_steps():
+    d = ActionDelay(num_envs=3, nu=1, decimation=5, max_delay=25, device=torch.device("cpu"))
+    d.fill(torch.ones(3, dtype=torch.bool), torch.zeros(3, 1))
+    d.push(torch.ones(3, 1))          # step t: new target 1 (old one 0)
+    ctrl = d.substep_targets(torch.tensor([0, 2, 5]))[:, :, 0]  # [5 substeps, 3 worlds]
+    assert ctrl[:, 0].tolist() == [1, 1, 1, 1, 1]   # no delay
+    assert ctrl[:, 1].tolist() == [0, 0, 1, 1, 1]   # 2 physics steps = 4 ms
+    assert ctrl[:, 2].tolist() == [0, 0, 0, 0, 0]   # 5 physics steps = one policy step
+    d.push(2 * torch.ones(3, 1))
+    assert d.substep_targets(torch.tensor([0, 2, 5]))[:, 2, 0].tolist() == [1, 1, 1, 1, 1]
+
+
+def test_observation_delay_reads_older_samples():
+    p = ProprioceptionDelay(num_envs=2, dim=1, max_delay=30, device=torch.device("cpu"))
+    p.push(torch.arange(5.0).view(5, 1, 1).expand(5, 2, 1))
+    p.push(torch.arange(5.0, 10.0).view(5, 1, 1).expand(5, 2, 1))
+    assert p.read(torch.tensor([0, 7]))[:, 0].tolist() == [9.0, 2.0]
+
+
+def test_latency_changes_the_applied_control(env):
+    env.randomizer.action_delay.fill_(10)   # 20 ms
+    env.step(torch.zeros(N, 12))
+    env.step(torch.ones(N, 12))
+    # 10 physics steps = 2 policy steps back: all substeps still apply the target from before the ones
+    assert not torch.allclose(env.sim.ctrl_substeps[:, :, :12], env.q_target[:, :12].expand(5, -1, -1))
+    env.randomizer.action_delay.fill_(0)
+    env.step(torch.ones(N, 12))
+    assert torch.allclose(env.sim.ctrl_substeps[-1, :, :12], (env.q_target + env.randomizer.joint_pos_offset)[:, :12])
+
+
+def test_fall_terminates_and_resets(env):
+    q = env.sim.qpos.clone()
+    q[0, 3:7] = torch.tensor([0.7071, 0.7071, 0.0, 0.0])  # rolled over by 90 degrees
+    env.sim.qpos.copy_(q)
+    obs, rew, dones, extras = env.step(torch.zeros(N, 12))
+    assert dones[0] and not extras["time_outs"][0]
+    assert env.episode_length_buf[0] == 0
+    assert env.sim.qpos[0, 2] > 0.5       # reset to a standing pose
+    # the successor observation was taken before the reset (the fallen state): gravity sideways
+    assert obs["successor"][0, 2:4].norm() > 0.8 > obs["critic"][0, 2:4].norm()
+
+
+def test_nan_state_is_counted_and_reset(env):
+    before = int(env.nonfinite_count)
+    v = env.sim.qvel.clone()
+    v[1, 10] = float("nan")
+    env.sim.qvel.copy_(v)
+    obs, rew, dones, _ = env.step(torch.zeros(N, 12))
+    assert int(env.nonfinite_count) >= before + 1
+    assert dones[1] and torch.isfinite(rew).all()
+    assert torch.isfinite(env.sim.qvel).all() and torch.isfinite(obs["policy"]).all()
+
+
+def test_time_out():
+    e = lalo.make_env(sim={"num_worlds": 2, "device": "cpu"}, terminations={"episode_length_s": 0.05})
+    outs = [e.step(torch.zeros(2, 12))[3]["time_outs"] for _ in range(5)]
+    assert outs[-1].all() and not outs[0].any()
+
+
+def test_commands_and_height_range(env):
+    c = env.commands.command
+    assert ((c[:, 3] >= 0.6) & (c[:, 3] <= 0.93)).all()
+    env.set_command(torch.tensor([0.5, 0.0, 0.0, 0.85]))
+    for _ in range(3):
+        env.step(torch.zeros(N, 12))
+    assert torch.allclose(env.commands.command, torch.tensor([0.5, 0.0, 0.0, 0.85]).expand(N, 4))
+    with pytest.raises(ValueError, match="feasible"):
+        env.set_command(torch.tensor([0.0, 0.0, 0.0, 0.30]))
+    env.commands.release()
+
+
+def test_upper_body_curriculum_intensity():
+    from lalo.env.config import CurriculumConfig
+    from lalo.env.curriculum import UpperBodyTargets
+
+    g = torch.Generator().manual_seed(0)
+    lo, hi, q0 = -torch.ones(15), torch.ones(15), torch.zeros(15)
+    ub = UpperBodyTargets(CurriculumConfig(), q0, lo, hi, 512, 0.01, g)
+    small = ub._sample_goal().abs().mean()
+    ub.rho.fill_(1.0)
+    large = ub._sample_goal().abs().mean()
+    assert small < 0.05 < 0.2 < large < 1.0
+    ub.rho.fill_(0.0)
+    ub.update_rho(torch.tensor(0.9), torch.tensor(True))
+    assert float(ub.rho) == pytest.approx(0.05)
+    ub.update_rho(torch.tensor(0.5), torch.tensor(True))
+    assert float(ub.rho) == pytest.approx(0.05)
+
+
+def test_external_upper_body_targets():
+    e = lalo.make_env(sim={"num_worlds": 2, "device": "cpu"}, curriculum={"mode": "external"},
+                      randomization={"enabled": False})
+    carry = torch.tensor(e.robot.pose("carry"), dtype=torch.float32)[e.upper_ids]
+    e.set_upper_body_targets(carry)
+    e.step(torch.zeros(2, 12))
+    assert torch.allclose(e.sim.ctrl_substeps[-1, :, e.upper_ids], carry.expand(2, -1), atol=1e-6)
+    with pytest.raises(RuntimeError, match="external"):
+        lalo.make_env(sim={"num_worlds": 1, "device": "cpu"}).set_upper_body_targets(carry)
+
+
+@pytest.mark.parametrize("override, message", [
+    ({"commands": {"lin_vel_x": [1.0, -1.0]}}, "lin_vel_x"),
+    ({"actions": {"offst": "ik"}}, "offset"),
+    ({"actions": {"offset": "learned"}}, "offset"),
+    ({"comands": {}}, "commands"),
+    ({"commands": {"mode_probs": {"run": 1.0}}}, "run"),
+])
+def test_bad_config_is_named(override, message):
+    with pytest.raises(EnvConfigError, match=message):
+        env_config_from_dict(override)
