@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from contextlib import nullcontext as _nullcontext
 
 import mujoco
 import numpy as np
@@ -105,6 +106,8 @@ class Simulator:
         # initial state (per-world copies) for resets
         self.qpos0 = torch.tensor(mjd.qpos, dtype=torch.float32, device=self.device)
         self._graph = None
+        # Warp launches on torch's current stream, so torch ops on the zero-copy views are ordered with physics
+        self._stream = wp.stream_from_torch(torch.cuda.current_stream(self.device)) if self.wp_device.is_cuda else None
         self._sensor_slices = {mjm.sensor(i).name: slice(mjm.sensor_adr[i], mjm.sensor_adr[i] + mjm.sensor_dim[i]) for i in range(mjm.nsensor)}
 
     # -- model fields ---------------------------------------------------------------------
@@ -141,21 +144,28 @@ class Simulator:
 
     def step(self) -> None:
         """Advance all worlds by ``decimation`` physics steps (one policy step)."""
-        with wp.ScopedDevice(self.wp_device):
-            if self.wp_device.is_cuda and self.cfg.use_graph:
-                if self._graph is None:
-                    self._substeps()  # warm-up: compiles kernels and allocates outside capture
-                    with wp.ScopedCapture() as cap:
-                        self._substeps()
-                    self._graph = cap.graph
-                    log.info("captured CUDA graph of %d physics steps", self.decimation)
-                wp.capture_launch(self._graph)
-            else:
+        if self._stream is not None:
+            with wp.ScopedDevice(self.wp_device), wp.ScopedStream(self._stream):
+                self._step_cuda()
+        else:
+            with wp.ScopedDevice(self.wp_device):
                 self._substeps()
+
+    def _step_cuda(self) -> None:
+        if not self.cfg.use_graph:
+            self._substeps()
+            return
+        if self._graph is None:
+            self._substeps()  # warm-up: compiles kernels and allocates outside the capture
+            with wp.ScopedCapture() as cap:
+                self._substeps()
+            self._graph = cap.graph
+            log.info("captured CUDA graph of %d physics steps", self.decimation)
+        wp.capture_launch(self._graph)
 
     def forward(self) -> None:
         """Recompute kinematics and sensors of the current state (e.g. after a reset)."""
-        with wp.ScopedDevice(self.wp_device):
+        with wp.ScopedDevice(self.wp_device), wp.ScopedStream(self._stream) if self._stream is not None else _nullcontext():
             mjw.forward(self.m, self.d)
 
     def raw_step(self, n: int = 1) -> None:
