@@ -371,7 +371,14 @@ def make_env(cfg: EnvConfig | dict | None = None, **overrides: Any) -> LaloEnv:
     sim.update(overrides.pop("sim", {}))
     merged = {**(cfg or {}), **overrides}
     if sim:
+        import dataclasses as _dc
+
+        from lalo.env.config import EnvConfigError
         from lalo.sim import SimConfig
 
+        known = {f.name for f in _dc.fields(SimConfig)}
+        unknown = set(sim) - known
+        if unknown:
+            raise EnvConfigError(f"unknown config key(s) env.sim.{sorted(unknown)}; known: {sorted(known)}")
         merged["sim"] = SimConfig(**{k: tuple(v) if k == "batched_fields" else v for k, v in sim.items()})
     return LaloEnv(env_config_from_dict(merged))
