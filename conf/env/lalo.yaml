@@ -38,6 +38,7 @@ curriculum:
   rho_init: 0.0
   rho_step: 0.05
   success_ratio: 0.8
+  update_interval_steps: 24
 reference:
   enabled: true          # set by conf/variant
   cycle_time: 0.64

@@ -19,7 +19,7 @@ hands:
 #   default: default pose (rad); kp (Nm/rad); kd (Nm s/rad); effort (Nm); velocity (rad/s); armature (kg m^2)
 # Deviations from the deployment gains (docs/robot.md): knee kp 1500 (700) and ankle-pitch kp 400
 # (15-30, a motor-space value behind a parallel linkage): with the printed gains the model cannot
-# stand under pure PD, its knee sags ~6 cm and the chain buckles.
+# stand under pure PD: it falls within 5 s at every height (docs/robot.md).
 joints:
   left_hip_roll:       {default:  0.0, kp: 700, kd: 15,  effort: 180,  velocity: 15.6,  armature: 0.05}
   left_hip_pitch:      {default: -0.5, kp: 700, kd: 15,  effort: 300,  velocity: 15.6,  armature: 0.05}

@@ -220,8 +220,6 @@ def load_robot(name_or_path: str | Path = "tiangong2pro") -> Robot:
             raise RobotConfigError(f"{where}: missing joint group {g!r}")
     if len(groups["legs"]) != 12 or groups["legs"] != tuple(range(12)):
         raise RobotConfigError(f"{where}: group 'legs' must be the first 12 joints (left leg, right leg)")
-    for kind in ("body", "site"):
-        pass
     body_names = {model.body(i).name for i in range(model.nbody)}
     site_names = {model.site(i).name for i in range(model.nsite)}
     for b in [cfg["base_body"], *cfg["feet"]["bodies"], *cfg["hands"]["bodies"]]:

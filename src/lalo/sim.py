@@ -182,3 +182,5 @@ class Simulator:
         self.xfrc_applied.copy_(torch.where(m.view(-1, 1, 1), torch.zeros_like(self.xfrc_applied), self.xfrc_applied))
         qacc = wp.to_torch(self.d.qacc_warmstart)
         qacc.copy_(torch.where(m, torch.zeros_like(qacc), qacc))
+        # overflow bits are sticky until mjw.reset_data: clear them for the reset worlds
+        self.overflow.copy_(torch.where(mask, torch.zeros_like(self.overflow), self.overflow))

@@ -167,3 +167,12 @@ def test_external_upper_body_targets():
 def test_bad_config_is_named(override, message):
     with pytest.raises(EnvConfigError, match=message):
         env_config_from_dict(override)
+
+
+def test_overflow_is_counted_once_and_cleared_by_the_reset(env):
+    before = int(env.overflow_count)
+    env.sim.overflow[0] = 1   # a dropped-contact overflow in world 0
+    _, rew, dones, _ = env.step(torch.zeros(N, 12))
+    assert dones[0] and int(env.overflow_count) == before + 1 and rew[0] == 0
+    _, _, dones, _ = env.step(torch.zeros(N, 12))
+    assert int(env.overflow_count) == before + 1, "overflow bits must be cleared on reset"

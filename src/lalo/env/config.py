@@ -72,6 +72,7 @@ class CurriculumConfig:
     rho_init: float = 0.0
     rho_step: float = 0.05
     success_ratio: float = 0.8           # rho rises when lin-vel tracking > ratio * its maximum
+    update_interval_steps: int = 24      # rho is re-evaluated once per this many policy steps (one PPO rollout)
 
 
 @dataclasses.dataclass

@@ -112,6 +112,7 @@ class LaloEnv(VecEnv):
         self.q_target = self.default_pos.expand(n, -1).clone()
         self.extras: dict[str, Any] = {"log": {}}
         self._ep_log: dict[str, torch.Tensor] = {}
+        self._step_count = 0
         # start
         self.randomizer.startup()
         all_envs = torch.ones(n, dtype=torch.bool, device=dev)
@@ -297,9 +298,10 @@ class LaloEnv(VecEnv):
             out[f"Episode_Reward/{k}"] = held.clone()
         # curriculum: lin-vel tracking per step of finished episodes vs its maximum (weight * dt)
         w = self.rewards.weights.get("lin_vel_tracking")
-        if w and self.cfg.curriculum.mode == "curriculum":
-            key = "Episode_Reward/lin_vel_tracking"
-            ratio = out[key] * self.cfg.terminations.episode_length_s / (lengths.clamp(min=1) * w)
+        self._step_count += 1
+        if w and self.cfg.curriculum.mode == "curriculum" and self._step_count % self.cfg.curriculum.update_interval_steps == 0:
+            # held mean of the latest finished episodes (per second) -> per step, vs the per-step maximum w
+            ratio = out["Episode_Reward/lin_vel_tracking"] * self.cfg.terminations.episode_length_s / (lengths.clamp(min=1) * w)
             self.upper_body.update_rho(ratio, any_done)
         out["Curriculum/rho"] = self.upper_body.rho.clone()
         out["Episode/terminations"] = (dones & (self.episode_length_buf < self.max_episode_length)).float().sum()

@@ -341,6 +341,7 @@ class _AtomicPath:
 
     def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
         if exc_type is None:
+            os.chmod(self.tmp, 0o644)  # mkstemp creates 0600; exported files are for others to read
             os.replace(self.tmp, self.path)
         elif os.path.exists(self.tmp):
             os.remove(self.tmp)
