@@ -158,9 +158,9 @@ class LaloPPO(PPO):
         **kwargs: Any,
     ) -> None:
         if actor.is_recurrent or critic.is_recurrent:
-            raise NotImplementedError("LaloPPO supports feed-forward actor/critic models only.")
+            raise ValueError("LaloPPO supports feed-forward actor/critic models only.")
         if kwargs.get("symmetry_cfg") is not None:
-            raise NotImplementedError("Symmetry augmentation is not supported by LaloPPO (estimate group).")
+            raise ValueError("Symmetry augmentation is not supported by LaloPPO (estimate group).")
         super().__init__(actor, critic, storage, **kwargs)
         self.estimator = estimator.to(self.device)
         self.storage.batch_hook = self._estimator_step
