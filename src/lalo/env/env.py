@@ -69,6 +69,7 @@ class LaloEnv(VecEnv):
         mjm = sim.mjm
         self._qadr = torch.tensor(robot.qpos_adr(mjm), device=dev)
         self._vadr = torch.tensor(robot.dof_adr(mjm), device=dev)
+        self._default_legs = self.default_pos[self.leg_ids].expand(n, -1)
         self._pos_limits = torch.stack([self.joint_lower, self.joint_upper], dim=1)
         self._vel_limits = torch.tensor(robot.velocity_limit, **f32)
         self._torque_limits = torch.tensor(robot.effort_limit, **f32)
@@ -139,7 +140,7 @@ class LaloEnv(VecEnv):
         """q_off (§III-B): IK(z_b*) in the paper's method, the default pose in the fixed-offset variants."""
         if self.cfg.actions.offset == "ik":
             return self.offsets(height)
-        return self.default_pos[self.leg_ids].expand(height.shape[0], -1)
+        return self._default_legs
 
     def _proprio_now(self) -> torch.Tensor:
         return torch.cat([self.base_quat, self.sim.qvel[:, 3:6], self.joint_pos, self.joint_vel], dim=1)
@@ -155,9 +156,10 @@ class LaloEnv(VecEnv):
         self.last_actions.copy_(self.actions)
         self.actions.copy_(a)
         # targets: legs = offset + residual, upper body = curriculum / external targets
-        height_cmd = self.commands.command[:, 3]
+        q_stand = self.offsets(self.commands.command[:, 3])  # q_off(z_b*): one evaluation per step
+        leg_nominal = q_stand if cfg.actions.offset == "ik" else self._default_legs
         q = self.q_target
-        q[:, self.leg_ids] = self.leg_offset(height_cmd) + cfg.actions.scale * a
+        q[:, self.leg_ids] = leg_nominal + cfg.actions.scale * a
         q[:, self.upper_ids] = self.upper_body.step()
         self.action_delay.push(q + self.randomizer.joint_pos_offset)
         sim.ctrl_substeps.copy_(self.action_delay.substep_targets(self.randomizer.action_delay))
@@ -168,7 +170,7 @@ class LaloEnv(VecEnv):
                                      sim.qpos_substeps[:, :, self._qadr], sim.qvel_substeps[:, :, self._vadr]], dim=2))
         # rewards and terminations on the post-physics state
         ref = self.reference.update(self.commands.command, 1, self.commands.standing)
-        state = self._reward_state(ref)
+        state = self._reward_state(ref, leg_nominal, q_stand)
         reward, _ = self.rewards.compute(state)
         bad = ~torch.isfinite(sim.qpos).all(1) | ~torch.isfinite(sim.qvel).all(1) | (sim.qvel.abs() > 1e3).any(1)
         overflow = (sim.overflow & FATAL_OVERFLOW) != 0  # dropped contacts/rows: counted, reset
@@ -196,14 +198,16 @@ class LaloEnv(VecEnv):
         return self._obs, reward, dones, self.extras
 
     # ------------------------------------------------------------------ pieces -----------
-    def _reward_state(self, ref) -> RewardState:
+    def _base_height(self, foot_pos: torch.Tensor) -> torch.Tensor:
+        """h_b,rel: pelvis height above the lower (supporting) sole."""
+        return self.sim.qpos[:, 2] - foot_pos[:, :, 2].min(dim=1).values
+
+    def _reward_state(self, ref, leg_nominal: torch.Tensor, q_stand: torch.Tensor) -> RewardState:
         sim = self.sim
         quat = self.base_quat
         foot_pos = self._sensor_stack(self._foot_pos_s)
-        pelvis_z = sim.qpos[:, 2]
-        base_height = pelvis_z - foot_pos[:, :, 2].min(dim=1).values
+        base_height = self._base_height(foot_pos)
         undesired = (self._sensor_stack(self._undesired_s)[:, :, 0] > 0).sum(1).float()
-        leg_nominal = self.leg_offset(self.commands.command[:, 3])
         return RewardState(
             dt=self.dt, command=self.commands.command,
             base_lin_vel=quat_rotate_inverse(quat, sim.qvel[:, 0:3]), base_ang_vel=sim.qvel[:, 3:6],
@@ -214,7 +218,7 @@ class LaloEnv(VecEnv):
             joint_pos_limits=self._pos_limits,
             joint_vel_limits=self._vel_limits, joint_torque_limits=self._torque_limits,
             leg_ids=self.leg_ids, hip_ids=self._hip_ids,
-            leg_nominal=leg_nominal, leg_stand=self.offsets(self.commands.command[:, 3]),
+            leg_nominal=leg_nominal, leg_stand=q_stand,
             leg_ref=ref.q_ref if self.cfg.reference.enabled else leg_nominal, stance_mask=ref.stance_mask, foot_force=-self._sensor_stack(self._foot_force_s),
             foot_vel=self._sensor_stack(self._foot_vel_s), foot_height=foot_pos[:, :, 2], foot_height_ref=ref.foot_height_ref,
             actions=self.actions, last_actions=self.last_actions, last_last_actions=self.last_last_actions,
@@ -239,8 +243,7 @@ class LaloEnv(VecEnv):
         sim = self.sim
         clean = self._policy_frame(self._proprio_now(), noisy=False)
         lin_vel = quat_rotate_inverse(self.base_quat, sim.qvel[:, 0:3])
-        foot_pos = self._sensor_stack(self._foot_pos_s)
-        height = sim.qpos[:, 2:3] - foot_pos[:, :, 2].min(dim=1, keepdim=True).values
+        height = self._base_height(self._sensor_stack(self._foot_pos_s)).unsqueeze(1)
         force = -self._sensor_stack(self._foot_force_s)
         contact = (force[:, :, 2] > 5.0).float()
         return torch.cat([clean, lin_vel, height, contact, force[:, :, 2] / 500.0, self.randomizer.privileged(),
