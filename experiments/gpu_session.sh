@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
 # One GPU command: throughput benchmark, then a first training run of `lalo` within the time left.
-# usage (on the GPU machine, kit installed): bash experiments/gpu_session.sh <train_seconds> [extra lalo-train overrides]
+# usage (on the GPU machine, kit installed): bash experiments/gpu_session.sh <total_seconds> [extra lalo-train overrides]
+# The benchmark runs first; training gets whatever is left of <total_seconds>.
 set -uo pipefail
-TRAIN_S=${1:-300}; shift || true
+DEADLINE=$(( $(date +%s) + ${1:-500} )); shift || true
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
 python3 -m lalo.cli.bench --num-envs 4096 8192 16384 --steps 200 --out "$OUT/bench.json" 2>&1 | grep -v "^Module" | tail -40
+TRAIN_S=$(( DEADLINE - $(date +%s) - 15 )); echo "training for ${TRAIN_S} s"
 timeout "$TRAIN_S" python3 -m lalo.cli.train num_envs=4096 max_iterations=100000 save_interval=25 \
     hydra.run.dir=/root/run_lalo "$@" 2>&1 | grep -v "^Module" > "$OUT/train.log"
 tail -60 "$OUT/train.log"
