@@ -30,10 +30,12 @@ def test_observation_groups(env):
 
 
 def test_step_rewards_and_logs(env):
-    obs, rew, dones, extras = env.step(torch.zeros(N, 12))
+    log = {}
+    for _ in range(env.LOG_INTERVAL_STEPS):  # the log is filled every LOG_INTERVAL_STEPS steps
+        obs, rew, dones, extras = env.step(torch.zeros(N, 12))
+        log = extras["log"] or log
     assert rew.shape == (N,) and torch.isfinite(rew).all()
     assert dones.dtype == torch.bool and extras["time_outs"].shape == (N,)
-    log = extras["log"]
     for term in env.rewards.active_terms:
         assert f"Episode_Reward/{term}" in log
     assert "Curriculum/rho" in log and "Sim/nonfinite_resets_total" in log

@@ -46,6 +46,8 @@ def _load_yaml(path: Path) -> dict:
 class LaloEnv(VecEnv):
     """N humanoids carrying loads; see the module docstring for the data flow."""
 
+    LOG_INTERVAL_STEPS = 4  # extras["log"] is filled every 4th policy step (fewer kernels per step)
+
     def __init__(self, cfg: EnvConfig):
         cfg.validate()
         self.cfg = cfg
@@ -114,6 +116,7 @@ class LaloEnv(VecEnv):
         self.extras: dict[str, Any] = {"log": {}}
         self._ep_log: dict[str, torch.Tensor] = {}
         self._step_count = 0
+        self._steps_since_rho = 0
         # start
         self.randomizer.startup()
         all_envs = torch.ones(n, dtype=torch.bool, device=dev)
@@ -289,7 +292,16 @@ class LaloEnv(VecEnv):
         self.history.copy_(torch.where(mask.view(-1, 1, 1), torch.zeros_like(self.history), self.history))
 
     def _episode_log(self, dones: torch.Tensor, state: RewardState) -> dict[str, torch.Tensor]:
-        """extras['log']: per-term episode means of finished worlds (per second), curriculum, randomization."""
+        """extras['log']: per-term episode means of finished worlds (per second), curriculum, randomization.
+
+        Computed every ``LOG_INTERVAL_STEPS`` policy steps (the episodes finishing on those steps are
+        the logged sample); on the other steps the finished worlds' sums are only zeroed.
+        """
+        self._step_count += 1
+        self._steps_since_rho += 1
+        if self._step_count % self.LOG_INTERVAL_STEPS:
+            self.rewards.zero_episode_sums(dones)
+            return {}
         out: dict[str, torch.Tensor] = {}
         finished = dones.float().sum()
         lengths = (self.episode_length_buf.float() * dones.float()).sum() / finished.clamp(min=1)
@@ -301,8 +313,8 @@ class LaloEnv(VecEnv):
             out[f"Episode_Reward/{k}"] = held.clone()
         # curriculum: lin-vel tracking per step of finished episodes vs its maximum (weight * dt)
         w = self.rewards.weights.get("lin_vel_tracking")
-        self._step_count += 1
-        if w and self.cfg.curriculum.mode == "curriculum" and self._step_count % self.cfg.curriculum.update_interval_steps == 0:
+        if w and self.cfg.curriculum.mode == "curriculum" and self._steps_since_rho >= self.cfg.curriculum.update_interval_steps:
+            self._steps_since_rho = 0
             # held mean of the latest finished episodes (per second) -> per step, vs the per-step maximum w
             ratio = out["Episode_Reward/lin_vel_tracking"] * self.cfg.terminations.episode_length_s / (lengths.clamp(min=1) * w)
             self.upper_body.update_rho(ratio, any_done)

@@ -635,12 +635,16 @@ class RewardManager:
         v in mgr.reset_episode_sums(done).items()})``.
         """
         means = self.episode_means(envs)
+        self.zero_episode_sums(envs)
+        return means
+
+    def zero_episode_sums(self, envs: Tensor | None = None) -> None:
+        """Zero the episode sums of the selected envs without computing their means."""
         for acc in self._sums.values():
             if envs is None:
                 acc.zero_()
             else:
                 acc.masked_fill_(self._as_mask(envs, acc), 0.0)
-        return means
 
     def __repr__(self) -> str:
         lines = [f"RewardManager(dt={self.dt}, scale_by_dt={self.scale_by_dt})"]
