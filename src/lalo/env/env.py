@@ -370,6 +370,21 @@ class LaloEnv(VecEnv):
             "observation_layout": [[k, d] for k, d in POLICY_LAYOUT], "observation_scales": "none (raw SI units)",
             "joint_pos_obs": "q - default_joint_pos", "history_length": self.cfg.observations.history_length,
             "gait_cycle_time": self.cfg.reference.cycle_time, "height_range": [self.offsets.z_min, self.offsets.z_max],
+            # the exact q_off(z) nodes: cubic Hermite between nodes with the given slopes dq/dz (float64)
+            "offset_nodes": {"z": self.offsets.z_nodes.tolist(), "q_leg": self.offsets.q_nodes.tolist(),
+                             "dq_dz": self.offsets.dq_nodes.tolist(), "interpolation": "cubic_hermite"},
+            "phase": {"formula": "phi = frac(k * policy_dt / gait_cycle_time + phi0), k = policy ticks since reset",
+                      "features": ["sin(2 pi phi)", "cos(2 pi phi)"], "advances_while_standing": True,
+                      "phi0": "uniform [0, 1) per episode in training; any value at deployment"},
+            "command": {"order": ["vx", "vy", "wz", "z_b"], "units": ["m/s", "m/s", "rad/s", "m"],
+                        "frame": "base (pelvis) frame; z_b = pelvis height above the lower sole"},
+            "imu": {"frame": "pelvis", "orientation_sensor": "imu_quat", "gyro_sensor": "imu_gyro",
+                    "projected_gravity": "R_pelvis^T (0, 0, -1)"},
+            "last_actions": "the previous policy outputs after clipping to +-action_clip (not scaled)",
+            "history_init": "frames before the first tick are zeros",
+            "upper_body": "waist and arm targets come from the manipulation controller; default pose when idle",
+            "trained_latency_ms": {"action": list(self.randomizer.cfg.action_latency.range),
+                                   "observation": list(self.randomizer.cfg.obs_latency.range)},
         }
 
 

@@ -1,0 +1,870 @@
+"""Sim-to-sim gate: an exported lalo policy in plain MuJoCo C, in a deployment-style loop.
+
+The loop is split into a **controller** and a **plant**, and the split is the point of the gate:
+
+* controller (what runs on the robot): built ONLY from the export directory -- ``policy.pt`` and
+  ``policy.json`` (:class:`DeploymentSpec`, :class:`ObservationBuilder`). It never imports lalo's
+  environment code, so a gap in the metadata shows up here as an error or a mismatch, not as a
+  silently shared default.
+* plant (the "real robot"): the MJCF of ``metadata["robot"]`` compiled by :meth:`lalo.robot.Robot.compile`
+  with its position actuators (PD at the physics rate, 500 Hz), stepped with ``mujoco.mj_step1`` /
+  ``mujoco.mj_step2`` on the CPU. The controller reads only what a robot offers: the IMU sensors
+  (``imu_quat`` -> projected gravity, ``imu_gyro`` -> angular velocity) and the joint encoders
+  (joint positions/velocities); the ground truth (base velocity, height, foot forces) is logged for the
+  metrics only.
+
+One physics step j (2 ms) of one world::
+
+    mj_step1                      positions/velocities and the pos/vel sensors of the state at time j
+    sample_j = [imu_quat, imu_gyro, q, dq]          -> observation delay line (physics-step resolution)
+    if j % decimation == 0:       policy tick k = j / decimation (100 Hz)
+        frame_k  = layout(phase_k, g(sample_{j-L_obs}), gyro, q - q0, dq, command_k, a_{k-1})
+        a_k      = clip(policy(history of the last H frames, oldest -> newest))
+        target_k = [q_off(z*_k) + scale * a_k (legs), q0 (other joints)]   -> action delay line
+    ctrl = newest target issued at or before physics step j - L_act
+    mj_step2                      actuation (PD), acceleration, integration
+
+Latencies are given in ms and rounded to whole physics steps. With ``L_act = 0`` the target of tick k
+acts from physics step 5k on; with ``L_act = L`` it acts from step 5k + L. With ``L_obs = 0`` the frame of
+tick k sees the state at time 5k; with ``L_obs = L`` it sees the state at 5k - L (the initial state
+before that). Phase, command and last actions are not delayed (they are the controller's own).
+
+Everything the controller derives from the metadata, and where the metadata had to be interpreted,
+is listed in ``DeploymentSpec.derived`` and in docs/deployment.md.
+
+Example::
+
+    from lalo.eval.sim2sim import Sim2SimRunner, metrics
+    runner = Sim2SimRunner("runs/x/exported", latency_ms=20.0, seed=0)
+    traj = runner.run([0.5, 0.0, 0.0, 0.85], duration=10.0, num_episodes=3)
+    print(metrics(traj))
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+__all__ = [
+    "DeploymentSpec",
+    "MetadataError",
+    "ObservationBuilder",
+    "Sim2SimRunner",
+    "TerminationSpec",
+    "metrics",
+    "quat_rotate_inverse",
+    "save_frames",
+    "trajectory_to_jsonable",
+]
+
+# Entries of the policy frame the controller knows how to fill (names of metadata["observation_layout"]).
+KNOWN_BLOCKS = ("phase", "projected_gravity", "ang_vel", "joint_pos", "joint_vel", "command", "last_actions")
+REQUIRED_KEYS = (
+    "robot", "joint_names", "leg_joint_ids", "default_joint_pos", "policy_dt", "physics_dt", "action_scale",
+    "action_clip", "offset", "offset_table", "observation_layout", "observation_scales", "joint_pos_obs",
+    "history_length", "gait_cycle_time", "height_range", "model",
+)
+
+
+class MetadataError(ValueError):
+    """policy.json lacks something the deployment loop needs, or contradicts itself / the plant."""
+
+
+# ---------------------------------------------------------------------------------------------------
+# small math helpers (numpy, batched)
+# ---------------------------------------------------------------------------------------------------
+def quat_rotate_inverse(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate world vectors ``v`` [..., 3] into the frame of unit quaternions ``q`` [..., 4] (w, x, y, z)."""
+    q = np.asarray(q, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    w, xyz = q[..., :1], q[..., 1:]
+    t = 2.0 * np.cross(xyz, v)
+    return v - w * t + np.cross(xyz, t)
+
+
+def _not_a_knot_second_derivatives(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Second derivatives M [n, ...] of the not-a-knot cubic spline through (x, y [n, ...])."""
+    n = len(x)
+    h = np.diff(x)
+    a = np.zeros((n, n))
+    r = np.zeros((n,) + y.shape[1:])
+    if n < 4:  # too few nodes for not-a-knot: natural spline
+        a[0, 0] = a[-1, -1] = 1.0
+    else:
+        # third derivative continuous across x[1] and x[n-2]
+        a[0, :3] = [h[1], -(h[0] + h[1]), h[0]]
+        a[-1, -3:] = [h[-1], -(h[-2] + h[-1]), h[-2]]
+    for i in range(1, n - 1):
+        a[i, i - 1: i + 2] = [h[i - 1], 2.0 * (h[i - 1] + h[i]), h[i]]
+        r[i] = 6.0 * ((y[i + 1] - y[i]) / h[i] - (y[i] - y[i - 1]) / h[i - 1])
+    return np.linalg.solve(a, r.reshape(n, -1)).reshape(r.shape)
+
+
+# ---------------------------------------------------------------------------------------------------
+# controller side: everything from policy.json
+# ---------------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class DeploymentSpec:
+    """The deployment contract of an exported policy, parsed and checked from ``policy.json`` alone.
+
+    Arrays are in the metadata's joint order (``joint_names``). ``derived`` records, per item, how it
+    was obtained where the metadata does not state it explicitly (the "metadata gaps").
+    """
+
+    robot: str
+    joint_names: tuple[str, ...]
+    leg_ids: np.ndarray
+    other_ids: np.ndarray
+    default_pos: np.ndarray
+    kp: np.ndarray | None
+    kd: np.ndarray | None
+    policy_dt: float
+    physics_dt: float
+    decimation: int
+    action_scale: float
+    action_clip: float
+    offset_mode: str
+    offset_z: np.ndarray
+    offset_q: np.ndarray
+    layout: tuple[tuple[str, int], ...]
+    frame_dim: int
+    history_length: int
+    num_actions: int
+    cycle_time: float
+    height_range: tuple[float, float]
+    derived: dict[str, str]
+    _offset_m: np.ndarray = dataclasses.field(repr=False, default=None)  # spline second derivatives
+
+    @property
+    def num_joints(self) -> int:
+        return len(self.joint_names)
+
+    @property
+    def input_dim(self) -> int:
+        return self.frame_dim * self.history_length
+
+    def slices(self) -> dict[str, slice]:
+        """Frame layout by name: ``{"phase": slice(0, 2), ...}``."""
+        out, start = {}, 0
+        for name, dim in self.layout:
+            out[name] = slice(start, start + dim)
+            start += dim
+        return out
+
+    # -- construction ----------------------------------------------------------------------------
+    @classmethod
+    def from_metadata(cls, meta: Mapping[str, Any]) -> "DeploymentSpec":
+        missing = [k for k in REQUIRED_KEYS if k not in meta]
+        if missing:
+            raise MetadataError(f"policy.json lacks key(s) {missing} needed by the deployment loop")
+        model = meta["model"]
+        for k in ("frame_dim", "history_length", "num_actions", "frame_order"):
+            if k not in model:
+                raise MetadataError(f"policy.json: model section lacks {k!r}")
+        derived: dict[str, str] = {}
+        names = tuple(str(n) for n in meta["joint_names"])
+        nj = len(names)
+        if len(set(names)) != nj:
+            raise MetadataError("joint_names lists a joint twice")
+        default = np.asarray(meta["default_joint_pos"], dtype=np.float64)
+        if default.shape != (nj,):
+            raise MetadataError(f"default_joint_pos has {default.shape} entries, expected ({nj},) = len(joint_names)")
+        leg_ids = np.asarray(meta["leg_joint_ids"], dtype=np.int64)
+        num_actions = int(model["num_actions"])
+        if (leg_ids.shape != (num_actions,) or leg_ids.min() < 0 or leg_ids.max() >= nj
+                or len(set(leg_ids.tolist())) != len(leg_ids)):
+            raise MetadataError(f"leg_joint_ids {leg_ids.tolist()} must be {num_actions} distinct indices "
+                                "into joint_names")
+        other = np.array([i for i in range(nj) if i not in set(leg_ids.tolist())], dtype=np.int64)
+        derived["non_leg_targets"] = ("joints not in leg_joint_ids are held at default_joint_pos "
+                                      "(metadata gives no upper-body target rule)")
+        kp = np.asarray(meta["kp"], dtype=np.float64) if "kp" in meta else None
+        kd = np.asarray(meta["kd"], dtype=np.float64) if "kd" in meta else None
+        policy_dt, physics_dt = float(meta["policy_dt"]), float(meta["physics_dt"])
+        dec = int(round(policy_dt / physics_dt))
+        if dec < 1 or abs(dec * physics_dt - policy_dt) > 1e-9:
+            raise MetadataError(f"policy_dt {policy_dt} is not a whole multiple of physics_dt {physics_dt}")
+        offset_mode = str(meta["offset"])
+        if offset_mode not in ("ik", "fixed"):
+            raise MetadataError(f"offset must be 'ik' or 'fixed', got {offset_mode!r}")
+        table = meta["offset_table"]
+        if not isinstance(table, Mapping) or "z" not in table or "q_leg" not in table:
+            raise MetadataError("offset_table must be {'z': [M], 'q_leg': [M, n_legs]}")
+        oz = np.asarray(table["z"], dtype=np.float64)
+        oq = np.asarray(table["q_leg"], dtype=np.float64)
+        if oz.ndim != 1 or len(oz) < 2 or not np.all(np.diff(oz) > 0):
+            raise MetadataError("offset_table.z must be strictly increasing with >= 2 nodes")
+        if oq.shape != (len(oz), num_actions):
+            raise MetadataError(f"offset_table.q_leg has shape {oq.shape}, expected ({len(oz)}, {num_actions})")
+        derived["offset_interpolation"] = (
+            "metadata gives nodes only (no method, no slopes): not-a-knot cubic spline through the nodes, "
+            "heights clamped to the table range")
+        layout = tuple((str(n), int(d)) for n, d in meta["observation_layout"])
+        expect = {"phase": 2, "projected_gravity": 3, "ang_vel": 3, "joint_pos": nj, "joint_vel": nj, "command": 4,
+                  "last_actions": num_actions}
+        for name, dim in layout:
+            if name not in expect:
+                raise MetadataError(f"observation_layout entry {name!r} is unknown to this loop; known: {KNOWN_BLOCKS}")
+            if dim != expect[name]:
+                raise MetadataError(f"observation_layout: {name!r} has {dim} entries, expected {expect[name]}")
+        if len({n for n, _ in layout}) != len(layout):
+            raise MetadataError("observation_layout lists an entry twice")
+        frame_dim = sum(d for _, d in layout)
+        if frame_dim != int(model["frame_dim"]):
+            raise MetadataError(f"observation_layout sums to {frame_dim}, model.frame_dim is {model['frame_dim']}")
+        history = int(meta["history_length"])
+        if history != int(model["history_length"]):
+            raise MetadataError(f"history_length {history} != model.history_length {model['history_length']}")
+        if str(model["frame_order"]) != "oldest_to_newest":
+            raise MetadataError(f"model.frame_order {model['frame_order']!r} not supported (need 'oldest_to_newest')")
+        scales = meta["observation_scales"]
+        if not (isinstance(scales, str) and scales.strip().lower().startswith("none")):
+            raise MetadataError(f"observation_scales {scales!r}: only unscaled observations are supported")
+        if str(meta["joint_pos_obs"]).replace(" ", "") != "q-default_joint_pos":
+            raise MetadataError(f"joint_pos_obs {meta['joint_pos_obs']!r}: expected 'q - default_joint_pos'")
+        derived["phase"] = ("phase = (sin 2*pi*phi, cos 2*pi*phi), phi = frac(phi0 + k * policy_dt / gait_cycle_time), "
+                            "k = policy steps since start, advanced every step (also when standing); phi0 is free")
+        derived["history_init"] = "frames before the first tick are zeros (metadata states only the frame order)"
+        derived["last_actions"] = ("the clipped raw policy output of the previous tick (before action_scale); "
+                                   "zeros at start")
+        derived["command"] = ("[v_x*, v_y*, w_z*, z_b*] in m/s, m/s, rad/s (base frame) and m (pelvis above the "
+                              "soles); order and units are not in the metadata")
+        derived["imu_frame"] = ("projected gravity and angular velocity in the pelvis (IMU) frame; the metadata does "
+                                "not name the frame or the sensors")
+        hr = tuple(float(v) for v in meta["height_range"])
+        if len(hr) != 2 or not hr[0] < hr[1]:
+            raise MetadataError(f"height_range {meta['height_range']} is not a range")
+        cycle = float(meta["gait_cycle_time"])
+        if cycle <= 0:
+            raise MetadataError(f"gait_cycle_time must be > 0, got {cycle}")
+        return cls(
+            robot=str(meta["robot"]), joint_names=names, leg_ids=leg_ids, other_ids=other, default_pos=default,
+            kp=kp, kd=kd, policy_dt=policy_dt, physics_dt=physics_dt, decimation=dec,
+            action_scale=float(meta["action_scale"]), action_clip=float(meta["action_clip"]), offset_mode=offset_mode,
+            offset_z=oz, offset_q=oq, layout=layout, frame_dim=frame_dim, history_length=history,
+            num_actions=num_actions, cycle_time=cycle, height_range=(hr[0], hr[1]), derived=derived,
+            _offset_m=_not_a_knot_second_derivatives(oz, oq),
+        )
+
+    @classmethod
+    def from_dir(cls, policy_dir: str | os.PathLike) -> "DeploymentSpec":
+        return cls.from_metadata(json.loads((Path(policy_dir) / "policy.json").read_text(encoding="utf-8")))
+
+    # -- actions ---------------------------------------------------------------------------------
+    def table_offset(self, z: float | np.ndarray) -> np.ndarray:
+        """Interpolated ``offset_table`` at heights ``z`` [...] (clamped to the table) -> [..., n_legs]."""
+        x, y, m = self.offset_z, self.offset_q, self._offset_m
+        z = np.clip(np.asarray(z, dtype=np.float64), x[0], x[-1])
+        i = np.clip(np.searchsorted(x, z, side="right") - 1, 0, len(x) - 2)
+        h = (x[i + 1] - x[i])[..., None]
+        a = ((x[i + 1] - z) / (x[i + 1] - x[i]))[..., None]
+        b = 1.0 - a
+        return a * y[i] + b * y[i + 1] + ((a ** 3 - a) * m[i] + (b ** 3 - b) * m[i + 1]) * h * h / 6.0
+
+    def leg_nominal(self, z: float | np.ndarray) -> np.ndarray:
+        """q_off: the table at z* for ``offset == "ik"``, the default leg pose for ``"fixed"``."""
+        if self.offset_mode == "ik":
+            return self.table_offset(z)
+        z = np.asarray(z, dtype=np.float64)
+        return np.broadcast_to(self.default_pos[self.leg_ids], z.shape + (len(self.leg_ids),)).copy()
+
+    def clip_actions(self, actions: np.ndarray) -> np.ndarray:
+        return np.clip(np.asarray(actions, dtype=np.float64), -self.action_clip, self.action_clip)
+
+    def joint_targets(self, actions: np.ndarray, height: np.ndarray, other: np.ndarray | None = None) -> np.ndarray:
+        """PD targets [B, nj]: legs ``q_off(z*) + scale * clip(a)``, other joints ``other`` (default pose)."""
+        a = self.clip_actions(actions)
+        q = np.broadcast_to(self.default_pos, a.shape[:-1] + (self.num_joints,)).copy()
+        q[..., self.leg_ids] = self.leg_nominal(height) + self.action_scale * a
+        if other is not None:
+            q[..., self.other_ids] = other
+        return q
+
+    # -- observations ----------------------------------------------------------------------------
+    def phase(self, step: int | np.ndarray, phase0: float | np.ndarray) -> np.ndarray:
+        """(sin 2πφ, cos 2πφ) [..., 2] for policy step ``step`` since the start."""
+        phi = np.remainder(np.asarray(step, dtype=np.float64) * (self.policy_dt / self.cycle_time)
+                           + np.asarray(phase0, dtype=np.float64), 1.0)
+        return np.stack([np.sin(2 * np.pi * phi), np.cos(2 * np.pi * phi)], axis=-1)
+
+    def frame(self, *, phase: np.ndarray, imu_quat: np.ndarray, imu_gyro: np.ndarray, joint_pos: np.ndarray,
+              joint_vel: np.ndarray, command: np.ndarray, last_actions: np.ndarray) -> np.ndarray:
+        """One policy frame [B, F] (float32) in the metadata's layout, from robot-side readings.
+
+        ``imu_quat`` [B, 4] (w, x, y, z, IMU frame -> world), ``imu_gyro`` [B, 3] (rad/s, IMU frame),
+        ``joint_pos``/``joint_vel`` [B, nj] (rad, rad/s, metadata joint order), ``command`` [B, 4],
+        ``last_actions`` [B, n_act] (clipped raw actions of the previous tick).
+        """
+        quat = np.asarray(imu_quat, dtype=np.float64)
+        quat = quat / np.linalg.norm(quat, axis=-1, keepdims=True)
+        grav = quat_rotate_inverse(quat, np.broadcast_to([0.0, 0.0, -1.0], quat.shape[:-1] + (3,)))
+        blocks = {
+            "phase": phase, "projected_gravity": grav, "ang_vel": imu_gyro,
+            "joint_pos": np.asarray(joint_pos, dtype=np.float64) - self.default_pos, "joint_vel": joint_vel,
+            "command": command, "last_actions": last_actions,
+        }
+        parts = []
+        for name, dim in self.layout:
+            x = np.asarray(blocks[name], dtype=np.float64)
+            if x.shape[-1] != dim:
+                raise ValueError(f"frame entry {name!r}: got {x.shape[-1]} values, layout says {dim}")
+            parts.append(x)
+        return np.concatenate(parts, axis=-1).astype(np.float32)
+
+
+class ObservationBuilder:
+    """Controller-side observation state of B robots: phase counter and the H-frame history."""
+
+    def __init__(self, spec: DeploymentSpec, batch: int, phase0: np.ndarray | float = 0.0):
+        self.spec = spec
+        self.batch = batch
+        self.phase0 = np.broadcast_to(np.asarray(phase0, dtype=np.float64), (batch,)).copy()
+        self.step = 0
+        self.history = np.zeros((batch, spec.history_length, spec.frame_dim), dtype=np.float32)
+        self.last_actions = np.zeros((batch, spec.num_actions), dtype=np.float64)
+
+    def observe(self, imu_quat: np.ndarray, imu_gyro: np.ndarray, joint_pos: np.ndarray, joint_vel: np.ndarray,
+                command: np.ndarray) -> np.ndarray:
+        """Build this tick's frame, append it to the history and return the flat history [B, H·F]."""
+        frame = self.spec.frame(phase=self.spec.phase(self.step, self.phase0), imu_quat=imu_quat, imu_gyro=imu_gyro,
+                                joint_pos=joint_pos, joint_vel=joint_vel, command=command,
+                                last_actions=self.last_actions)
+        self.history = np.concatenate([self.history[:, 1:], frame[:, None]], axis=1)
+        return self.history.reshape(self.batch, -1)
+
+    def act(self, actions: np.ndarray) -> np.ndarray:
+        """Record this tick's (clipped) actions as next tick's last actions; advance the phase."""
+        self.last_actions = self.spec.clip_actions(actions)
+        self.step += 1
+        return self.last_actions
+
+    @property
+    def frame(self) -> np.ndarray:
+        """The newest frame [B, F]."""
+        return self.history[:, -1]
+
+
+# ---------------------------------------------------------------------------------------------------
+# plant side
+# ---------------------------------------------------------------------------------------------------
+@dataclasses.dataclass(frozen=True)
+class TerminationSpec:
+    """Fall criteria of the metrics; the defaults equal the training env's (``lalo.env.config.TerminationConfig``)."""
+
+    min_base_height: float = 0.40
+    max_tilt: float = 0.8
+    contact_sensors: tuple[str, ...] = ("undesired_pelvis", "undesired_torso")
+
+
+class _Plant:
+    """The compiled MuJoCo model and index maps resolved by the metadata's joint names."""
+
+    def __init__(self, spec: DeploymentSpec, scene: str, imu_quat: str, imu_gyro: str, termination: TerminationSpec):
+        from lalo.robot import load_robot
+
+        self.robot = load_robot(spec.robot)
+        self.model = m = self.robot.compile(scene)
+        if abs(m.opt.timestep - spec.physics_dt) > 1e-12:
+            raise MetadataError(f"physics_dt {spec.physics_dt} != the scene's timestep {m.opt.timestep}")
+        try:
+            self.qadr = np.array([m.joint(n).qposadr[0] for n in spec.joint_names])
+            self.dadr = np.array([m.joint(n).dofadr[0] for n in spec.joint_names])
+            self.act_ids = np.array([m.actuator(n).id for n in spec.joint_names])
+        except KeyError as e:
+            raise MetadataError(f"joint_names do not match the plant model: {e}") from e
+        if m.nu != spec.num_joints:
+            raise MetadataError(f"the plant has {m.nu} actuators, metadata lists {spec.num_joints} joints")
+        self._check_gains(spec)
+
+        def sl(name: str) -> slice:
+            s = m.sensor(name)
+            return slice(int(s.adr[0]), int(s.adr[0] + s.dim[0]))
+
+        self.s_quat, self.s_gyro = sl(imu_quat), sl(imu_gyro)
+        self.s_foot_force = [sl(f"{s}_force") for s in ("left_foot", "right_foot")]
+        self.foot_sites = [m.site(s).id for s in self.robot.foot_sites]
+        self.s_contacts = [sl(s) for s in termination.contact_sensors]
+        self.termination = termination
+
+    def _check_gains(self, spec: DeploymentSpec) -> None:
+        m = self.model
+        if spec.kp is not None:
+            kp = m.actuator_gainprm[self.act_ids, 0]
+            if not np.allclose(kp, spec.kp, rtol=1e-6, atol=1e-9):
+                raise MetadataError("metadata kp differs from the plant's actuator gains")
+        if spec.kd is not None:
+            kd = -m.actuator_biasprm[self.act_ids, 2]
+            if not np.allclose(kd, spec.kd, rtol=1e-6, atol=1e-9):
+                raise MetadataError("metadata kd differs from the plant's actuator damping")
+
+    def sample(self, d: mujoco.MjData) -> np.ndarray:
+        """What the robot's sensors give: [imu_quat (4), imu_gyro (3), q (nj), dq (nj)]."""
+        return np.concatenate([d.sensordata[self.s_quat], d.sensordata[self.s_gyro],
+                               d.qpos[self.qadr], d.qvel[self.dadr]])
+
+    def base_height(self, d: mujoco.MjData) -> float:
+        return float(d.qpos[2] - min(d.site_xpos[i][2] for i in self.foot_sites))
+
+    def truth(self, d: mujoco.MjData) -> dict[str, np.ndarray]:
+        """Ground truth of the state (needs kinematics of the current qpos, e.g. after mj_step1)."""
+        quat = d.qpos[3:7] / np.linalg.norm(d.qpos[3:7])
+        return {
+            "base_pos": d.qpos[0:3].copy(),
+            "base_height": np.array(self.base_height(d)),
+            "base_lin_vel": quat_rotate_inverse(quat, d.qvel[0:3]),
+            "base_ang_vel": d.qvel[3:6].copy(),  # free joint: angular velocity in the body frame
+            "projected_gravity": quat_rotate_inverse(quat, np.array([0.0, 0.0, -1.0])),
+            "foot_forces": -np.stack([d.sensordata[s] for s in self.s_foot_force]),  # +z: floor pushes up
+        }
+
+    def fell(self, truth: dict[str, np.ndarray], d: mujoco.MjData) -> bool:
+        t = self.termination
+        if not (np.isfinite(d.qpos).all() and np.isfinite(d.qvel).all()):
+            return True
+        if float(truth["base_height"]) < t.min_base_height:
+            return True
+        if float(np.linalg.norm(truth["projected_gravity"][:2])) > t.max_tilt:
+            return True
+        return any(float(d.sensordata[s][0]) > 0 for s in self.s_contacts)
+
+
+class _SampleDelay:
+    """Sensor samples of every physics step; ``read(L)`` gives the one L steps before the newest."""
+
+    def __init__(self, delay: int, first: np.ndarray):
+        self.size = delay + 1
+        self.buf = np.repeat(first[None], self.size, axis=0)  # the first sample (physics step 0) everywhere
+        self.newest = 0  # physics step of the newest sample; sample j lives in slot j % size
+
+    def push(self, sample: np.ndarray) -> None:
+        self.newest += 1
+        self.buf[self.newest % self.size] = sample
+
+    def read(self, delay: int) -> np.ndarray:
+        return self.buf[max(self.newest - delay, 0) % self.size]
+
+
+class _TargetDelay:
+    """PD targets issued at policy ticks; the one applied at physics step j was issued at or before j - L."""
+
+    def __init__(self, delay: int, decimation: int, initial: np.ndarray):
+        self.delay, self.k = delay, decimation
+        self.size = delay // decimation + 2
+        self.buf = np.repeat(initial[None], self.size, axis=0)
+        self.initial = initial.copy()
+        self.issued = -1  # newest tick index
+
+    def push(self, tick: int, target: np.ndarray) -> None:
+        self.issued = tick
+        self.buf[tick % self.size] = target
+
+    def at(self, j: int) -> np.ndarray:
+        tick = (j - self.delay) // self.k  # newest tick issued at physics step <= j - delay
+        if tick < 0:
+            return self.initial
+        assert tick <= self.issued and self.issued - tick < self.size
+        return self.buf[tick % self.size]
+
+
+def _command_fn(schedule: Any) -> Callable[[float], np.ndarray]:
+    """A constant [4], a list of (t_start, [4]) segments, or a callable t -> [4]."""
+    if callable(schedule):
+        return lambda t: np.asarray(schedule(t), dtype=np.float64).reshape(4)
+    try:
+        const = np.asarray(schedule, dtype=np.float64)
+    except (TypeError, ValueError):
+        const = None
+    if const is not None and const.shape == (4,):
+        return lambda t: const
+    segs = sorted(((float(t0), np.asarray(c, dtype=np.float64).reshape(4)) for t0, c in schedule), key=lambda s: s[0])
+    if not segs:
+        raise ValueError("empty command schedule")
+    starts = [s[0] for s in segs]
+
+    def f(t: float) -> np.ndarray:
+        i = max(int(np.searchsorted(starts, t + 1e-9, side="right")) - 1, 0)
+        return segs[i][1]
+
+    return f
+
+
+class Sim2SimRunner:
+    """Runs an exported policy in MuJoCo C: PD at the physics rate, policy at ``policy_dt``, latencies.
+
+    Args:
+        policy_dir: export directory (``policy.pt`` + ``policy.json``).
+        scene: scene of the robot description (``"flat"``, ``"warehouse"``).
+        latency_ms: action latency (ms, rounded to physics steps).
+        obs_latency_ms: motor/IMU observation latency (ms); ``None`` = ``latency_ms``.
+        seed: seeds the initial phase φ0 and yaw of the episodes.
+        num_episodes: default number of episodes (worlds) per :meth:`run`.
+        phase0: fixed initial phase(s) instead of random ones.
+        random_yaw: random initial heading (as in training) or 0.
+        imu_quat_sensor / imu_gyro_sensor: plant sensor names.
+        termination: fall criteria for the metrics.
+        policy: optional stand-in for the exported network (``history [B, H·F] float32 -> actions [B, A]``),
+            e.g. a zero policy or a call counter; the metadata still comes from ``policy_dir``.
+        torch_threads: torch intra-op threads during :meth:`run` (restored afterwards); ``None`` leaves
+            torch's setting. One thread suits a small MLP on a batch of a few histories, as on a robot's
+            CPU: on the 2-core CPU with a second busy process, 2 threads made each call ~30 ms instead
+            of ~0.25 ms.
+    """
+
+    def __init__(self, policy_dir: str | os.PathLike, scene: str = "flat", latency_ms: float = 20.0, seed: int = 0,
+                 obs_latency_ms: float | None = None, num_episodes: int = 1,
+                 phase0: float | Sequence[float] | None = None,
+                 random_yaw: bool = True, imu_quat_sensor: str = "imu_quat", imu_gyro_sensor: str = "imu_gyro",
+                 termination: TerminationSpec | None = None, device: str = "cpu",
+                 policy: Callable[[np.ndarray], Any] | None = None, torch_threads: int | None = 1):
+        from lalo.learning.export import load_exported_policy
+
+        self.policy_dir = Path(policy_dir)
+        self.policy = load_exported_policy(self.policy_dir, device=device)
+        self.spec = DeploymentSpec.from_metadata(self.policy.metadata)
+        self.policy_fn = policy if policy is not None else self.policy
+        if self.policy.input_dim != self.spec.input_dim or self.policy.num_actions != self.spec.num_actions:
+            raise MetadataError("policy input/output dims disagree with the metadata")
+        self.scene = scene
+        self.plant = _Plant(self.spec, scene, imu_quat_sensor, imu_gyro_sensor, termination or TerminationSpec())
+        self.latency_ms = float(latency_ms)
+        self.obs_latency_ms = float(latency_ms if obs_latency_ms is None else obs_latency_ms)
+        for v in (self.latency_ms, self.obs_latency_ms):
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"latency must be a finite number of ms >= 0, got {v}")
+        self.action_delay = self.ms_to_steps(self.latency_ms)
+        self.obs_delay = self.ms_to_steps(self.obs_latency_ms)
+        self.seed = int(seed)
+        self.num_episodes = int(num_episodes)
+        self.phase0 = phase0
+        self.random_yaw = random_yaw
+        self.torch_threads = torch_threads
+
+    def ms_to_steps(self, ms: float) -> int:
+        """Latency in whole physics steps (rounded)."""
+        return int(round(ms * 1e-3 / self.spec.physics_dt + 1e-9))
+
+    # -- episode setup ---------------------------------------------------------------------------
+    def _initial_data(self, command: np.ndarray, yaw: float) -> mujoco.MjData:
+        """Standing at the offset-table pose of z* (soles 3 mm above the floor), zero velocity, PD target = that
+        pose (with either offset mode, as the training env resets)."""
+        m, p, spec = self.plant.model, self.plant, self.spec
+        d = mujoco.MjData(m)
+        q = spec.default_pos.copy()
+        q[spec.leg_ids] = spec.table_offset(command[3])
+        d.qpos[:] = m.qpos0
+        d.qpos[p.qadr] = q
+        d.qpos[3:7] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
+        mujoco.mj_kinematics(m, d)
+        d.qpos[2] += 0.003 - min(d.site_xpos[i][2] for i in p.foot_sites)
+        d.ctrl[p.act_ids] = q  # held until the first issued target arrives (action latency)
+        mujoco.mj_forward(m, d)
+        return d
+
+    def _check_command(self, c: np.ndarray) -> np.ndarray:
+        lo, hi = self.spec.height_range
+        if not np.isfinite(c).all():
+            raise ValueError(f"non-finite command {c}")
+        if not lo - 1e-9 <= c[3] <= hi + 1e-9:
+            raise ValueError(f"commanded base height {c[3]} outside the policy's height_range [{lo}, {hi}] m")
+        return c
+
+    # -- the loop --------------------------------------------------------------------------------
+    def run(self, command_schedule: Any, duration: float, num_episodes: int | None = None, render: bool = False,
+            render_every: int = 4, width: int = 640, height: int = 480, camera: str = "side",
+            shadows: bool = False, record_physics: bool = False, record_observations: bool = False,
+            initial_state: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, Any]:
+        """Run ``num_episodes`` episodes of ``duration`` s under ``command_schedule``.
+
+        Args:
+            command_schedule: [vx, vy, wz, z] (constant), a list of ``(t_start, [vx, vy, wz, z])`` segments
+                or a callable ``t -> [4]``; heights outside the metadata's ``height_range`` raise.
+            duration: seconds per episode (rounded to policy steps).
+            num_episodes: episodes E (one MjData each; the policy runs batched over them).
+            render: render episode 0 from ``camera``: the initial state, then one image every
+                ``render_every`` policy steps until it falls (no shadows/reflections unless ``shadows``).
+            record_physics: also return ``physics``: ``ctrl`` [E,P,nj] applied at each physics step,
+                ``targets`` [E,T,nj] issued at each tick, ``joint_pos`` [E,P+1,nj] at each physics step,
+                ``tick_time`` [T] (MuJoCo time at each tick).
+            record_observations: also return ``observations`` [E,T,F], the frame built at each tick.
+            initial_state: (qpos [E, nq], qvel [E, nv]) instead of the standing start (the PD targets
+                still start at the standing pose of the first command).
+
+        Returns:
+            numpy arrays over E episodes and T policy steps; row k is the state at the end of step k
+            (t = (k+1)·policy_dt) with the command and actions of step k: ``time`` [T], ``base_height``
+            [E,T] (pelvis above the lower sole), ``base_pos``/``base_lin_vel``/``base_ang_vel``/
+            ``projected_gravity`` [E,T,3] (velocities in the base frame), ``command`` [E,T,4], ``actions``
+            [E,T,12] (clipped raw), ``foot_forces`` [E,T,2,3] (N, world frame, +z up: the floor on the
+            left/right foot during the last physics step), ``valid`` [E,T], ``fell`` [E], ``fall_time``
+            [E] (NaN if none), ``info`` (rates, latencies, seeds, counts), and the optional ``frames``,
+            ``physics``, ``observations``. An episode stops at its fall; its later rows are NaN.
+        """
+        import torch
+
+        prev = torch.get_num_threads()
+        if self.torch_threads is not None:
+            torch.set_num_threads(self.torch_threads)
+        try:
+            return self._run(command_schedule, duration, num_episodes, render, render_every, width, height, camera,
+                             shadows, record_physics, record_observations, initial_state)
+        finally:
+            if self.torch_threads is not None:
+                torch.set_num_threads(prev)
+
+    def _run(self, command_schedule: Any, duration: float, num_episodes: int | None, render: bool,
+             render_every: int, width: int, height: int, camera: str, shadows: bool, record_physics: bool,
+             record_observations: bool, initial_state: tuple[np.ndarray, np.ndarray] | None) -> dict[str, Any]:
+        spec, plant, m = self.spec, self.plant, self.plant.model
+        E = int(num_episodes or self.num_episodes)
+        T = int(round(duration / spec.policy_dt))
+        if T < 1:
+            raise ValueError(f"duration {duration} s is shorter than one policy step ({spec.policy_dt} s)")
+        dec, La, Lo = spec.decimation, self.action_delay, self.obs_delay
+        P = T * dec
+        cmd_fn = _command_fn(command_schedule)
+        rng = np.random.default_rng(self.seed)
+        phase0 = rng.uniform(0.0, 1.0, E) if self.phase0 is None else np.broadcast_to(
+            np.asarray(self.phase0, dtype=np.float64), (E,)).copy()
+        yaw0 = rng.uniform(-math.pi, math.pi, E) if self.random_yaw else np.zeros(E)
+        c0 = self._check_command(cmd_fn(0.0))
+        datas = [self._initial_data(c0, float(y)) for y in yaw0]
+        if initial_state is not None:  # (qpos [E, nq], qvel [E, nv]) of the plant, e.g. copied from LaloEnv
+            qpos0, qvel0 = (np.broadcast_to(np.asarray(x, dtype=np.float64), (E, n)) for x, n in
+                            zip(initial_state, (m.nq, m.nv)))
+            for e, d in enumerate(datas):
+                d.qpos[:], d.qvel[:] = qpos0[e], qvel0[e]
+                mujoco.mj_forward(m, d)
+        for d in datas:
+            mujoco.mj_step1(m, d)
+        obs = ObservationBuilder(spec, E, phase0)
+        samples = np.stack([plant.sample(d) for d in datas])
+        obs_line = _SampleDelay(Lo, samples)
+        act_line = _TargetDelay(La, dec, np.stack([d.ctrl[plant.act_ids].copy() for d in datas]))
+        nj = spec.num_joints
+        nan = np.nan
+        out: dict[str, Any] = {
+            "time": (np.arange(T) + 1) * spec.policy_dt,
+            "base_height": np.full((E, T), nan), "base_pos": np.full((E, T, 3), nan),
+            "base_lin_vel": np.full((E, T, 3), nan), "base_ang_vel": np.full((E, T, 3), nan),
+            "projected_gravity": np.full((E, T, 3), nan), "command": np.full((E, T, 4), nan),
+            "actions": np.full((E, T, spec.num_actions), nan), "foot_forces": np.full((E, T, 2, 3), nan),
+            "valid": np.zeros((E, T), dtype=bool),
+        }
+        if record_observations:
+            out["observations"] = np.full((E, T, spec.frame_dim), nan, dtype=np.float32)
+        phys = None
+        if record_physics:
+            phys = {"ctrl": np.full((E, P, nj), nan), "targets": np.full((E, T, nj), nan),
+                    "joint_pos": np.full((E, P + 1, nj), nan), "tick_time": np.full(T, nan)}
+        alive = np.ones(E, dtype=bool)
+        fall_time = np.full(E, nan)
+        ticks = np.zeros(E, dtype=np.int64)
+        phys_steps = np.zeros(E, dtype=np.int64)
+        frames: list[np.ndarray] = []
+        renderer = _make_renderer(m, height, width) if render else None
+        cmd = np.repeat(c0[None], E, axis=0)
+        actions = np.zeros((E, spec.num_actions))
+        n_calls = 0
+        try:
+            if renderer is not None:
+                frames.append(_render(renderer, datas[0], camera, shadows))
+            for j in range(P + 1):
+                # state at time j: kinematics + pos/vel sensors valid (mj_step1 ran for every live world)
+                if j > 0:
+                    samples = np.stack([plant.sample(d) for d in datas])
+                    obs_line.push(samples)
+                if record_physics:
+                    phys["joint_pos"][:, j] = samples[:, 7:7 + nj]
+                if j % dec == 0 and j > 0:  # end of policy step k-1: log the row
+                    k = j // dec - 1
+                    for e, d in enumerate(datas):
+                        if not alive[e]:
+                            continue
+                        tr = plant.truth(d)
+                        for key, v in tr.items():
+                            out[key][e, k] = v
+                        out["command"][e, k] = cmd[e]
+                        out["actions"][e, k] = actions[e]
+                        out["valid"][e, k] = True
+                        if plant.fell(tr, d):
+                            alive[e] = False
+                            fall_time[e] = out["time"][k]
+                    if renderer is not None and (k + 1) % render_every == 0 and alive[0]:
+                        frames.append(_render(renderer, datas[0], camera, shadows))
+                if j == P or not alive.any():
+                    break
+                if j % dec == 0:  # policy tick
+                    k = j // dec
+                    t = k * spec.policy_dt
+                    c = self._check_command(cmd_fn(t))
+                    cmd = np.repeat(c[None], E, axis=0)
+                    prop = obs_line.read(Lo)
+                    hist = obs.observe(prop[:, 0:4], prop[:, 4:7], prop[:, 7:7 + nj], prop[:, 7 + nj:7 + 2 * nj], cmd)
+                    if record_observations:
+                        out["observations"][:, k] = obs.frame
+                    raw = self.policy_fn(hist)
+                    raw = (raw.detach().cpu().numpy() if hasattr(raw, "detach") else np.asarray(raw)).astype(np.float64)
+                    if raw.shape != (E, spec.num_actions):
+                        raise ValueError(f"policy returned shape {raw.shape}, expected {(E, spec.num_actions)}")
+                    n_calls += 1
+                    actions = obs.act(raw)
+                    targets = spec.joint_targets(actions, cmd[:, 3])
+                    act_line.push(k, targets)
+                    ticks[alive] += 1
+                    if record_physics:
+                        phys["targets"][:, k] = targets
+                        phys["tick_time"][k] = datas[0].time
+                ctrl = act_line.at(j)
+                if record_physics:
+                    phys["ctrl"][:, j] = ctrl
+                for e, d in enumerate(datas):
+                    if not alive[e]:
+                        continue
+                    d.ctrl[plant.act_ids] = ctrl[e]
+                    mujoco.mj_step2(m, d)
+                    mujoco.mj_step1(m, d)
+                    phys_steps[e] += 1
+        finally:
+            if renderer is not None:
+                renderer.close()
+        out["fell"] = ~alive
+        out["fall_time"] = fall_time
+        out["info"] = {
+            "policy_dir": str(self.policy_dir), "scene": self.scene, "robot": spec.robot, "episodes": E,
+            "duration_s": float(T * spec.policy_dt), "policy_dt": spec.policy_dt, "physics_dt": spec.physics_dt,
+            "decimation": dec, "policy_rate_hz": 1.0 / spec.policy_dt, "physics_rate_hz": 1.0 / spec.physics_dt,
+            "action_latency_ms": La * spec.physics_dt * 1e3, "obs_latency_ms": Lo * spec.physics_dt * 1e3,
+            "action_latency_steps": La, "obs_latency_steps": Lo, "seed": self.seed,
+            "phase0": phase0.tolist(), "yaw0": yaw0.tolist(), "policy_calls": n_calls,
+            "policy_steps": ticks.tolist(), "physics_steps": phys_steps.tolist(),
+            "sim_time_s": [float(d.time) for d in datas],
+        }
+        if phys is not None:
+            out["physics"] = phys
+        if render:
+            out["frames"] = frames
+            out["info"]["frame_dt"] = render_every * spec.policy_dt
+        return out
+
+    def metrics(self, traj: Mapping[str, Any], **kwargs: Any) -> dict[str, Any]:
+        return metrics(traj, **kwargs)
+
+
+# ---------------------------------------------------------------------------------------------------
+# metrics, output
+# ---------------------------------------------------------------------------------------------------
+def metrics(traj: Mapping[str, Any], skip_s: float = 0.0) -> dict[str, Any]:
+    """Core metrics of a trajectory, named and defined as in the Warp evaluation (``lalo.eval.metrics.METRICS``).
+
+    * ``survival_rate``: fraction of episodes without a fall over the whole duration;
+    * ``mean_episode_length``: mean time to the fall, or the duration (s);
+    * ``height_error``: mean |h_b - z_b*| (m), h_b = pelvis height above the lower sole;
+    * ``lin_vel_error``: mean ‖v_b,xy - (v_x*, v_y*)‖ (m/s), base-frame velocity;
+    * ``yaw_rate_error``: mean |ω_b,z - ω_z*| (rad/s), base-frame yaw rate.
+
+    Means are over the valid rows (policy steps before and at a fall) of all episodes pooled,
+    excluding the first ``skip_s`` seconds; ``per_episode`` gives each episode's values.
+    """
+    valid = np.asarray(traj["valid"], dtype=bool) & (np.asarray(traj["time"]) > skip_s + 1e-12)[None]
+    h_err = np.abs(traj["base_height"] - traj["command"][..., 3])
+    v_err = np.linalg.norm(traj["base_lin_vel"][..., :2] - traj["command"][..., :2], axis=-1)
+    w_err = np.abs(traj["base_ang_vel"][..., 2] - traj["command"][..., 2])
+    fell = np.asarray(traj["fell"], dtype=bool)
+
+    def mean(x: np.ndarray, mask: np.ndarray) -> float:
+        return float(x[mask].mean()) if mask.any() else float("nan")
+
+    per = [{"fell": bool(fell[e]), "fall_time": None if not fell[e] else float(traj["fall_time"][e]),
+            "height_error": mean(h_err[e], valid[e]), "lin_vel_error": mean(v_err[e], valid[e]),
+            "yaw_rate_error": mean(w_err[e], valid[e])} for e in range(len(fell))]
+    return {
+        "episodes": int(len(fell)), "duration_s": float(np.asarray(traj["time"])[-1]),
+        "survival_rate": float(1.0 - fell.mean()),
+        "mean_episode_length": float(np.where(fell, traj["fall_time"], np.asarray(traj["time"])[-1]).mean()),
+        "height_error": mean(h_err, valid),
+        "lin_vel_error": mean(v_err, valid), "yaw_rate_error": mean(w_err, valid), "per_episode": per,
+    }
+
+
+def trajectory_to_jsonable(traj: Mapping[str, Any]) -> dict[str, Any]:
+    """The trajectory as JSON-ready lists (NaN -> None); frames are left out."""
+
+    def conv(v: Any) -> Any:
+        if isinstance(v, np.ndarray):
+            if v.dtype.kind == "f":
+                o = v.astype(object)
+                o[~np.isfinite(v)] = None
+                return o.tolist()
+            return v.tolist()
+        if isinstance(v, Mapping):
+            return {k: conv(x) for k, x in v.items()}
+        if isinstance(v, (list, tuple)):
+            return [conv(x) for x in v]
+        if isinstance(v, float) and not math.isfinite(v):
+            return None
+        if isinstance(v, np.generic):
+            return v.item()
+        return v
+
+    return {k: conv(v) for k, v in traj.items() if k != "frames"}
+
+
+def _make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
+    """``mujoco.Renderer``, headless when there is no display.
+
+    mujoco picks its GL backend from ``MUJOCO_GL`` when it is first imported (``import lalo`` already
+    imports it). If the backend wanted now (``MUJOCO_GL``, else EGL without a display) differs from the
+    one picked then, switch to it before the context is created.
+    """
+    from mujoco.rendering.classic import gl_context
+
+    want = os.environ.get("MUJOCO_GL", "").lower().strip() or ("" if os.environ.get("DISPLAY") else "egl")
+    picked = getattr(gl_context, "_MUJOCO_GL", None)
+    if want in ("egl", "osmesa") and picked != want:
+        try:
+            if want == "egl":
+                from mujoco.egl import GLContext
+            else:
+                from mujoco.osmesa import GLContext
+            gl_context.GLContext = GLContext
+            gl_context._MUJOCO_GL = want
+        except Exception:  # pragma: no cover - depends on the platform
+            pass
+    return mujoco.Renderer(model, height, width)
+
+
+def _render(renderer: mujoco.Renderer, data: mujoco.MjData, camera: str, shadows: bool) -> np.ndarray:
+    renderer.update_scene(data, camera=camera)
+    if not shadows:  # shadows and reflections are ~3/4 of the time of a software (CPU) render
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False
+        renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = False
+    return renderer.render().copy()
+
+
+def save_frames(frames: Sequence[np.ndarray], out_dir: str | os.PathLike, png: bool = True, gif: bool = False,
+                frame_dt: float = 0.04, gif_name: str = "play.gif") -> dict[str, Any]:
+    """Write ``frame_00000.png``... and/or an animated GIF (``frame_dt`` s per frame) into ``out_dir``."""
+    from PIL import Image
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written: dict[str, Any] = {"pngs": []}
+    images = [Image.fromarray(f) for f in frames]
+    if png:
+        for i, im in enumerate(images):
+            p = out / f"frame_{i:05d}.png"
+            im.save(p)
+            written["pngs"].append(str(p))
+    if gif and images:
+        p = out / gif_name
+        images[0].save(p, save_all=True, append_images=images[1:], duration=max(int(round(frame_dt * 1e3)), 20),
+                       loop=0)
+        written["gif"] = str(p)
+    return written
