@@ -1,0 +1,230 @@
+"""lalo-eval end to end on the CPU: a smoke-trained run -> checkpoint + exported policy -> JSON, Markdown, PNGs;
+the payload sweep on a real env; resolution of sources and the error paths."""
+from __future__ import annotations
+
+import csv
+import json
+import math
+import shutil
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from lalo.cli.eval import EvalOptions, main, parse_payload_grid, resolve_source
+from lalo.cli.train import CONF_DIR, train
+from lalo.eval.metrics import METRICS
+from lalo.learning.runner import CheckpointError
+
+PNG = b"\x89PNG\r\n\x1a\n"
+# may be None when their sample is empty (no touch-down, no loaded foot, a command mode not drawn)
+OPTIONAL = {"impact_force_peak": "touchdowns", "impact_force_mean": "touchdowns", "slip_speed_mean": None,
+            "slip_speed_max": None, "stumble_rate": None, "height_error_walk": None, "height_error_stand": None,
+            "height_error_squat": None}
+NONNEG = [k for k in METRICS if k not in ("survival_rate",)]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _one_torch_thread():
+    """4 worlds: one thread is faster than two, and much faster when another process holds a core."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory) -> Path:
+    run = tmp_path_factory.mktemp("eval") / "smoke_run"
+    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+        cfg = compose(config_name="config", overrides=["experiment=smoke", "num_envs=2"])
+    train(cfg, str(run))
+    return run
+
+
+@pytest.fixture(scope="module")
+def cli_result(smoke_run, tmp_path_factory):
+    out = tmp_path_factory.mktemp("eval_out")
+    main([str(smoke_run), str(smoke_run / "exported"), "--num-envs", "4", "--duration", "1", "--device", "cpu",
+          "--out", str(out), "--steady-after", "0.3", "--payload-grid", "base=0,5", "box=0,2",
+          "--payload-duration", "0.3"])
+    return out, json.loads((out / "eval.json").read_text())
+
+
+def test_json_has_every_metric_in_range(cli_result):
+    out, res = cli_result
+    assert res["protocol"]["num_envs"] == 4 and res["protocol"]["steps"] == 100
+    assert [r["kind"] for r in res["runs"]] == ["checkpoint", "exported"]
+    for run in res["runs"]:
+        m = run["metrics"]
+        assert set(METRICS) <= set(m), set(METRICS) - set(m)
+        for k in METRICS:
+            v = m[k]
+            if v is None:
+                assert k in OPTIONAL, f"{k} is None"
+                if OPTIONAL[k]:
+                    assert m[OPTIONAL[k]] == 0
+                continue
+            assert math.isfinite(v), k
+        assert 0.0 <= m["survival_rate"] <= 1.0
+        assert all(m[k] >= 0 for k in NONNEG if m[k] is not None)
+        assert 0 < m["mean_episode_length"] <= 1.0 + 1e-9
+        assert m["stumble_rate"] is None or 0 <= m["stumble_rate"] <= 1
+        assert m["env_steps"] == 4 * 100
+        assert sum(b["count"] for b in run["height_bins"]) == 400
+        assert len(run["actions"]["all"]["counts"]) == 12 and run["actions"]["all"]["samples"] == 400
+        with open(out / run["trace_file"]) as f:
+            rows = list(csv.DictReader(f))
+        assert len(rows) == 100 and {"est_vx", "true_vx", "cmd_vx", "est_h", "true_h"} <= set(rows[0])
+    # the checkpoint and its export are the same network in the same (seeded) env
+    a, b = (r["metrics"] for r in res["runs"])
+    for k in METRICS:
+        assert (a[k] is None and b[k] is None) or a[k] == pytest.approx(b[k], rel=1e-4, abs=1e-6), k
+
+
+def test_aggregation_over_two_inputs(cli_result):
+    _, res = cli_result
+    assert list(res["groups"]) == ["lalo"]
+    g = res["groups"]["lalo"]
+    assert len(g["runs"]) == 2
+    for k in ("height_error", "lin_vel_error", "est_mse_vx", "survival_rate"):
+        vals = [r["metrics"][k] for r in res["runs"]]
+        mean = sum(vals) / 2
+        assert g["metrics"][k]["mean"] == pytest.approx(mean)
+        assert g["metrics"][k]["std"] == pytest.approx(math.sqrt(sum((v - mean) ** 2 for v in vals)), abs=1e-12)
+        assert g["metrics"][k]["n"] == 2
+
+
+def test_payload_grid_shape(cli_result):
+    _, res = cli_result
+    for run in res["runs"]:
+        p = run["payload"]
+        assert p["base"] == [0.0, 5.0] and p["box"] == [0.0, 2.0] and p["upper_body"] == "carry"
+        for key in ("survival_rate", "height_error", "lin_vel_error", "falls", "envs_per_cell"):
+            assert len(p[key]) == 2 and all(len(row) == 2 for row in p[key]), key
+        assert p["envs_per_cell"] == [[1, 1], [1, 1]]
+        assert all(0 <= v <= 1 for row in p["survival_rate"] for v in row)
+        assert len(p["cells"]) == 4
+    gp = res["groups"]["lalo"]["payload"]
+    assert len(gp["survival_rate"]["mean"]) == 2 and len(gp["height_error"]["std"][0]) == 2
+
+
+def test_markdown_pngs_and_training_curves(cli_result, smoke_run):
+    out, res = cli_result
+    md = (out / "report.md").read_text()
+    for section in ("## Summary", "## Base-height error by commanded height", "## Leg actions in steady walking",
+                    "## Payload sweep", "## Training curves", "![actions](actions.png)"):
+        assert section in md
+    figs = res["files"]["figures"]
+    pngs = [*figs["estimator"], figs["actions"], figs["training_curves"], figs["payload"]]
+    assert len(pngs) == 5
+    for p in pngs:
+        assert Path(p).read_bytes()[:8] == PNG, p
+    (curves,) = res["training_curves"]
+    assert curves["run_dir"] == str(smoke_run)
+    s = curves["tags"]["Episode_Reward/base_height_tracking"]
+    assert s["iteration"] == [0, 1] and s["env_steps"] == [16, 32]  # (it + 1) x 2 envs x 8 steps
+
+
+def test_payload_sweep_writes_the_masses():
+    import lalo
+    from lalo.eval.metrics import payload_sweep
+
+    class Zero:
+        def __call__(self, h):
+            return torch.zeros(h.shape[0], 12)
+
+        def estimate(self, h):
+            return torch.zeros(h.shape[0], 36)
+
+    env = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"})
+    rnd = env.randomizer
+    res = payload_sweep(env, Zero(), [0.0, 3.0], [0.0, 1.0], 0.02)
+    cell = torch.arange(4) % 4
+    mass = env.sim.model_field("body_mass")
+    nominal = env.sim.mjm.body_mass
+    base_expected = torch.tensor([0.0, 0.0, 3.0, 3.0])[cell]
+    box_expected = torch.tensor([0.0, 1.0, 0.0, 1.0])[cell]
+    assert torch.allclose(mass[:, rnd._base] - float(nominal[rnd._base]), base_expected, atol=1e-5)
+    for h in rnd._hands:
+        assert torch.allclose(mass[:, h] - float(nominal[h]), box_expected / 2, atol=1e-5)
+    assert res["envs_per_cell"] == [[1, 1], [1, 1]] and len(res["survival_rate"]) == 2
+    with pytest.raises(ValueError, match="cells but only 4 worlds"):
+        payload_sweep(env, Zero(), [0.0, 1.0, 2.0], [0.0, 1.0], 0.02)
+    with pytest.raises(ValueError, match="non-positive"):
+        payload_sweep(env, Zero(), [-100.0], [0.0], 0.02)
+
+
+# ------------------------------------------------------------------------------------------ sources / errors
+def test_resolve_sources(smoke_run, tmp_path):
+    s = resolve_source(smoke_run)
+    assert s.kind == "checkpoint" and s.policy_path.endswith("model_1.pt") and s.group == "lalo"
+    assert s.run_dir == str(smoke_run) and s.config is not None
+    e = resolve_source(smoke_run / "exported")
+    assert e.kind == "exported" and e.run_dir == str(smoke_run) and e.metadata["offset"] == "ik"
+    assert resolve_source(smoke_run / "exported" / "policy.pt").kind == "exported"
+    lone = tmp_path / "lone"
+    lone.mkdir()
+    shutil.copy(smoke_run / "model_0.pt", lone / "model_0.pt")
+    c = resolve_source(lone / "model_0.pt", group_by="source")
+    assert c.kind == "checkpoint" and c.run_dir is None and c.config is None and c.group == c.label
+
+
+def test_missing_and_corrupt_inputs(smoke_run, tmp_path, capsys):
+    with pytest.raises(FileNotFoundError, match="no such"):
+        resolve_source(tmp_path / "nope")
+    with pytest.raises(FileNotFoundError, match="neither"):
+        resolve_source(tmp_path)
+    bad = tmp_path / "model_7.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        resolve_source(bad)
+    run = tmp_path / "run_without_ckpt"
+    run.mkdir()
+    shutil.copy(smoke_run / "config.yaml", run / "config.yaml")
+    with pytest.raises(FileNotFoundError, match="without a checkpoint"):
+        resolve_source(run)
+    half = tmp_path / "half_export"
+    half.mkdir()
+    shutil.copy(smoke_run / "exported" / "policy.pt", half / "policy.pt")
+    with pytest.raises(FileNotFoundError, match="policy.json"):
+        resolve_source(half)
+    # the CLI: a clean message and exit status 1, before any simulation
+    with pytest.raises(SystemExit) as ex:
+        main([str(bad), "--num-envs", "4", "--device", "cpu", "--out", str(tmp_path / "o")])
+    assert ex.value.code == 1
+    assert "lalo-eval: error:" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as ex:
+        main([str(smoke_run), str(tmp_path / "nope"), "--num-envs", "4", "--device", "cpu",
+              "--out", str(tmp_path / "o")])
+    assert ex.value.code == 1 and "no such" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--num-envs", "0"], "--num-envs"),
+    (["--duration", "-1"], "--duration"),
+    (["--trace-env", "9"], "--trace-env"),
+    (["--payload-grid", "mass=1,2"], "unknown key"),
+    (["--payload-grid", "box=a,b"], "numbers"),
+    (["--payload-grid", "base=0,1,2", "box=0,1"], "cells"),
+    (["--payload-grid", "box=-1"], "box masses"),
+    (["--rho", "2"], "--rho"),
+    (["--upper-body", "waving"], "invalid choice"),
+])
+def test_bad_arguments(argv, message, capsys):
+    with pytest.raises(SystemExit) as ex:
+        main(["somewhere", "--num-envs", "4", *argv] if "--num-envs" not in argv else ["somewhere", *argv])
+    assert ex.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_parse_payload_grid_and_options():
+    assert parse_payload_grid(["base=0,5,10", "box=0,2.5,5"]) == ((0.0, 5.0, 10.0), (0.0, 2.5, 5.0))
+    assert parse_payload_grid(["box=1"]) == ((0.0,), (1.0,))
+    with pytest.raises(ValueError, match="twice"):
+        parse_payload_grid(["box=1", "box=2"])
+    with pytest.raises(ValueError, match="KEY=V1"):
+        parse_payload_grid(["5kg"])
+    EvalOptions().validate()  # the paper's defaults are valid

@@ -1,0 +1,158 @@
+"""lalo.eval.metrics without the simulator: hand-built steps through the accumulator, hand-computed results."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from lalo.eval.metrics import (
+    METRICS,
+    MetricAccumulator,
+    MetricConfig,
+    StepSample,
+    aggregate,
+    aggregate_grids,
+    height_bin_edges,
+    histogram_quantiles,
+)
+
+
+def _cfg(**kw) -> MetricConfig:
+    base = dict(policy_dt=0.01, height_edges=(0.6, 0.7, 0.8, 0.9), settle_steps=0, steady_steps=1,
+                action_range=(-1.0, 1.0), action_bins=4, num_actions=2, trace_env=0, trace_steps=3)
+    base.update(kw)
+    return MetricConfig(**base)
+
+
+def _step(n: int, *, done, fell, episode_step, k: int = 1, force=None, vel=None, **over) -> StepSample:
+    t = torch.tensor
+    s = dict(
+        command=t([[0.5, 0.0, 0.2, 0.85], [0.0, 0.0, 0.0, 0.65], [0.0, 0.0, 0.0, 0.891]]),
+        lin_vel=t([[0.4, 0.1, 0.0], [0.0, 0.0, 0.0], [0.3, 0.4, 0.0]]),
+        yaw_rate=t([0.0, 0.1, -0.1]),
+        height=t([0.80, 0.70, 0.891]),
+        mode=t([0, 2, 1]), standing=t([False, True, True]),
+        est=t([[0.5, 0.0, 0.0, 0.8], [0.0, 0.0, 0.0, 0.7], [0.0, 0.0, 0.0, 0.9]]),
+        est_target=t([[0.4, 0.1, 0.0, 0.8], [0.1, 0.0, 0.0, 0.6], [0.0, 0.0, 0.0, 0.9]]),
+        actions=t([[0.25, -0.6], [1.5, 0.0], [-1.0, -2.0]]),
+    )
+    s.update(over)
+    return StepSample(**s, episode_step=t(episode_step), done=t(done), fell=t(fell),
+                      foot_force=torch.zeros(k, n, 2, 3) if force is None else force,
+                      foot_vel=torch.zeros(k, n, 2, 3) if vel is None else vel)
+
+
+def _two_steps(acc: MetricAccumulator) -> None:
+    acc.update(_step(3, done=[False, True, False], fell=[False, True, False], episode_step=[0, 0, 0]))
+    # env 2 times out: not a fall
+    acc.update(_step(3, done=[False, False, True], fell=[False, False, False], episode_step=[1, 0, 1]))
+
+
+def test_tracking_survival_estimator_actions_by_hand():
+    acc = MetricAccumulator(3, _cfg())
+    _two_steps(acc)
+    (r,) = acc.results()
+    m = r["metrics"]
+    assert set(METRICS) - {"numerical_failures"} <= set(m)
+    assert m["env_steps"] == 6
+    assert m["height_error"] == pytest.approx((0.05 + 0.05 + 0.0) / 3)
+    assert m["height_error_walk"] == pytest.approx(0.05)
+    assert m["height_error_squat"] == pytest.approx(0.05)
+    assert m["height_error_stand"] == pytest.approx(0.0, abs=1e-7)
+    assert m["lin_vel_error"] == pytest.approx((math.sqrt(0.02) + 0.0 + 0.5) / 3)
+    assert m["yaw_rate_error"] == pytest.approx((0.2 + 0.1 + 0.1) / 3)
+    # env 1 fell at its first step (then reset, continues); env 2's time-out is survival
+    assert m["survival_rate"] == pytest.approx(2 / 3)
+    assert m["falls"] == 1 and m["falls_per_env"] == pytest.approx(1 / 3)
+    assert m["mean_episode_length"] == pytest.approx((2 + 1 + 2) / 3 * 0.01)
+    assert m["est_mse_vx"] == pytest.approx(0.02 / 3)
+    assert m["est_mse_vy"] == pytest.approx(0.01 / 3)
+    assert m["est_mse_vz"] == pytest.approx(0.0)
+    assert m["est_mse_height"] == pytest.approx(0.01 / 3)
+    # no contact at all: contact metrics undefined, not zero
+    assert m["touchdowns"] == 0 and m["impact_force_peak"] is None and m["impact_force_mean"] is None
+    assert m["slip_speed_mean"] is None and m["stumble_rate"] is None
+    # commanded-height bins [0.6,0.7) [0.7,0.8) [0.8,0.9)
+    bins = r["height_bins"]
+    assert [b["count"] for b in bins] == [2, 0, 4]
+    assert bins[0]["height_error"] == pytest.approx(0.05) and bins[1]["height_error"] is None
+    assert bins[2]["height_error"] == pytest.approx(0.025)
+    # actions: edges -1, -0.5, 0, 0.5, 1 (+ under/overflow); steady walking = env 0 in step 2 only
+    a = r["actions"]
+    assert a["edges"] == pytest.approx([-1.0, -0.5, 0.0, 0.5, 1.0])
+    assert a["steady_walk"]["samples"] == 1
+    assert a["steady_walk"]["counts"] == [[0, 0, 0, 1, 0, 0], [0, 1, 0, 0, 0, 0]]
+    assert a["steady_walk"]["mean"] == pytest.approx([0.25, -0.6])
+    assert a["steady_walk"]["std"] == pytest.approx([0, 0], abs=1e-6)
+    assert a["all"]["samples"] == 6
+    assert a["all"]["counts"] == [[0, 2, 0, 2, 0, 2], [2, 2, 0, 2, 0, 0]]
+    # trace of world 0: command | truth | estimate | done
+    tr = acc.trace_dict()
+    assert tr["t"] == pytest.approx([0.0, 0.01])
+    assert tr["cmd_vx"] == pytest.approx([0.5, 0.5]) and tr["true_vx"] == pytest.approx([0.4, 0.4])
+    assert tr["est_vx"] == pytest.approx([0.5, 0.5]) and tr["done"] == [0.0, 0.0]
+
+
+def test_groups_split_the_same_steps():
+    acc = MetricAccumulator(3, _cfg(), groups=torch.tensor([0, 1, 0]), num_groups=2)
+    _two_steps(acc)
+    g0, g1 = (r["metrics"] for r in acc.results())
+    assert g0["survival_rate"] == 1.0 and g1["survival_rate"] == 0.0
+    assert g0["height_error"] == pytest.approx(0.025) and g1["height_error"] == pytest.approx(0.05)
+    assert g0["env_steps"] == 4 and g1["env_steps"] == 2
+    with pytest.raises(ValueError, match="group indices"):
+        MetricAccumulator(3, _cfg(), groups=torch.tensor([0, 2, 0]), num_groups=2)
+
+
+def test_contact_metrics_by_hand():
+    """One world, 2 substeps per step, impact window 2 substeps, the first policy step is settle time."""
+    acc = MetricAccumulator(1, _cfg(settle_steps=1, impact_window=2, trace_env=None, num_actions=2))
+    Z = torch.zeros
+
+    def step(ep: int, fz_left, fz_right, fx_right=(0.0, 0.0), v_left=((0, 0), (0, 0)), v_right=((0, 0), (0, 0))):
+        f = Z(2, 1, 2, 3)
+        f[:, 0, 0, 2] = torch.tensor(fz_left)
+        f[:, 0, 1, 2] = torch.tensor(fz_right)
+        f[:, 0, 1, 0] = torch.tensor(fx_right)
+        v = Z(2, 1, 2, 3)
+        v[:, 0, 0, :2] = torch.tensor(v_left, dtype=torch.float32)
+        v[:, 0, 1, :2] = torch.tensor(v_right, dtype=torch.float32)
+        one = dict(command=torch.tensor([[0.0, 0.0, 0.0, 0.8]]), lin_vel=Z(1, 3), yaw_rate=Z(1),
+                   height=torch.tensor([0.8]), mode=torch.tensor([1]), standing=torch.tensor([True]),
+                   est=Z(1, 4), est_target=Z(1, 4), actions=Z(1, 2))
+        acc.update(_step(1, done=[False], fell=[False], episode_step=[ep], k=2, force=f, vel=v, **one))
+
+    step(0, [0, 0], [50, 50], v_right=((1, 0), (1, 0)))       # settle: the right foot's landing is not counted
+    step(1, [0, 300], [60, 60], fx_right=(200, 0), v_left=((0, 0), (0.3, 0.4)), v_right=((0.1, 0), (0.1, 0)))
+    step(2, [500, 400], [0, 80])                               # left window closes at 500 N; right touches down
+    step(3, [0, 0], [120, 0])                                  # right window closes at 120 N
+    m = acc.results()[0]["metrics"]
+    assert m["touchdowns"] == 2
+    assert m["impact_force_peak"] == pytest.approx(500.0)
+    assert m["impact_force_mean"] == pytest.approx((500.0 + 120.0) / 2)
+    assert m["slip_speed_mean"] == pytest.approx(0.7 / 7)     # 0.5 + 0.1 + 0.1 over 7 valid contact samples
+    assert m["slip_speed_max"] == pytest.approx(0.5)
+    assert m["stumble_rate"] == pytest.approx(1 / 5)          # 200 N > 3 * 60 N once in 5 loaded foot-steps
+
+
+def test_aggregate_mean_and_sample_std():
+    agg = aggregate([{"a": 1.0, "b": None, "c": float("nan")}, {"a": 3.0, "b": 2.0, "c": 1.0}])
+    assert agg["a"] == {"mean": 2.0, "std": pytest.approx(math.sqrt(2.0)), "n": 2}
+    assert agg["b"] == {"mean": 2.0, "std": 0.0, "n": 1}
+    assert agg["c"]["n"] == 1
+    assert aggregate([{"x": None}])["x"] == {"mean": None, "std": None, "n": 0}
+    g = aggregate_grids([[[1.0, None]], [[3.0, 4.0]]])
+    assert g["mean"] == [[2.0, 4.0]] and g["std"][0][0] == pytest.approx(math.sqrt(2.0)) and g["std"][0][1] == 0.0
+    assert g["n"] == [[2, 1]]
+
+
+def test_height_bins_and_histogram_quantiles():
+    assert height_bin_edges(0.60, 0.93, 0.05) == pytest.approx([0.60, 0.65, 0.70, 0.75, 0.80, 0.85, 0.90, 0.95])
+    assert height_bin_edges(0.8, 0.8, 0.05) == pytest.approx([0.8, 0.85])
+    with pytest.raises(ValueError):
+        height_bin_edges(0.6, 0.9, 0.0)
+    edges = torch.tensor([0.0, 1.0, 2.0])
+    q = histogram_quantiles(edges, torch.tensor([[0.0, 5.0, 5.0, 0.0]]), (0.25, 0.5, 0.75))
+    assert q["q25"] == pytest.approx([0.5]) and q["q50"] == pytest.approx([1.0]) and q["q75"] == pytest.approx([1.5])
+    assert histogram_quantiles(edges, torch.zeros(1, 4), (0.5,)) is None
