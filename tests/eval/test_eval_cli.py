@@ -10,10 +10,8 @@ from pathlib import Path
 
 import pytest
 import torch
-from hydra import compose, initialize_config_dir
 
 from lalo.cli.eval import EvalOptions, main, parse_payload_grid, resolve_source
-from lalo.cli.train import CONF_DIR, train
 from lalo.eval.metrics import METRICS
 from lalo.learning.runner import CheckpointError
 
@@ -32,15 +30,6 @@ def _one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
-
-
-@pytest.fixture(scope="module")
-def smoke_run(tmp_path_factory) -> Path:
-    run = tmp_path_factory.mktemp("eval") / "smoke_run"
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(config_name="config", overrides=["experiment=smoke", "num_envs=2"])
-    train(cfg, str(run))
-    return run
 
 
 @pytest.fixture(scope="module")

@@ -23,21 +23,8 @@ CMD = [0.4, -0.1, 0.3, 0.82]
 
 
 @pytest.fixture(scope="module")
-def policy_dir(tmp_path_factory):
-    from hydra import compose, initialize_config_dir
-
-    from lalo.cli.train import CONF_DIR, train
-
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
-        cfg = compose(config_name="config", overrides=["experiment=smoke", "num_envs=2"])
-    run = str(tmp_path_factory.mktemp("smoke") / "run")
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)  # small nets on a shared 2-core CPU: 1 thread took 12 s, 2 threads 29 s under load
-    try:
-        train(cfg, run)
-    finally:
-        torch.set_num_threads(threads)
-    return os.path.join(run, "exported")
+def policy_dir(smoke_run):
+    return os.path.join(smoke_run, "exported")
 
 
 @pytest.fixture(scope="module")
