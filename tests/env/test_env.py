@@ -95,6 +95,7 @@ def test_fall_terminates_and_resets(env):
     env.sim.qpos.copy_(q)
     obs, rew, dones, extras = env.step(torch.zeros(N, 12))
     assert dones[0] and not extras["time_outs"][0]
+    assert env.termination_reason[0] == env.FALL
     assert env.episode_length_buf[0] == 0
     assert env.sim.qpos[0, 2] > 0.5       # reset to a standing pose
     # the successor observation was taken before the reset (the fallen state): gravity sideways
@@ -109,6 +110,7 @@ def test_nan_state_is_counted_and_reset(env):
     obs, rew, dones, _ = env.step(torch.zeros(N, 12))
     assert int(env.nonfinite_count) >= before + 1
     assert dones[1] and torch.isfinite(rew).all()
+    assert env.termination_reason[1] == env.NUMERICAL
     assert torch.isfinite(env.sim.qvel).all() and torch.isfinite(obs["policy"]).all()
 
 

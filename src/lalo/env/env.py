@@ -46,6 +46,7 @@ def _load_yaml(path: Path) -> dict:
 class LaloEnv(VecEnv):
     """N humanoids carrying loads; see the module docstring for the data flow."""
 
+    RUNNING, TIME_OUT, FALL, NUMERICAL = 0, 1, 2, 3  # values of ``termination_reason``
     LOG_INTERVAL_STEPS = 4  # extras["log"] is filled every 4th policy step (fewer kernels per step)
 
     def __init__(self, cfg: EnvConfig):
@@ -113,6 +114,7 @@ class LaloEnv(VecEnv):
         self.nonfinite_count = torch.zeros((), dtype=torch.long, device=dev)
         self.overflow_count = torch.zeros((), dtype=torch.long, device=dev)
         self.q_target = self.default_pos.expand(n, -1).clone()
+        self.termination_reason = torch.zeros(n, dtype=torch.long, device=dev)  # of the last step, see RUNNING..
         self.extras: dict[str, Any] = {"log": {}}
         self._ep_log: dict[str, torch.Tensor] = {}
         self._step_count = 0
@@ -135,6 +137,16 @@ class LaloEnv(VecEnv):
     @property
     def joint_vel(self) -> torch.Tensor:
         return self.sim.qvel[:, self._vadr]
+
+    @property
+    def foot_force_sensors(self) -> list[str]:
+        """Names of the per-foot net contact force sensors (left, right)."""
+        return list(self._foot_force_s)
+
+    @property
+    def foot_vel_sensors(self) -> list[str]:
+        """Names of the per-foot sole velocity sensors (left, right)."""
+        return list(self._foot_vel_s)
 
     def _sensor_stack(self, names: list[str]) -> torch.Tensor:
         return torch.stack([self.sim.sensor(s) for s in names], dim=1)
@@ -187,6 +199,11 @@ class LaloEnv(VecEnv):
         terminated = fell | bad | overflow
         time_outs = self.episode_length_buf >= self.max_episode_length
         dones = terminated | time_outs
+        # why each world ended this step (numerical failures take precedence over falls)
+        reason = torch.where(time_outs, self.TIME_OUT, self.RUNNING)
+        reason = torch.where(fell, self.FALL, reason)
+        reason = torch.where(bad | overflow, self.NUMERICAL, reason)
+        self.termination_reason.copy_(reason)
         successor = self._privileged_frame(state)  # before the reset: the estimator's target
         # bookkeeping before reset
         self.joint_vel_prev.copy_(self.joint_vel)

@@ -430,15 +430,15 @@ def sample_from_env(env: Any, obs: Mapping[str, torch.Tensor], est: torch.Tensor
     succ = obs["successor"]
     sim = env.sim
     sub = sim.sensordata_substeps
-    force_s = getattr(env, "_foot_force_s", ("left_foot_force", "right_foot_force"))
-    vel_s = getattr(env, "_foot_vel_s", ("left_foot_vel", "right_foot_vel"))
+    force_s = env.foot_force_sensors
+    vel_s = env.foot_vel_sensors
     force = torch.stack([-sim.sensor(n, sub) for n in force_s], dim=2)  # the env's sign: +z pushes the foot up
     vel = torch.stack([sim.sensor(n, sub) for n in vel_s], dim=2)
     dones = dones.bool()
     return StepSample(
         command=succ[:, _COMMAND], lin_vel=succ[:, _LIN_VEL], yaw_rate=succ[:, _ANG_VEL_Z], height=succ[:, _HEIGHT],
         mode=mode, standing=standing, episode_step=episode_step, est=est[:, :4], est_target=est_target[:, :4],
-        actions=actions.clamp(-env.cfg.actions.clip, env.cfg.actions.clip), done=dones, fell=dones & ~time_outs.bool(),
+        actions=actions.clamp(-env.cfg.actions.clip, env.cfg.actions.clip), done=dones, fell=dones & ~time_outs.bool(),  # conservative: numerical-failure resets count as falls
         foot_force=force, foot_vel=vel,
     )
 
