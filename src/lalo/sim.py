@@ -157,8 +157,13 @@ class Simulator:
             return
         if self._graph is None:
             self._substeps()  # warm-up: compiles kernels and allocates outside the capture
-            with wp.ScopedCapture() as cap:
-                self._substeps()
+            try:
+                with wp.ScopedCapture() as cap:
+                    self._substeps()
+            except Exception as exc:  # a capture failure must not stop training: run eagerly, loudly
+                log.warning("CUDA graph capture failed (%s: %s); stepping without a graph", type(exc).__name__, exc)
+                self.cfg.use_graph = False
+                return
             self._graph = cap.graph
             log.info("captured CUDA graph of %d physics steps", self.decimation)
         wp.capture_launch(self._graph)
