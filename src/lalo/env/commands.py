@@ -57,10 +57,14 @@ class CommandSampler:
         self.mode.copy_(torch.where(m, mode, self.mode))
         self.time_left.copy_(torch.where(mask, _uniform(*c.resample_interval_s, n, d, g), self.time_left))
 
+    def tick(self) -> torch.Tensor:
+        """Advance timers by one policy step; return the worlds whose command is due (bool [N])."""
+        self.time_left -= self.dt
+        return self.time_left <= 0
+
     def step(self) -> None:
         """Advance timers by one policy step; resample where they ran out."""
-        self.time_left -= self.dt
-        self.resample(self.time_left <= 0)
+        self.resample(self.tick())
 
     def set(self, command: torch.Tensor, envs: torch.Tensor | None = None) -> None:
         """Hold ``command`` ([N,4] or [4]) fixed for ``envs`` (bool [N]; all if None) until :meth:`release`."""

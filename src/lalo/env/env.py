@@ -210,8 +210,7 @@ class LaloEnv(VecEnv):
         self.root_vel_prev.copy_(sim.qvel[:, 0:3])
         log_ = self._episode_log(dones, state)
         # reset finished worlds, advance commands / randomization
-        self._reset(dones)
-        self.commands.step()
+        self._reset(dones, resample=dones | self.commands.tick())  # one command draw for resets and due timers
         self.randomizer.step(self.episode_length_buf)
         self._obs = self._observations(self.proprio.read(self.randomizer.obs_delay), self._privileged_frame(), successor)
         self.extras = {"time_outs": time_outs, "log": log_}
@@ -280,10 +279,12 @@ class LaloEnv(VecEnv):
             "est_target": est_target, "successor": successor,
         }, batch_size=[self.num_envs], device=self.device)
 
-    def _reset(self, mask: torch.Tensor) -> None:
-        """Reset worlds in ``mask``: new command, standing pose at the commanded height, fresh buffers."""
+    def _reset(self, mask: torch.Tensor, resample: torch.Tensor | None = None) -> None:
+        """Reset worlds in ``mask``: new command, standing pose at the commanded height, fresh buffers.
+
+        ``resample`` (default ``mask``) selects the worlds that draw a new command; it must include ``mask``."""
         sim, n = self.sim, self.num_envs
-        self.commands.resample(mask)
+        self.commands.resample(mask if resample is None else resample)
         self.reference.reset(mask)
         self.upper_body.reset(mask)
         self.randomizer.reset(mask)
