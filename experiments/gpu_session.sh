@@ -1,19 +1,30 @@
 #!/usr/bin/env bash
-# One GPU command: throughput benchmark, then a first training run of `lalo` within the time left.
-# usage (on the GPU machine, kit installed): bash experiments/gpu_session.sh <total_seconds> [extra lalo-train overrides]
-# The benchmark runs first; training gets whatever is left of <total_seconds>.
+# One GPU command: throughput benchmark, the CUDA-only tests, then training `lalo` within the time left.
+# usage (on the GPU machine, kit installed):
+#   bash experiments/gpu_session.sh <total_seconds> [resume_checkpoint|-] [extra lalo-train overrides]
+# Leaves in $OUT: gpu.txt, bench.json/bench.log, cuda_tests.log, gpu_mem.csv, train.log, the last
+# checkpoint and the TensorBoard events. SKIP_BENCH=1 skips the benchmark (e.g. a resumed run).
 set -uo pipefail
 DEADLINE=$(( $(date +%s) + ${1:-500} )); shift || true
+RESUME=${1:--}; shift || true
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv | tee "$OUT/gpu.txt"
-python3 -m lalo.cli.bench --num-envs 4096 8192 16384 --steps 200 --out "$OUT/bench.json" 2>&1 | grep -v "^Module" | tail -40
+if [ "${SKIP_BENCH:-0}" != 1 ]; then
+  python3 -m lalo.cli.bench --num-envs 4096 8192 16384 --steps 200 --eager-baseline --out "$OUT/bench.json" 2>&1 \
+    | grep -v "^Module" | tee "$OUT/bench.log" | grep "N="
+  python3 -m pytest -q -p no:cacheprovider tests/env/test_step_graph.py tests/env/test_reference.py tests/env/test_rewards.py \
+    -k "cuda or graphed or CUDA" 2>&1 | grep -v "^Module" | tail -15 | tee "$OUT/cuda_tests.log"
+fi
+GRAPH=true
+grep -q "failed" "$OUT/cuda_tests.log" 2>/dev/null && GRAPH=false && echo "graphed step test failed: training eagerly"
 nvidia-smi --query-gpu=timestamp,memory.used,utilization.gpu --format=csv -l 10 > "$OUT/gpu_mem.csv" 2>/dev/null &
 SMI=$!
+RES=(); [ "$RESUME" != "-" ] && RES=(resume="$RESUME")
 TRAIN_S=$(( DEADLINE - $(date +%s) - 15 )); echo "training for ${TRAIN_S} s"
 timeout "$TRAIN_S" python3 -m lalo.cli.train num_envs=4096 max_iterations=100000 save_interval=25 \
-    hydra.run.dir=/root/run_lalo "$@" 2>&1 | grep -v "^Module" > "$OUT/train.log"
+    env.sim.graph_step=$GRAPH hydra.run.dir=/root/run_lalo "${RES[@]}" "$@" 2>&1 | grep -v "^Module" > "$OUT/train.log"
 kill $SMI 2>/dev/null
-tail -60 "$OUT/train.log"
+grep -E "Learning iteration|Computation|Iteration time|Mean reward|Mean episode length|Total timesteps" "$OUT/train.log" | tail -14
 ls /root/run_lalo
 last=$(ls -v /root/run_lalo/model_*.pt 2>/dev/null | tail -1); [ -n "$last" ] && cp "$last" "$OUT/"
 cp /root/run_lalo/events.out.tfevents.* "$OUT/" 2>/dev/null || true

@@ -5,7 +5,8 @@ sim:
   decimation: 5          # 5 x 2 ms physics steps (PD at 500 Hz) per 10 ms policy step (100 Hz)
   nconmax: 32
   njmax: 160
-  use_graph: true
+  use_graph: true        # CUDA graph of the physics decimation loop
+  graph_step: true       # CUDA graphs of the torch side of step() (rewards, resets, observations)
 commands:
   resample_interval_s: [4.0, 8.0]
   lin_vel_x: [-0.6, 1.0]

@@ -54,6 +54,7 @@ class SimConfig:
     nconmax: int = 32       # contacts per world (pool): 8 sole spheres + undesired contacts of a fall
     njmax: int = 160        # constraint rows per world (pyramidal: 4 per contact, + limits)
     use_graph: bool = True  # CUDA graph of the decimation loop (ignored on CPU)
+    graph_step: bool = True  # also capture the torch side of LaloEnv.step as CUDA graphs (needs use_graph)
     batched_fields: tuple[str, ...] = DEFAULT_BATCHED_FIELDS
 
     def validate(self) -> None:
@@ -100,12 +101,14 @@ class Simulator:
         self.actuator_force = t(self.d.actuator_force)
         self.xpos, self.xquat = t(self.d.xpos), t(self.d.xquat)
         self.overflow = t(self.d.overflow)
+        self.qacc_warmstart = t(self.d.qacc_warmstart)
         self.ctrl_substeps = t(self._ctrl_sub)
         self.qpos_substeps, self.qvel_substeps, self.sensordata_substeps = t(self._qpos_sub), t(self._qvel_sub), t(self._sens_sub)
         self.ctrl_substeps.copy_(self.ctrl.unsqueeze(0).expand_as(self.ctrl_substeps))
         # initial state (per-world copies) for resets
         self.qpos0 = torch.tensor(mjd.qpos, dtype=torch.float32, device=self.device)
         self._graph = None
+        self.generation = 0  # bumped when model arrays may have been rebound (graphs must be re-captured)
         # Warp launches on torch's current stream, so torch ops on the zero-copy views are ordered with physics
         self._stream = wp.stream_from_torch(torch.cuda.current_stream(self.device)) if self.wp_device.is_cuda else None
         self._sensor_slices = {mjm.sensor(i).name: slice(mjm.sensor_adr[i], mjm.sensor_adr[i] + mjm.sensor_dim[i]) for i in range(mjm.nsensor)}
@@ -123,6 +126,7 @@ class Simulator:
         with wp.ScopedDevice(self.wp_device):
             mjw.set_const(self.m, self.d)
         self._graph = None  # set_const may rebind arrays: re-capture to be safe
+        self.generation += 1
 
     def sensor(self, name: str, data: torch.Tensor | None = None) -> torch.Tensor:
         """Slice of ``sensordata`` (or of a recorded copy of it) for sensor ``name``."""
@@ -185,7 +189,7 @@ class Simulator:
         self.qpos.copy_(torch.where(m, qpos, self.qpos))
         self.qvel.copy_(torch.where(m, torch.zeros_like(self.qvel) if qvel is None else qvel, self.qvel))
         self.xfrc_applied.copy_(torch.where(m.view(-1, 1, 1), torch.zeros_like(self.xfrc_applied), self.xfrc_applied))
-        qacc = wp.to_torch(self.d.qacc_warmstart)
+        qacc = self.qacc_warmstart
         qacc.copy_(torch.where(m, torch.zeros_like(qacc), qacc))
         # overflow bits are sticky until mjw.reset_data: clear them for the reset worlds
         self.overflow.copy_(torch.where(mask, torch.zeros_like(self.overflow), self.overflow))

@@ -45,13 +45,13 @@ def raw_physics_rate(env, steps: int) -> float:
     return steps * sim.decimation * sim.num_worlds / dt
 
 
-def bench(num_envs: int, steps: int, device: str, warmup: int = 20) -> dict:
+def bench(num_envs: int, steps: int, device: str, warmup: int = 20, graph_step: bool = True) -> dict:
     import torch
 
     import lalo
 
     t0 = time.perf_counter()
-    env = lalo.make_env(sim={"num_worlds": num_envs, "device": device})
+    env = lalo.make_env(sim={"num_worlds": num_envs, "device": device, "graph_step": graph_step})
     setup = time.perf_counter() - t0
     gen = torch.Generator(device=env.device).manual_seed(0)
     acts = torch.empty(num_envs, env.num_actions, device=env.device)
@@ -70,7 +70,7 @@ def bench(num_envs: int, steps: int, device: str, warmup: int = 20) -> dict:
         "num_envs": num_envs, "device": str(env.device), "steps": steps, "decimation": dec,
         "env_steps_per_s": env_rate, "physics_steps_per_s_in_env": env_rate * dec,
         "raw_physics_steps_per_s": raw, "raw_env_rate_bound": raw / dec,
-        "env_over_raw": env_rate / (raw / dec), "setup_s": setup,
+        "env_over_raw": env_rate / (raw / dec), "setup_s": setup, "graphed_step": env.graphed,
         "nonfinite_resets": int(env.nonfinite_count), "overflow_resets": int(env.overflow_count),
     }
     if env.device.type == "cuda":
@@ -87,13 +87,19 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--steps", type=int, default=200)
     p.add_argument("--device", default="auto")
     p.add_argument("--out", default=None, help="write the JSON report here")
+    p.add_argument("--eager-baseline", action="store_true",
+                   help="also measure the first size with the torch side stepped eagerly (sim.graph_step=false)")
     args = p.parse_args(argv)
     device = ("cuda:0" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
+    runs = [(n, True) for n in args.num_envs]
+    if args.eager_baseline:
+        runs.insert(1, (args.num_envs[0], False))
     results = []
-    for n in args.num_envs:
-        r = bench(n, args.steps, device)
+    for n, graph_step in runs:
+        r = bench(n, args.steps, device, graph_step=graph_step)
         results.append(r)
-        print(f"N={n:6d}  env {r['env_steps_per_s']:12.0f} steps/s  raw physics {r['raw_physics_steps_per_s']:12.0f} steps/s"
+        mode = "graphed" if r["graphed_step"] else "eager"
+        print(f"N={n:6d} ({mode:7s})  env {r['env_steps_per_s']:12.0f} steps/s  raw physics {r['raw_physics_steps_per_s']:12.0f} steps/s"
               f"  env/raw-bound {100 * r['env_over_raw']:5.1f} %", flush=True)
     report = {"date": time.strftime("%Y-%m-%d"), "host": platform.node(), "torch": torch.__version__, "results": results}
     text = json.dumps(report, indent=2)

@@ -28,6 +28,7 @@ from lalo.env.observations import POLICY_DIM, ActionDelay, ProprioceptionDelay, 
 from lalo.env.randomization import RandomizationConfig, Randomizer
 from lalo.env.reference import GaitReference, GaitReferenceConfig
 from lalo.env.reward_state import RewardState
+from lalo.env.step_graph import StepGraphs
 from lalo.env.rewards import RewardManager
 from lalo.kinematics.offset import HeightOffsetTable
 from lalo.robot import load_robot
@@ -48,6 +49,7 @@ class LaloEnv(VecEnv):
 
     RUNNING, TIME_OUT, FALL, NUMERICAL = 0, 1, 2, 3  # values of ``termination_reason``
     LOG_INTERVAL_STEPS = 4  # extras["log"] is filled every 4th policy step (fewer kernels per step)
+    GRAPH_WARMUP_STEPS = 8  # eager steps before the step graphs are captured (lazy buffers, caches)
 
     def __init__(self, cfg: EnvConfig):
         cfg.validate()
@@ -59,7 +61,7 @@ class LaloEnv(VecEnv):
         self.num_actions = 12
         self.dt = sim.dt
         self.max_episode_length = int(round(cfg.terminations.episode_length_s / self.dt))
-        self.episode_length_buf = torch.zeros(n, dtype=torch.long, device=dev)
+        self._episode_length = torch.zeros(n, dtype=torch.long, device=dev)
         self.gen = torch.Generator(device=dev)
         self.gen.manual_seed(int(cfg.seed))
         f32 = dict(dtype=torch.float32, device=dev)
@@ -119,13 +121,33 @@ class LaloEnv(VecEnv):
         self._ep_log: dict[str, torch.Tensor] = {}
         self._step_count = 0
         self._steps_since_rho = 0
+        self._action_in = z(n, 12, **f32)          # step()'s input, a fixed address for the graphs
+        self._q_stand = z(n, 12, **f32)            # q_off(z_b*) of this step
+        self._rho_ratio = torch.zeros((), **f32)   # curriculum statistic of the last log step
+        self._rho_any = torch.zeros((), dtype=torch.bool, device=dev)
+        self._rho_update_on = bool(self.rewards.weights.get("lin_vel_tracking")) and cfg.curriculum.mode == "curriculum"
+        self._graph_wanted = dev.type == "cuda" and cfg.sim.use_graph and cfg.sim.graph_step
+        self._graphs: StepGraphs | None = None
+        self._graphs_generation = -1
+        self._eager_steps = 0
         # start
         self.randomizer.startup()
         all_envs = torch.ones(n, dtype=torch.bool, device=dev)
         self._reset(all_envs)
-        self._obs = self._observations(self._proprio_now(), self._privileged_frame())
+        self._obs = self._wrap(self._observations(self._proprio_now(), self._privileged_frame()))
 
     # ------------------------------------------------------------------ state helpers ----
+    @property
+    def episode_length_buf(self) -> torch.Tensor:
+        """Policy steps since each world's reset (long [N])."""
+        return self._episode_length
+
+    @episode_length_buf.setter
+    def episode_length_buf(self, value: torch.Tensor) -> None:
+        # written in place: rsl-rl assigns random episode lengths at the start of learn(), and the
+        # captured step graphs hold this buffer's address
+        self._episode_length.copy_(value)
+
     @property
     def base_quat(self) -> torch.Tensor:
         return self.sim.qpos[:, 3:7]
@@ -165,25 +187,46 @@ class LaloEnv(VecEnv):
         return self._obs
 
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
-        cfg, sim, n = self.cfg, self.sim, self.num_envs
-        a = actions.to(self.device).clamp(-cfg.actions.clip, cfg.actions.clip)
+        self._action_in.copy_(actions)
+        with_log = (self._step_count + 1) % self.LOG_INTERVAL_STEPS == 0
+        graphs = self._step_graphs()
+        if graphs is None:
+            self._pre_physics()
+            self.sim.step()
+            out = self._post_physics(with_log)
+        else:  # same functions, replayed as CUDA graphs around the Warp physics graph
+            graphs.pre.replay()
+            self.sim.step()
+            graphs.post[with_log].replay()
+            out = _clone(graphs.outputs[with_log])
+        return self._finish_step(*out, with_log=with_log)
+
+    def _pre_physics(self) -> None:
+        """Actions -> joint targets (§III-B) -> latency buffer -> per-substep ctrl."""
+        cfg = self.cfg
+        a = self._action_in.clamp(-cfg.actions.clip, cfg.actions.clip)
         self.last_last_actions.copy_(self.last_actions)
         self.last_actions.copy_(self.actions)
         self.actions.copy_(a)
         # targets: legs = offset + residual, upper body = curriculum / external targets
-        q_stand = self.offsets(self.commands.command[:, 3])  # q_off(z_b*): one evaluation per step
-        leg_nominal = q_stand if cfg.actions.offset == "ik" else self._default_legs
+        self._q_stand.copy_(self.offsets(self.commands.command[:, 3]))  # q_off(z_b*): one evaluation per step
+        leg_nominal = self._q_stand if cfg.actions.offset == "ik" else self._default_legs
         q = self.q_target
         q[:, self.leg_ids] = leg_nominal + cfg.actions.scale * a
         q[:, self.upper_ids] = self.upper_body.step()
         self.action_delay.push(q + self.randomizer.joint_pos_offset)
-        sim.ctrl_substeps.copy_(self.action_delay.substep_targets(self.randomizer.action_delay))
-        # physics
-        sim.step()
-        self.episode_length_buf += 1
+        self.sim.ctrl_substeps.copy_(self.action_delay.substep_targets(self.randomizer.action_delay))
+
+    def _post_physics(self, with_log: bool) -> tuple[dict, torch.Tensor, torch.Tensor, torch.Tensor, dict]:
+        """Everything after physics: rewards, terminations, resets, observations. Tensors only,
+        state updated in place (the CUDA-graph contract of :mod:`lalo.env.step_graph`)."""
+        cfg, sim = self.cfg, self.sim
+        self._episode_length += 1
         self.proprio.push(torch.cat([sim.qpos_substeps[:, :, 3:7], sim.qvel_substeps[:, :, 3:6],
                                      sim.qpos_substeps[:, :, self._qadr], sim.qvel_substeps[:, :, self._vadr]], dim=2))
         # rewards and terminations on the post-physics state
+        q_stand = self._q_stand
+        leg_nominal = q_stand if cfg.actions.offset == "ik" else self._default_legs
         ref = self.reference.update(self.commands.command, 1, self.commands.standing)
         state = self._reward_state(ref, leg_nominal, q_stand)
         reward, _ = self.rewards.compute(state)
@@ -208,13 +251,62 @@ class LaloEnv(VecEnv):
         # bookkeeping before reset
         self.joint_vel_prev.copy_(self.joint_vel)
         self.root_vel_prev.copy_(sim.qvel[:, 0:3])
-        log_ = self._episode_log(dones, state)
+        log_ = self._episode_log(dones, state, with_log)
         # reset finished worlds, advance commands / randomization
         self._reset(dones, resample=dones | self.commands.tick())  # one command draw for resets and due timers
         self.randomizer.step(self.episode_length_buf)
-        self._obs = self._observations(self.proprio.read(self.randomizer.obs_delay), self._privileged_frame(), successor)
+        obs = self._observations(self.proprio.read(self.randomizer.obs_delay), self._privileged_frame(), successor)
+        return obs, reward, dones, time_outs, log_
+
+    def _finish_step(self, obs: dict, reward: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor,
+                     log_: dict, with_log: bool) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        """Host-side bookkeeping of a step: counters, the curriculum update, the returned TensorDict."""
+        self._step_count += 1
+        self._steps_since_rho += 1
+        if with_log:
+            if self._rho_update_on and self._steps_since_rho >= self.cfg.curriculum.update_interval_steps:
+                self._steps_since_rho = 0
+                self.upper_body.update_rho(self._rho_ratio, self._rho_any)
+            log_["Curriculum/rho"] = self.upper_body.rho.clone()
+        self._obs = self._wrap(obs)
         self.extras = {"time_outs": time_outs, "log": log_}
         return self._obs, reward, dones, self.extras
+
+    def _step_graphs(self) -> StepGraphs | None:
+        """The captured step graphs, capturing them after ``GRAPH_WARMUP_STEPS`` eager steps
+        (CUDA with ``sim.use_graph`` and ``sim.graph_step`` only); ``None`` = step eagerly."""
+        if not self._graph_wanted:
+            return None
+        if self._graphs is not None and self._graphs_generation == self.sim.generation:
+            return self._graphs
+        if self._eager_steps < self.GRAPH_WARMUP_STEPS:
+            self._eager_steps += 1
+            return None
+        try:
+            graphs = StepGraphs(self._pre_physics, self._post_physics, self._generators())
+            graphs.capture_pre()
+            graphs.capture_post()
+        except Exception as exc:  # never stop training over it: step eagerly, loudly
+            log.warning("CUDA graph capture of LaloEnv.step failed (%s: %s); stepping eagerly", type(exc).__name__, exc)
+            self._graph_wanted = False
+            self._graphs = None
+            torch.cuda.synchronize(self.device)
+            return None
+        self._graphs, self._graphs_generation = graphs, self.sim.generation
+        log.info("captured CUDA graphs of LaloEnv.step (pre, post, post_log)")
+        return graphs
+
+    def _generators(self) -> list[torch.Generator]:
+        gens: list[torch.Generator] = []
+        for g in (self.gen, self.randomizer.gen):
+            if all(g is not h for h in gens):
+                gens.append(g)
+        return gens
+
+    @property
+    def graphed(self) -> bool:
+        """Whether steps currently replay captured CUDA graphs."""
+        return self._graphs is not None and self._graph_wanted
 
     # ------------------------------------------------------------------ pieces -----------
     def _base_height(self, foot_pos: torch.Tensor) -> torch.Tensor:
@@ -268,16 +360,17 @@ class LaloEnv(VecEnv):
         return torch.cat([clean, lin_vel, height, contact, force[:, :, 2] / 500.0, self.randomizer.privileged(),
                           self.upper_body.rho.expand(self.num_envs, 1)], dim=1)
 
-    def _observations(self, proprio: torch.Tensor, privileged: torch.Tensor, successor: torch.Tensor | None = None) -> TensorDict:
+    def _observations(self, proprio: torch.Tensor, privileged: torch.Tensor, successor: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         frame = self._policy_frame(proprio, noisy=True)
-        self.history = torch.cat([self.history[:, 1:], frame.unsqueeze(1)], dim=1)
+        self.history.copy_(torch.cat([self.history[:, 1:], frame.unsqueeze(1)], dim=1))
         est_target = privileged[:, POLICY_DIM:POLICY_DIM + 4]
         if successor is None:
             successor = privileged
-        return TensorDict({
-            "policy": frame, "history": self.history.flatten(1), "critic": privileged,
-            "est_target": est_target, "successor": successor,
-        }, batch_size=[self.num_envs], device=self.device)
+        return {"policy": frame, "history": self.history.flatten(1).clone(), "critic": privileged,
+                "est_target": est_target, "successor": successor}
+
+    def _wrap(self, obs: dict[str, torch.Tensor]) -> TensorDict:
+        return TensorDict(obs, batch_size=[self.num_envs], device=self.device)
 
     def _reset(self, mask: torch.Tensor, resample: torch.Tensor | None = None) -> None:
         """Reset worlds in ``mask``: new command, standing pose at the commanded height, fresh buffers.
@@ -309,15 +402,14 @@ class LaloEnv(VecEnv):
         self.proprio.fill(mask, self._proprio_now())
         self.history.copy_(torch.where(mask.view(-1, 1, 1), torch.zeros_like(self.history), self.history))
 
-    def _episode_log(self, dones: torch.Tensor, state: RewardState) -> dict[str, torch.Tensor]:
+    def _episode_log(self, dones: torch.Tensor, state: RewardState, with_log: bool) -> dict[str, torch.Tensor]:
         """extras['log']: per-term episode means of finished worlds (per second), curriculum, randomization.
 
         Computed every ``LOG_INTERVAL_STEPS`` policy steps (the episodes finishing on those steps are
-        the logged sample); on the other steps the finished worlds' sums are only zeroed.
+        the logged sample); on the other steps the finished worlds' sums are only zeroed. The
+        curriculum statistic goes to ``_rho_ratio``/``_rho_any``; :meth:`_finish_step` applies it.
         """
-        self._step_count += 1
-        self._steps_since_rho += 1
-        if self._step_count % self.LOG_INTERVAL_STEPS:
+        if not with_log:
             self.rewards.zero_episode_sums(dones)
             return {}
         out: dict[str, torch.Tensor] = {}
@@ -330,13 +422,11 @@ class LaloEnv(VecEnv):
             held.copy_(torch.where(any_done, v / self.cfg.terminations.episode_length_s, held))
             out[f"Episode_Reward/{k}"] = held.clone()
         # curriculum: lin-vel tracking per step of finished episodes vs its maximum (weight * dt)
-        w = self.rewards.weights.get("lin_vel_tracking")
-        if w and self.cfg.curriculum.mode == "curriculum" and self._steps_since_rho >= self.cfg.curriculum.update_interval_steps:
-            self._steps_since_rho = 0
+        if self._rho_update_on:
+            w = self.rewards.weights["lin_vel_tracking"]
             # held mean of the latest finished episodes (per second) -> per step, vs the per-step maximum w
-            ratio = out["Episode_Reward/lin_vel_tracking"] * self.cfg.terminations.episode_length_s / (lengths.clamp(min=1) * w)
-            self.upper_body.update_rho(ratio, any_done)
-        out["Curriculum/rho"] = self.upper_body.rho.clone()
+            self._rho_ratio.copy_(out["Episode_Reward/lin_vel_tracking"] * self.cfg.terminations.episode_length_s / (lengths.clamp(min=1) * w))
+            self._rho_any.copy_(any_done)
         out["Episode/terminations"] = (dones & (self.episode_length_buf < self.max_episode_length)).float().sum()
         out["Sim/nonfinite_resets_total"] = self.nonfinite_count.float()
         out["Sim/overflow_resets_total"] = self.overflow_count.float()
@@ -362,7 +452,7 @@ class LaloEnv(VecEnv):
 
     def reset(self) -> TensorDict:
         self._reset(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
-        self._obs = self._observations(self._proprio_now(), self._privileged_frame())
+        self._obs = self._wrap(self._observations(self._proprio_now(), self._privileged_frame()))
         return self._obs
 
     def get_state_dict(self) -> dict:
@@ -404,6 +494,17 @@ class LaloEnv(VecEnv):
             "trained_latency_ms": {"action": list(self.randomizer.cfg.action_latency.range),
                                    "observation": list(self.randomizer.cfg.obs_latency.range)},
         }
+
+
+def _clone(tree: Any) -> Any:
+    """Copies of a graph's static outputs (the next replay overwrites them)."""
+    if isinstance(tree, torch.Tensor):
+        return tree.clone()
+    if isinstance(tree, dict):
+        return {k: _clone(v) for k, v in tree.items()}
+    if isinstance(tree, tuple):
+        return tuple(_clone(v) for v in tree)
+    return tree
 
 
 def make_env(cfg: EnvConfig | dict | None = None, **overrides: Any) -> LaloEnv:

@@ -1,0 +1,89 @@
+"""The CUDA-graph contract of LaloEnv.step (lalo.env.step_graph), checked on the CPU, and the
+graphed step itself against the eager one on CUDA."""
+import pytest
+import torch
+
+import lalo
+from lalo.env.step_graph import HostSyncError, forbid_host_sync, tensor_addresses
+
+
+def test_forbid_host_sync_catches_each_kind_of_sync():
+    x = torch.ones(4)
+    cases = [
+        lambda: x.sum().item(), lambda: bool(x.any()), lambda: float(x.sum()), lambda: x[x > 0],
+        lambda: x.nonzero(), lambda: torch.tensor([1.0, 2.0]), lambda: x.tolist(),
+    ]
+    for case in cases:
+        with forbid_host_sync(), pytest.raises(HostSyncError):
+            case()
+    with forbid_host_sync():  # device-side ops pass
+        y = torch.where(x > 0, x, torch.zeros_like(x)).sum()
+        torch.as_tensor(y)
+    assert y == 4
+
+
+@pytest.fixture(scope="module")
+def short_env():
+    # 50 ms episodes and large actions: resets, falls and log steps within a few steps
+    return lalo.make_env(sim={"num_worlds": 6, "device": "cpu"}, terminations={"episode_length_s": 0.05}, seed=3)
+
+
+def test_step_path_has_no_host_sync(short_env):
+    env = short_env
+    gen = torch.Generator().manual_seed(0)
+    for _ in range(env.GRAPH_WARMUP_STEPS):  # as before a capture: lazy caches fill eagerly
+        env.step(torch.zeros(env.num_envs, 12))
+    dones, logs = [], []
+    with forbid_host_sync():  # resets, time-outs, falls and log steps all happen in here
+        for _ in range(3 * env.LOG_INTERVAL_STEPS):
+            _, _, d, extras = env.step(3 * torch.randn(env.num_envs, 12, generator=gen))
+            dones.append(d)
+            logs.append(len(extras["log"]))
+    assert int(torch.stack(dones).sum()) >= env.num_envs and max(logs) > 0
+
+
+def test_step_keeps_every_tensor_at_its_address(short_env):
+    """A captured graph reads and writes fixed addresses: no state may be rebound by a step."""
+    env = short_env
+    for _ in range(env.LOG_INTERVAL_STEPS):  # lazily created log buffers exist after one log step
+        env.step(torch.zeros(env.num_envs, 12))
+    def state():  # the returned values (extras) are fresh copies by design
+        return {k: v for k, v in tensor_addresses(env).items() if not k.startswith("env.extras")}
+    before = state()
+    for _ in range(2 * env.LOG_INTERVAL_STEPS):
+        env.step(torch.randn(env.num_envs, 12))
+    after = state()
+    moved = sorted(k for k in before if before[k] != after.get(k))
+    assert not moved, f"step() rebinds {moved}"
+    assert set(after) == set(before), f"step() creates new state {sorted(set(after) - set(before))}"
+
+
+def test_returned_observations_do_not_alias_env_state(short_env):
+    env = short_env
+    obs, *_ = env.step(torch.zeros(env.num_envs, 12))
+    hist = obs["history"].clone()
+    env.step(torch.zeros(env.num_envs, 12))
+    assert torch.equal(obs["history"], hist)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_graphed_step_matches_eager_step():
+    """Same seed, deterministic setup (no noise, no randomization): the graphed and the eager env
+    produce the same trajectories, resets and logs."""
+    def make(graph: bool):
+        return lalo.make_env(sim={"num_worlds": 64, "device": "cuda:0", "graph_step": graph},
+                             observations={"noise": False}, randomization={"enabled": False}, seed=7,
+                             terminations={"episode_length_s": 0.3})
+    envs = [make(False), make(True)]
+    gen = torch.Generator(device="cuda:0").manual_seed(1)
+    steps = envs[1].GRAPH_WARMUP_STEPS + 40
+    acts = [0.3 * torch.randn(64, 12, device="cuda:0", generator=gen) for _ in range(steps)]
+    outs = [[env.step(a) for a in acts] for env in envs]
+    assert not envs[0].graphed and envs[1].graphed
+    for k in range(steps):
+        (o0, r0, d0, e0), (o1, r1, d1, e1) = outs[0][k], outs[1][k]
+        assert torch.equal(d0, d1), f"step {k}: dones differ"
+        torch.testing.assert_close(r1, r0, atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(o1["policy"], o0["policy"], atol=1e-3, rtol=1e-3)
+        assert set(e0["log"]) == set(e1["log"])
+    assert float(outs[1][-1][0]["policy"].abs().sum()) > 0
