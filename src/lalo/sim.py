@@ -160,7 +160,9 @@ class Simulator:
             self._substeps()
             return
         if self._graph is None:
-            self._substeps()  # warm-up: compiles kernels and allocates outside the capture
+            # this call's physics runs eagerly (compiling kernels, allocating outside the capture);
+            # the capture only records, so every call advances the worlds exactly once
+            self._substeps()
             try:
                 with wp.ScopedCapture() as cap:
                     self._substeps()
@@ -170,6 +172,7 @@ class Simulator:
                 return
             self._graph = cap.graph
             log.info("captured CUDA graph of %d physics steps", self.decimation)
+            return
         wp.capture_launch(self._graph)
 
     def forward(self) -> None:

@@ -97,7 +97,8 @@ def train(cfg: DictConfig, run_dir: str) -> str:
         out = export_policy(runner, os.path.join(run_dir, "exported"), metadata=env.metadata())
         log.info("exported deployable policy to %s", out)
     with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump({"iterations": runner.current_learning_iteration, "wall_s": time.time() - t0,
+        json.dump({"iterations": runner.current_learning_iteration + 1, "last_iteration": runner.current_learning_iteration,
+                   "wall_s": time.time() - t0,
                    "env_steps": int(runner.current_learning_iteration + 1) * env.num_envs * train_cfg["num_steps_per_env"]}, f)
     return run_dir
 

@@ -474,13 +474,15 @@ class LaloEnv(VecEnv):
             "default_joint_pos": rob.default_pos.tolist(), "kp": rob.kp.tolist(), "kd": rob.kd.tolist(),
             "effort_limit": rob.effort_limit.tolist(), "policy_dt": self.dt, "physics_dt": self.sim.physics_dt,
             "action_scale": self.cfg.actions.scale, "action_clip": self.cfg.actions.clip, "offset": self.cfg.actions.offset,
-            "offset_table": {"z": z.tolist(), "q_leg": self.offsets(torch.tensor(z, dtype=torch.float32, device=self.device)).cpu().tolist()},
+            # the q_off the policy was trained with: IK(z) for "ik", the default leg pose at every z for "fixed"
+            "offset_table": {"z": z.tolist(), "q_leg": self.leg_offset(torch.tensor(z, dtype=torch.float32, device=self.device)).expand(len(z), -1).cpu().tolist()},
             "observation_layout": [[k, d] for k, d in POLICY_LAYOUT], "observation_scales": "none (raw SI units)",
             "joint_pos_obs": "q - default_joint_pos", "history_length": self.cfg.observations.history_length,
             "gait_cycle_time": self.cfg.reference.cycle_time, "height_range": [self.offsets.z_min, self.offsets.z_max],
-            # the exact q_off(z) nodes: cubic Hermite between nodes with the given slopes dq/dz (float64)
-            "offset_nodes": {"z": self.offsets.z_nodes.tolist(), "q_leg": self.offsets.q_nodes.tolist(),
-                             "dq_dz": self.offsets.dq_nodes.tolist(), "interpolation": "cubic_hermite"},
+            # the exact q_off(z) nodes ("ik" only): cubic Hermite between nodes with the given slopes dq/dz (float64)
+            "offset_nodes": ({"z": self.offsets.z_nodes.tolist(), "q_leg": self.offsets.q_nodes.tolist(),
+                              "dq_dz": self.offsets.dq_nodes.tolist(), "interpolation": "cubic_hermite"}
+                             if self.cfg.actions.offset == "ik" else None),
             "phase": {"formula": "phi = frac(k * policy_dt / gait_cycle_time + phi0), k = policy ticks since reset",
                       "features": ["sin(2 pi phi)", "cos(2 pi phi)"], "advances_while_standing": True,
                       "phi0": "uniform [0, 1) per episode in training; any value at deployment"},

@@ -120,7 +120,7 @@ class StepGraphs:
     def capture_pre(self) -> None:
         torch.cuda.synchronize()
         g = self._graph()
-        with torch.cuda.graph(g), forbid_host_sync():
+        with torch.cuda.graph(g, capture_error_mode="thread_local"), forbid_host_sync():
             self._fns[0]()
         self.pre = g
 
@@ -128,6 +128,6 @@ class StepGraphs:
         torch.cuda.synchronize()
         for with_log in (False, True):
             g = self._graph()
-            with torch.cuda.graph(g), forbid_host_sync():
+            with torch.cuda.graph(g, capture_error_mode="thread_local"), forbid_host_sync():
                 self.outputs[with_log] = self._fns[1](with_log)
             self.post[with_log] = g
