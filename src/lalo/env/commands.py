@@ -28,6 +28,7 @@ class CommandSampler:
             raise ValueError(f"commands.stand_height = {cfg.stand_height} outside the feasible range [{lo:.3f}, {hi:.3f}]")
         probs = torch.tensor([cfg.mode_probs.get(m, 0.0) for m in MODES], dtype=torch.float32)
         self.mode_probs = (probs / probs.sum()).to(device)
+        self._mode_cdf = self.mode_probs.cumsum(0)  # inverse-CDF sampling: graph-safe, no multinomial
         self.command = torch.zeros(num_envs, 4, device=device)
         self.command[:, 3] = cfg.stand_height
         self.mode = torch.ones(num_envs, dtype=torch.long, device=device)
@@ -42,7 +43,8 @@ class CommandSampler:
     def resample(self, mask: torch.Tensor) -> None:
         """Draw new commands for worlds in ``mask`` (bool [N])."""
         c, n, d, g = self.cfg, self.n, self.device, self.gen
-        mode = torch.multinomial(self.mode_probs, n, replacement=True, generator=g)
+        u = torch.rand(n, device=d, generator=g)
+        mode = torch.searchsorted(self._mode_cdf, u, right=True).clamp(max=len(MODES) - 1)
         vx, vy, wz = _uniform(*c.lin_vel_x, n, d, g), _uniform(*c.lin_vel_y, n, d, g), _uniform(*c.ang_vel_z, n, d, g)
         walk = mode == 0
         vel = torch.stack([vx, vy, wz], dim=1) * walk.unsqueeze(1)
