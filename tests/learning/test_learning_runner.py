@@ -82,7 +82,7 @@ def test_no_ppo_gradient_reaches_estimator(make_runner, rollout) -> None:
     runner: LaloRunner = make_runner()
     alg = runner.alg
     rollout(runner)
-    alg.estimator.update = lambda *batch: {}  # type: ignore[method-assign]  # isolate PPO's own optimisation
+    alg.estimator.update = lambda *batch, **kwargs: {}  # type: ignore[method-assign]  # isolate PPO's own optimisation
     before = {k: v.clone() for k, v in alg.estimator.named_parameters()}
     actor_before = [p.clone() for p in alg.actor.parameters()]
     alg.estimator.zero_grad(set_to_none=True)
@@ -121,9 +121,9 @@ def test_estimator_trained_on_every_ppo_mini_batch(make_runner, rollout) -> None
     seen: list[torch.Tensor] = []
     original = alg.estimator.update
 
-    def spy(history, est_target, successor):
+    def spy(history, est_target, successor, **kwargs):
         seen.append(history)
-        return original(history, est_target, successor)
+        return original(history, est_target, successor, **kwargs)
 
     alg.estimator.update = spy  # type: ignore[method-assign]
     alg.update()

@@ -4,6 +4,11 @@
     lalo-train variant=fixed_offset_ref seed=2
     lalo-train resume=runs/2026-12-13_17-00-00_lalo_s1
     lalo-train -m variant=lalo,fixed_offset_ref,fixed_offset_no_ref seed=1,2,3   # ablation sweep
+    torchrun --nproc_per_node=4 -m lalo.cli.train num_envs=4096       # 4 GPUs x 4096 envs (docs/multi_gpu.md)
+
+Under torchrun every rank trains on ``cuda:{LOCAL_RANK}`` (or the CPU, with gloo) with seed ``seed + RANK``; rank 0's
+run directory is broadcast to the other ranks, and only rank 0 writes files (Hydra's ``.hydra/`` and log file
+included: the other ranks log to the console only).
 """
 from __future__ import annotations
 
@@ -12,25 +17,37 @@ import json
 import logging
 import os
 import re
+import sys
 import time
+from dataclasses import dataclass
+from functools import partial
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+if TYPE_CHECKING:
+    from lalo.learning.distributed import DistInfo
+    from lalo.learning.runner import LaloRunner
+
 CONF_DIR = str(Path(__file__).resolve().parents[3] / "conf")
 log = logging.getLogger("lalo.train")
 
+NON_MAIN_RANK_OVERRIDES = ("hydra.output_subdir=null", "hydra/job_logging=none", "hydra.run.dir=.")
+"""Appended to the command line of ranks > 0: Hydra writes no files there (rank 0's run directory is used)."""
+_MULTIRUN_UNDER_TORCHRUN = "lalo-train -m (multirun) cannot run under torchrun: launch one torchrun per configuration"
 
-def resolve_device(name: str) -> str:
+
+def resolve_device(name: str, local_rank: int = 0) -> str:
+    """``auto``: ``cuda:{local_rank}`` if CUDA is available, else ``cpu``; a bare ``cuda``: ``cuda:{local_rank}``."""
     import torch
 
     if name == "auto":
-        return "cuda:0" if torch.cuda.is_available() else "cpu"
+        return f"cuda:{local_rank}" if torch.cuda.is_available() else "cpu"
     if name.startswith("cuda") and not torch.cuda.is_available():
         raise ValueError(f"device={name!r} requested but CUDA is not available")
-    return name
+    return f"cuda:{local_rank}" if name == "cuda" else name
 
 
 def resolve_checkpoint(resume: str) -> str:
@@ -66,52 +83,127 @@ def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
     return train
 
 
+@dataclass
+class TrainResult:
+    """What :func:`run_training` did on this rank."""
+
+    run_dir: str
+    """The run directory (rank 0's, on every rank)."""
+    runner: LaloRunner
+    env: Any
+    dist: DistInfo
+    seed: int
+    """This rank's seed: ``cfg.seed + rank`` (env and torch)."""
+    device: str
+    checkpoint: str | None
+    """The checkpoint resumed from (the same file on every rank), or None."""
+
+
 def train(cfg: DictConfig, run_dir: str) -> str:
+    """Train in this process (alone, or as one rank of a torchrun launch) and return the run directory.
+
+    Under torchrun this joins the process group for the rank's device, trains and leaves the group again; the
+    ``run_dir`` of ranks > 0 is ignored (rank 0's is used).
+    """
+    from lalo.learning.distributed import dist_info_from_env, init_distributed, shutdown_distributed
+
+    info = dist_info_from_env()
+    device = resolve_device(cfg.device, info.local_rank)
+    created = init_distributed(device, info)
+    try:
+        result = run_training(cfg, run_dir, info, device)
+    except BaseException:
+        if created:
+            shutdown_distributed(wait=False)
+        raise
+    if created:
+        shutdown_distributed()
+    return result.run_dir
+
+
+def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> TrainResult:
+    """Build the env and runner, resume if asked, learn, then (rank 0 only) export and write ``summary.json``.
+
+    Expects the process group of a multi-rank launch to be initialised already (:func:`train` does it).
+    """
     import torch
 
     import lalo
+    from lalo.learning.distributed import run_on_main
     from lalo.learning.export import export_policy
     from lalo.learning.runner import LaloRunner
 
-    device = resolve_device(cfg.device)
-    torch.manual_seed(cfg.seed)
+    t0 = time.time()
+    seed = int(cfg.seed) + info.rank  # own env/torch streams per rank; the weights are broadcast from rank 0
+    train_cfg = build_train_cfg(cfg)  # validate before any simulation work
+    run_dir = run_on_main(partial(os.path.abspath, run_dir), info)  # rank 0's directory is authoritative
+    ckpt = run_on_main(lambda: os.path.abspath(resolve_checkpoint(cfg.resume)), info) if cfg.resume else None
+    if info.is_distributed:
+        log.info("rank %d/%d: device %s, seed %d, run dir %s", info.rank, info.world_size, device, seed, run_dir)
+    torch.manual_seed(seed)
     env_cfg = OmegaConf.to_container(cfg.env, resolve=True)
     env_cfg["sim"] = {**env_cfg.get("sim", {}), "num_worlds": int(cfg.num_envs), "device": device}
-    env_cfg["seed"] = int(cfg.seed)
+    env_cfg["seed"] = seed
     env_cfg["reward"] = OmegaConf.to_container(cfg.reward, resolve=True)
     env_cfg["randomization"] = OmegaConf.to_container(cfg.randomization, resolve=True)
-    train_cfg = build_train_cfg(cfg)  # validate before any simulation work
-    os.makedirs(run_dir, exist_ok=True)
-    with open(os.path.join(run_dir, "config.yaml"), "w") as f:
-        f.write(OmegaConf.to_yaml(cfg, resolve=True))
-    t0 = time.time()
+    if info.is_main:
+        os.makedirs(run_dir, exist_ok=True)
+        with open(os.path.join(run_dir, "config.yaml"), "w") as f:
+            f.write(OmegaConf.to_yaml(cfg, resolve=True))
     env = lalo.make_env(env_cfg)
     log.info("env ready: %d worlds on %s in %.1f s", env.num_envs, device, time.time() - t0)
-    runner = LaloRunner(env, train_cfg, log_dir=run_dir, device=device)
-    if cfg.resume:
-        ckpt = resolve_checkpoint(cfg.resume)
+    runner = LaloRunner(env, train_cfg, log_dir=run_dir if info.is_main else None, device=device)
+    if ckpt is not None:
         runner.load(ckpt)
         log.info("resumed from %s at iteration %d", ckpt, runner.current_learning_iteration)
     runner.learn(int(cfg.max_iterations), init_at_random_ep_len=not cfg.resume)
-    if cfg.export:
-        out = export_policy(runner, os.path.join(run_dir, "exported"), metadata=env.metadata())
-        log.info("exported deployable policy to %s", out)
-    with open(os.path.join(run_dir, "summary.json"), "w") as f:
-        json.dump({"iterations": runner.current_learning_iteration + 1, "last_iteration": runner.current_learning_iteration,
-                   "wall_s": time.time() - t0,
-                   "env_steps": int(runner.current_learning_iteration + 1) * env.num_envs * train_cfg["num_steps_per_env"]}, f)
-    return run_dir
+    if info.is_main:
+        if cfg.export:
+            out = export_policy(runner, os.path.join(run_dir, "exported"), metadata=env.metadata())
+            log.info("exported deployable policy to %s", out)
+        iterations = runner.current_learning_iteration + 1
+        with open(os.path.join(run_dir, "summary.json"), "w") as f:
+            json.dump({"iterations": iterations, "last_iteration": runner.current_learning_iteration,
+                       "wall_s": time.time() - t0, "world_size": info.world_size,
+                       "env_steps": iterations * env.num_envs * train_cfg["num_steps_per_env"] * info.world_size}, f)
+    return TrainResult(run_dir=run_dir, runner=runner, env=env, dist=info, seed=seed, device=device, checkpoint=ckpt)
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")
 def _hydra_main(cfg: DictConfig) -> None:
     from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
 
-    train(cfg, HydraConfig.get().runtime.output_dir)
+    from lalo.learning.distributed import dist_info_from_env
+
+    hydra_cfg = HydraConfig.get()
+    info = dist_info_from_env()
+    if info.is_distributed:
+        if hydra_cfg.mode == RunMode.MULTIRUN:
+            raise ValueError(_MULTIRUN_UNDER_TORCHRUN)
+        if not info.is_main:
+            logging.basicConfig(level=logging.INFO, force=True,
+                                format=f"[%(asctime)s][rank {info.rank}][%(name)s][%(levelname)s] - %(message)s")
+    train(cfg, hydra_cfg.runtime.output_dir)
 
 
 def main() -> None:
+    if "WORLD_SIZE" in os.environ:  # torchrun (torch is only imported here for a multi-process launch)
+        _prepare_rank_argv()
     _hydra_main()
+
+
+def _prepare_rank_argv() -> None:
+    """Reject multirun under torchrun; make Hydra write no files on ranks > 0."""
+    from lalo.learning.distributed import dist_info_from_env
+
+    info = dist_info_from_env()
+    if info.is_distributed:
+        args = [a.replace(" ", "") for a in sys.argv[1:]]
+        if any(a in ("-m", "--multirun") or a.lower() == "hydra.mode=multirun" for a in args):
+            raise SystemExit(_MULTIRUN_UNDER_TORCHRUN)
+        if not info.is_main:
+            sys.argv.extend(NON_MAIN_RANK_OVERRIDES)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -27,7 +27,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 from rsl_rl.modules import MLP, EmpiricalNormalization
-from rsl_rl.utils import reduce_gradients_in_buckets, resolve_nn_activation
+from rsl_rl.utils import resolve_nn_activation
 
 __all__ = [
     "EstimatorConfig",
@@ -302,7 +302,11 @@ class HistoryEstimator(nn.Module):
         return torch.cat(self.source(history), dim=-1)
 
     def update(
-        self, history: torch.Tensor, est_target: torch.Tensor, successor: torch.Tensor
+        self,
+        history: torch.Tensor,
+        est_target: torch.Tensor,
+        successor: torch.Tensor,
+        reduce_gradients: Callable[[], None] | None = None,
     ) -> dict[str, torch.Tensor]:
         """One optimiser step on L_est for a mini-batch.
 
@@ -310,6 +314,8 @@ class HistoryEstimator(nn.Module):
             history: Flattened history [B, H·F] ("history" group).
             est_target: Labels [B, 4] = [v_b (3), z_b (1)] of the current state ("est_target" group).
             successor: Privileged observation of the successor state [B, S] ("successor" group).
+            reduce_gradients: Called after the backward pass, before clipping (multi-GPU: averages the gradients
+                over the ranks, see :meth:`lalo.learning.runner.LaloPPO.reduce_estimator_gradients`).
 
         Returns:
             Detached 0-dim tensors (no host sync): ``total``, ``vel``, ``height``, ``swap`` losses and the
@@ -342,8 +348,8 @@ class HistoryEstimator(nn.Module):
 
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        if torch.distributed.is_available() and torch.distributed.is_initialized():
-            reduce_gradients_in_buckets(self.parameters(), torch.distributed.get_world_size(), 25)
+        if reduce_gradients is not None:
+            reduce_gradients()
         nn.utils.clip_grad_norm_(self.parameters(), c.max_grad_norm)
         self.optimizer.step()
 
@@ -360,7 +366,10 @@ class HistoryEstimator(nn.Module):
         }
 
     def update_normalization(self, history: torch.Tensor, successor: torch.Tensor) -> None:
-        """Update the empirical input normalisers (train mode only, like rsl-rl's models)."""
+        """Update the empirical input normalisers (train mode only, like rsl-rl's models).
+
+        With a process group, rsl-rl's :class:`EmpiricalNormalization` pools the statistics over all ranks.
+        """
         if self.cfg.obs_normalization:
             self.source.normalizer.update(history)  # type: ignore[operator]
             self.target.normalizer.update(successor)  # type: ignore[operator]

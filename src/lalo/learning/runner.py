@@ -15,6 +15,10 @@ What is added to :class:`rsl_rl.runners.OnPolicyRunner` / :class:`rsl_rl.algorit
 * :class:`LaloRunner` adds estimator weights/optimiser and the env's ``extra_state`` to checkpoints, writes them
   atomically without overwriting, resumes the iteration count, logs ``Estimator/...`` scalars and exports the
   deployable policy (history → actions).
+* Multi-process training (torchrun, docs/multi_gpu.md): :class:`LaloRunner` joins the process group with NCCL on
+  ``cuda:{LOCAL_RANK}`` or gloo on the CPU (:mod:`lalo.learning.distributed`); :class:`LaloPPO` averages the
+  estimator's gradients over the ranks like rsl-rl does for the actor/critic and broadcasts the estimator from
+  rank 0 with them; only rank 0 writes checkpoints and logs.
 """
 
 from __future__ import annotations
@@ -33,9 +37,10 @@ from rsl_rl.extensions import resolve_rnd_config, resolve_symmetry_config
 from rsl_rl.models import MLPModel
 from rsl_rl.runners import OnPolicyRunner
 from rsl_rl.storage import RolloutStorage
-from rsl_rl.utils import resolve_class, resolve_obs_groups
+from rsl_rl.utils import reduce_gradients_in_buckets, resolve_class, resolve_obs_groups
 from tensordict import TensorDict
 
+from lalo.learning.distributed import dist_info_from_env, init_distributed
 from lalo.learning.estimator import EST_TARGET_DIM, EstimatorConfig, HistoryEstimator
 
 __all__ = [
@@ -203,7 +208,10 @@ class LaloPPO(PPO):
         if self.estimator.cfg.lr_follows_ppo:
             for group in self.estimator.optimizer.param_groups:
                 group["lr"] = self.learning_rate
-        stats = self.estimator.update(obs[HISTORY_GROUP], obs[EST_TARGET_GROUP], obs[SUCCESSOR_GROUP])
+        reduce = self.reduce_estimator_gradients if self.is_multi_gpu else None
+        stats = self.estimator.update(
+            obs[HISTORY_GROUP], obs[EST_TARGET_GROUP], obs[SUCCESSOR_GROUP], reduce_gradients=reduce
+        )
         for key, value in stats.items():
             self._est_sums[key] = self._est_sums[key] + value if key in self._est_sums else value
         self._est_steps += 1
@@ -250,10 +258,16 @@ class LaloPPO(PPO):
             self.estimator.optimizer.load_state_dict(loaded_dict["estimator_optimizer_state_dict"])
         return load_iteration
 
+    # ------------------------------------------------------------------ multi-GPU
     def broadcast_parameters(self) -> None:
+        """Broadcast actor, critic and estimator (weights, prototypes, normalisers) from rank 0."""
         super().broadcast_parameters()
         for tensor in self.estimator.state_dict().values():
             torch.distributed.broadcast(tensor, src=0)
+
+    def reduce_estimator_gradients(self) -> None:
+        """Average the estimator's gradients over the ranks, exactly as :meth:`PPO.reduce_parameters` does."""
+        reduce_gradients_in_buckets(self.estimator.parameters(), self.gpu_world_size, self.grad_reduce_bucket_mb)
 
     # ------------------------------------------------------------------ construction
     @staticmethod
@@ -399,19 +413,46 @@ class LaloRunner(OnPolicyRunner):
         if writer is not None and hasattr(writer, "flush"):
             writer.flush()
 
+    def _configure_multi_gpu(self) -> None:
+        """rsl-rl's multi-GPU setup, with gloo on the CPU and NCCL on ``cuda:{LOCAL_RANK}``; reuses an existing group.
+
+        Raises:
+            DistributedConfigError: bad torchrun variables, or a device that is not ``cpu`` / ``cuda:{LOCAL_RANK}``.
+        """
+        info = dist_info_from_env()
+        self.gpu_world_size, self.gpu_global_rank, self.gpu_local_rank = info.world_size, info.rank, info.local_rank
+        self.is_distributed = info.is_distributed
+        if not info.is_distributed:
+            self.cfg["multi_gpu"] = None
+            return
+        init_distributed(self.device, info)
+        self.cfg["multi_gpu"] = {
+            "global_rank": info.rank,
+            "local_rank": info.local_rank,
+            "world_size": info.world_size,
+        }
+
+    @property
+    def is_main_process(self) -> bool:
+        """True on rank 0 (and in single-process training): the process that writes checkpoints and logs."""
+        return self.gpu_global_rank == 0
+
     def _log_estimator_stats(self, stats: dict[str, float]) -> None:
         # Entries with a "/" in ep_extras are written verbatim by rsl-rl's Logger.log (and printed).
         if self.logger.writer is not None:
             self.logger.ep_extras.append({f"Estimator/{k}": torch.tensor(v) for k, v in stats.items()})
 
     # ------------------------------------------------------------------ checkpoints
-    def save(self, path: str, infos: dict | None = None) -> str:  # type: ignore[override]
-        """Write a checkpoint atomically; never overwrite an existing file.
+    def save(self, path: str, infos: dict | None = None) -> str | None:  # type: ignore[override]
+        """Write a checkpoint atomically; never overwrite an existing file. Only rank 0 writes.
 
         Returns:
             The path written. If ``path`` exists (and was not written by this runner for the same iteration) a
-            free name ``<stem>.<k><ext>`` is used instead, with a warning.
+            free name ``<stem>.<k><ext>`` is used instead, with a warning. ``None`` on ranks other than 0, which
+            write nothing (all ranks hold the same weights).
         """
+        if not self.is_main_process:
+            return None
         it = self.current_learning_iteration
         if self._last_save is not None and self._last_save[:2] == (path, it) and os.path.isfile(self._last_save[2]):
             return self._last_save[2]  # rsl-rl's final save after the loop repeats the last periodic save
@@ -431,7 +472,10 @@ class LaloRunner(OnPolicyRunner):
     def load(
         self, path: str, load_cfg: dict | None = None, strict: bool = True, map_location: str | None = None
     ) -> dict | None:
-        """Load a checkpoint (weights, optimisers, normalisers, iteration, env ``extra_state``)."""
+        """Load a checkpoint (weights, optimisers, normalisers, iteration, env ``extra_state``).
+
+        In multi-process training every rank loads the same file; :meth:`learn` broadcasts rank 0's weights anyway.
+        """
         ckpt = load_checkpoint(path, map_location=map_location if map_location is not None else self.device)
         try:
             load_iteration = self.alg.load(ckpt, load_cfg, strict)
