@@ -3,7 +3,7 @@
 # usage (on the GPU machine, kit installed):
 #   bash experiments/gpu_session.sh <total_seconds> [resume_checkpoint|-] [extra lalo-train overrides]
 # Leaves in $OUT: gpu.txt, bench.json/bench.log, cuda_tests.log, gpu_mem.csv, train.log, the last
-# checkpoint and the TensorBoard events. SKIP_BENCH=1 skips the benchmark (e.g. a resumed run);
+# checkpoint and the TensorBoard events. SKIP_BENCH=1 skips the benchmark (e.g. a resumed run), SKIP_TRAIN=1 the training;
 # EVAL_S=<s> keeps that many seconds at the end for lalo-eval of the last checkpoint ($OUT/eval.tgz).
 set -uo pipefail
 DEADLINE=$(( $(date +%s) + ${1:-500} )); shift || true
@@ -16,7 +16,8 @@ if [ "${SKIP_BENCH:-0}" != 1 ]; then
   python3 -m pytest -q -p no:cacheprovider tests/env/test_step_graph.py tests/env/test_reference.py tests/env/test_rewards.py \
     -k "cuda or graphed or CUDA" 2>&1 | grep -v "^Module" | tail -15 | tee "$OUT/cuda_tests.log"
 fi
-GRAPH=true
+[ "${SKIP_TRAIN:-0}" = 1 ] && exit 0
+GRAPH=${GRAPH:-true}
 grep -q "failed" "$OUT/cuda_tests.log" 2>/dev/null && GRAPH=false && echo "graphed step test failed: training eagerly"
 nvidia-smi --query-gpu=timestamp,memory.used,utilization.gpu --format=csv -l 10 > "$OUT/gpu_mem.csv" 2>/dev/null &
 SMI=$!
