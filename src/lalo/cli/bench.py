@@ -95,13 +95,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.eager_baseline:
         runs.insert(1, (args.num_envs[0], False))
     results = []
+    report = {"date": time.strftime("%Y-%m-%d"), "host": platform.node(), "torch": torch.__version__, "results": results}
     for n, graph_step in runs:
         r = bench(n, args.steps, device, graph_step=graph_step)
         results.append(r)
+        if args.out:  # after every size, so an interrupted run keeps what it measured
+            with open(args.out, "w") as f:
+                json.dump(report, f, indent=2)
         mode = "graphed" if r["graphed_step"] else "eager"
         print(f"N={n:6d} ({mode:7s})  env {r['env_steps_per_s']:12.0f} steps/s  raw physics {r['raw_physics_steps_per_s']:12.0f} steps/s"
               f"  env/raw-bound {100 * r['env_over_raw']:5.1f} %", flush=True)
-    report = {"date": time.strftime("%Y-%m-%d"), "host": platform.node(), "torch": torch.__version__, "results": results}
     text = json.dumps(report, indent=2)
     if args.out:
         with open(args.out, "w") as f:

@@ -98,6 +98,36 @@ def tensor_addresses(root: Any, prefix: str = "env") -> dict[str, int]:
     return out
 
 
+def python_state(root: Any, prefix: str = "env") -> dict[str, Any]:
+    """``{attribute path: value}`` of the plain Python values (numbers, strings, bools, container
+    lengths) held by ``root`` and the lalo objects below it. A replayed graph re-runs kernels, not
+    Python: the captured step functions must leave these unchanged."""
+    out: dict[str, Any] = {}
+    seen: set[int] = set()
+
+    def walk(obj: Any, path: str) -> None:
+        if isinstance(obj, (bool, int, float, str)) or obj is None:
+            out[path] = obj
+            return
+        if id(obj) in seen or isinstance(obj, torch.Tensor):
+            return
+        seen.add(id(obj))
+        if isinstance(obj, dict):
+            out[f"{path}.__len__"] = len(obj)
+            for k, v in obj.items():
+                walk(v, f"{path}[{k}]")
+        elif isinstance(obj, (list, tuple)):
+            out[f"{path}.__len__"] = len(obj)
+            for i, v in enumerate(obj):
+                walk(v, f"{path}[{i}]")
+        elif type(obj).__module__.startswith("lalo") and hasattr(obj, "__dict__"):
+            for k, v in vars(obj).items():
+                walk(v, f"{path}.{k}")
+
+    walk(root, prefix)
+    return out
+
+
 class StepGraphs:
     """The captured ``pre``, ``post`` and ``post_log`` graphs of one env, with their static outputs.
 
