@@ -58,9 +58,13 @@ def bench(num_envs: int, steps: int, device: str, warmup: int = 20, graph_step: 
     for _ in range(warmup):
         env.step(acts.normal_(0.0, 0.5, generator=gen))
     _sync(env.device)
+    done_sum = torch.zeros((), device=env.device)
+    rew_sum = torch.zeros((), device=env.device)
     t = time.perf_counter()
     for _ in range(steps):
-        env.step(acts.normal_(0.0, 0.5, generator=gen))
+        _, rew, dones, _ = env.step(acts.normal_(0.0, 0.5, generator=gen))
+        done_sum += dones.sum()  # sanity statistics (device-side, no sync): graphed and eager runs should agree
+        rew_sum += rew.mean()
     _sync(env.device)
     env_dt = time.perf_counter() - t
     env_rate = steps * num_envs / env_dt
@@ -72,6 +76,7 @@ def bench(num_envs: int, steps: int, device: str, warmup: int = 20, graph_step: 
         "raw_physics_steps_per_s": raw, "raw_env_rate_bound": raw / dec,
         "env_over_raw": env_rate / (raw / dec), "setup_s": setup, "graphed_step": env.graphed,
         "nonfinite_resets": int(env.nonfinite_count), "overflow_resets": int(env.overflow_count),
+        "episodes_ended_per_1k_env_steps": 1000 * float(done_sum) / (steps * num_envs), "mean_step_reward": float(rew_sum) / steps,
     }
     if env.device.type == "cuda":
         out["gpu"] = torch.cuda.get_device_name(env.device)
