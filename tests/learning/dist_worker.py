@@ -18,6 +18,16 @@ import lalo.cli.train as train_cli
 def main() -> None:
     dump_dir = sys.argv.pop(1)
     real_run_training = train_cli.run_training
+    import lalo
+
+    real_make_env = lalo.make_env
+
+    def make_env_with_rank_rho(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        env = real_make_env(*args, **kwargs)
+        env.upper_body.rho.fill_(0.1 * (1 + int(os.environ["RANK"])))  # ranks start apart: 0.1, 0.2
+        return env
+
+    lalo.make_env = make_env_with_rank_rho
 
     def run_and_dump(cfg, run_dir, info, device):  # noqa: ANN001, ANN202 (same signature as run_training)
         result = real_run_training(cfg, run_dir, info, device)
@@ -36,6 +46,7 @@ def main() -> None:
                 "estimator": alg.estimator.state_dict(),
                 "estimator_optimizer": alg.estimator.optimizer.state_dict(),
                 "critic_obs": result.env.get_observations()["critic"].clone(),  # this rank's env stream
+                "rho": float(result.env.upper_body.rho),
             },
             os.path.join(dump_dir, f"rank{info.rank}.pt"),
         )

@@ -103,6 +103,13 @@ def test_policy_and_estimator_identical_on_all_ranks(two_rank_runs, run) -> None
     _assert_same_state(ckpt["actor_state_dict"], r1["actor"], "checkpoint actor")
 
 
+def test_curriculum_is_averaged_over_ranks(two_rank_runs) -> None:
+    """The workers start rank r at rho = 0.1 (r + 1); after each iteration the ranks hold the mean."""
+    r0, r1 = two_rank_runs["fresh"]
+    assert r0["rho"] == pytest.approx(r1["rho"], abs=1e-7)
+    assert r0["rho"] == pytest.approx(0.15, abs=0.05)  # the mean of 0.1 and 0.2 (plus at most a curriculum step)
+
+
 def test_ranks_share_rank0_run_dir_and_only_rank0_writes(two_rank_runs) -> None:
     work, run = two_rank_runs["work"], two_rank_runs["run"]
     r0, r1 = two_rank_runs["fresh"]

@@ -455,6 +455,10 @@ class LaloEnv(VecEnv):
         self._obs = self._wrap(self._observations(self._proprio_now(), self._privileged_frame()))
         return self._obs
 
+    def curriculum_tensors(self) -> list[torch.Tensor]:
+        """Training-time state that data-parallel ranks average (in place) once per iteration: the curriculum ρ."""
+        return [self.upper_body.rho]
+
     def get_state_dict(self) -> dict:
         """Training state saved with checkpoints (the curriculum's rho)."""
         return {"curriculum": self.upper_body.state_dict()}

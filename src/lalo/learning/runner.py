@@ -173,6 +173,8 @@ class LaloPPO(PPO):
         """Mean estimator losses/MSEs of the last :meth:`update`."""
         self.estimator_log_hook: Callable[[dict[str, float]], None] | None = None
         """Called with :attr:`estimator_stats` at the end of :meth:`update` (set by :class:`LaloRunner`)."""
+        self.post_update_hook: Callable[[], None] | None = None
+        """Called at the end of :meth:`update` on every rank (multi-GPU: averages the env's curriculum state)."""
         self._est_sums: dict[str, torch.Tensor] = {}
         self._est_steps = 0
 
@@ -231,6 +233,8 @@ class LaloPPO(PPO):
         self.estimator_stats = dict(zip(keys, means))
         if self.estimator_log_hook is not None:
             self.estimator_log_hook(self.estimator_stats)
+        if self.post_update_hook is not None:
+            self.post_update_hook()
         return loss_dict
 
     # ------------------------------------------------------------------ modes / io
@@ -392,9 +396,18 @@ class LaloRunner(OnPolicyRunner):
         if not isinstance(self.alg, LaloPPO):
             raise TypeError(f"LaloRunner requires a LaloPPO algorithm, got {type(self.alg).__name__}")
         self.alg.estimator_log_hook = self._log_estimator_stats
+        if self.is_distributed and hasattr(env, "curriculum_tensors"):
+            self.alg.post_update_hook = self._average_curriculum
         # True once ``current_learning_iteration`` is the index of a completed (or loaded) iteration.
         self._iteration_completed = False
         self._last_save: tuple[str, int, str] | None = None  # (requested path, iteration, written path)
+
+    def _average_curriculum(self) -> None:
+        """Multi-GPU: every rank's env raises its curriculum (ρ) from its own episodes; once per iteration the
+        ranks replace theirs by the mean over all ranks, so they train on one curriculum."""
+        for t in self.env.curriculum_tensors():  # type: ignore[attr-defined]
+            torch.distributed.all_reduce(t, op=torch.distributed.ReduceOp.SUM)
+            t.div_(self.gpu_world_size)
 
     @property
     def estimator(self) -> HistoryEstimator:
