@@ -422,7 +422,7 @@ def test_total_is_sum_of_weighted_terms(scale_by_dt: bool) -> None:
     scale = DT if scale_by_dt else 1.0
     expected = sum(w * scale * REGISTRY[k](s) for k, w in TABLE_II.items())
     assert torch.allclose(total, expected, rtol=1e-5, atol=1e-6)
-    assert torch.allclose(total, sum(terms.values()), rtol=1e-6, atol=1e-7)
+    assert torch.allclose(total, sum(terms.values()), rtol=1e-5, atol=1e-5)  # up to float32 summation order
     for k, w in TABLE_II.items():
         assert torch.allclose(terms[k], w * scale * REGISTRY[k](s))
         assert mgr.weights[k] == pytest.approx(w * scale)

@@ -118,7 +118,7 @@ class LaloEnv(VecEnv):
         self.q_target = self.default_pos.expand(n, -1).clone()
         self.termination_reason = torch.zeros(n, dtype=torch.long, device=dev)  # of the last step, see RUNNING..
         self.extras: dict[str, Any] = {"log": {}}
-        self._ep_log: dict[str, torch.Tensor] = {}
+        self._ep_held: torch.Tensor | None = None  # [n_terms] latest finished-episode means (per second)
         self._step_count = 0
         self._steps_since_rho = 0
         self._action_in = z(n, 12, **f32)          # step()'s input, a fixed address for the graphs
@@ -416,11 +416,16 @@ class LaloEnv(VecEnv):
         finished = dones.float().sum()
         lengths = (self.episode_length_buf.float() * dones.float()).sum() / finished.clamp(min=1)
         any_done = finished > 0
-        for k, v in self.rewards.reset_episode_sums(dones).items():
-            # hold the latest finished-episode mean so steps without a finished episode don't log zeros
-            held = self._ep_log.setdefault(k, torch.zeros((), device=self.device))
-            held.copy_(torch.where(any_done, v / self.cfg.terminations.episode_length_s, held))
-            out[f"Episode_Reward/{k}"] = held.clone()
+        sums = self.rewards.reset_episode_sums(dones)
+        if sums:
+            # hold the latest finished-episode means so steps without a finished episode don't log zeros
+            means = torch.stack(list(sums.values())) / self.cfg.terminations.episode_length_s
+            if self._ep_held is None or self._ep_held.shape != means.shape:
+                self._ep_held = torch.zeros_like(means)
+            self._ep_held.copy_(torch.where(any_done, means, self._ep_held))
+            snapshot = self._ep_held.clone()
+            for i, k in enumerate(sums):
+                out[f"Episode_Reward/{k}"] = snapshot[i]
         # curriculum: lin-vel tracking per step of finished episodes vs its maximum (weight * dt)
         if self._rho_update_on:
             w = self.rewards.weights["lin_vel_tracking"]

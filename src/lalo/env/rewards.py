@@ -492,7 +492,8 @@ class RewardManager:
                 self._disabled.append(str(name))
             else:
                 self._terms.append(term)
-        self._sums: dict[str, Tensor] = {}
+        self._sums: dict[str, Tensor] = {}  # name -> column view of _sum_table
+        self._sum_table: Tensor | None = None  # [N, n_terms] episode sums, one tensor (few kernels per step)
 
     @classmethod
     def from_config(cls, cfg: Mapping[str, Any], dt: float) -> RewardManager:
@@ -574,34 +575,32 @@ class RewardManager:
         """Weighted reward for one policy step.
 
         Returns ``(total [N], {name: weighted term [N]})`` with
-        ``total = sum(terms.values())``, each term = applied weight * r_i. No host sync and no
+        ``total = sum(terms.values())`` (up to float32 summation order), each term = applied weight * r_i. No host sync and no
         value checks (see :func:`nonfinite_mask`). With ``accumulate`` the weighted terms are
         added to the per-env episode sums (non-finite entries are added as 0 so one blown-up
         world cannot turn the logged means into NaN).
         """
-        total = torch.zeros(state.num_envs, dtype=state.base_lin_vel.dtype, device=state.device)
-        terms: dict[str, Tensor] = {}
-        for t in self._terms:
-            value = t.fn(state, **t.params) * t.scale
-            terms[t.name] = value
-            total = total + value
+        if not self._terms:
+            return torch.zeros(state.num_envs, dtype=state.base_lin_vel.dtype, device=state.device), {}
+        values = torch.stack([t.fn(state, **t.params) * t.scale for t in self._terms], dim=1)  # [N, T]
+        terms = {t.name: values[:, i] for i, t in enumerate(self._terms)}
         if accumulate:
-            self._accumulate(terms)
-        return total, terms
+            self._accumulate(values)
+        return values.sum(dim=1), terms
 
     nonfinite_mask = staticmethod(nonfinite_mask)
 
     # --------------------------------------------------------------------------------------
     # episode sums (for logging)
     # --------------------------------------------------------------------------------------
-    def _accumulate(self, terms: Mapping[str, Tensor]) -> None:
-        for name, value in terms.items():
-            finite = torch.where(torch.isfinite(value), value, torch.zeros_like(value))
-            acc = self._sums.get(name)
-            if acc is None or acc.shape != value.shape or acc.device != value.device:
-                self._sums[name] = finite.clone()
-            else:
-                acc.add_(finite)
+    def _accumulate(self, values: Tensor) -> None:
+        finite = torch.nan_to_num(values, nan=0.0, posinf=0.0, neginf=0.0)
+        table = self._sum_table
+        if table is None or table.shape != values.shape or table.device != values.device or table.dtype != values.dtype:
+            self._sum_table = table = finite.clone()
+            self._sums = {t.name: table[:, i] for i, t in enumerate(self._terms)}
+        else:
+            table.add_(finite)
 
     @property
     def episode_sums(self) -> dict[str, Tensor]:
@@ -618,14 +617,15 @@ class RewardManager:
     def episode_means(self, envs: Tensor | None = None) -> dict[str, Tensor]:
         """Mean episode sum per term over the selected envs (bool mask [N] or env ids), as
         0-d tensors (no host sync); 0 where none is selected. ``None`` = all envs."""
-        out: dict[str, Tensor] = {}
-        for name, acc in self._sums.items():
-            if envs is None:
-                out[name] = acc.mean()
-            else:
-                m = self._as_mask(envs, acc).to(acc.dtype)
-                out[name] = (acc * m).sum() / m.sum().clamp(min=1.0)
-        return out
+        table = self._sum_table
+        if table is None:
+            return {}
+        if envs is None:
+            means = table.mean(dim=0)
+        else:
+            m = self._as_mask(envs, table).to(table.dtype)
+            means = (table * m[:, None]).sum(dim=0) / m.sum().clamp(min=1.0)
+        return {name: means[i] for i, name in enumerate(self._sums)}
 
     def reset_episode_sums(self, envs: Tensor | None = None) -> dict[str, Tensor]:
         """Zero the episode sums of the selected envs (bool mask or ids; ``None`` = all) and
@@ -640,11 +640,13 @@ class RewardManager:
 
     def zero_episode_sums(self, envs: Tensor | None = None) -> None:
         """Zero the episode sums of the selected envs without computing their means."""
-        for acc in self._sums.values():
-            if envs is None:
-                acc.zero_()
-            else:
-                acc.masked_fill_(self._as_mask(envs, acc), 0.0)
+        table = self._sum_table
+        if table is None:
+            return
+        if envs is None:
+            table.zero_()
+        else:
+            table.masked_fill_(self._as_mask(envs, table)[:, None], 0.0)
 
     def __repr__(self) -> str:
         lines = [f"RewardManager(dt={self.dt}, scale_by_dt={self.scale_by_dt})"]
