@@ -150,6 +150,8 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
         os.makedirs(run_dir, exist_ok=True)
         with open(os.path.join(run_dir, "config.yaml"), "w") as f:
             f.write(OmegaConf.to_yaml(cfg, resolve=True))
+        with open(os.path.join(run_dir, "launch.json"), "w") as f:  # how many ranks share the env steps
+            json.dump({"world_size": info.world_size, "device": device, "torch": torch.__version__}, f)
     env = lalo.make_env(env_cfg)
     log.info("env ready: %d worlds on %s in %.1f s", env.num_envs, device, time.time() - t0)
     runner = LaloRunner(env, train_cfg, log_dir=run_dir if info.is_main else None, device=device)

@@ -95,8 +95,8 @@ def _plt():
 def read_training_curves(run_dir: str | os.PathLike, config: Any = None,
                          tags: Sequence[str] = CURVE_TAGS) -> dict[str, Any]:
     """Scalars ``tags`` of a run's TensorBoard event files (all files in the directory, merged by step, the
-    latest write of a step wins). ``env_steps = (iteration + 1) * num_envs * num_steps_per_env`` when the
-    run's config is known."""
+    latest write of a step wins). ``env_steps = (iteration + 1) * num_envs * num_steps_per_env * world_size``
+    when the run's config is known (``world_size`` from the run's ``launch.json``, 1 without it)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     run_dir = Path(run_dir)
@@ -107,6 +107,11 @@ def read_training_curves(run_dir: str | os.PathLike, config: Any = None,
             per_iter = int(config.num_envs) * int(config.agent.num_steps_per_env)
         except Exception:  # noqa: BLE001 - config without those keys
             per_iter = None
+        launch = run_dir / "launch.json"
+        if per_iter and launch.is_file():
+            import json
+
+            per_iter *= int(json.loads(launch.read_text()).get("world_size", 1))
     out: dict[str, Any] = {"run_dir": str(run_dir), "event_files": len(files), "env_steps_per_iteration": per_iter,
                            "tags": {}}
     if not files:
