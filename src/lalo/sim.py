@@ -111,7 +111,7 @@ class Simulator:
         self.generation = 0  # bumped when model arrays may have been rebound (graphs must be re-captured)
         # Warp launches on torch's current stream, so torch ops on the zero-copy views are ordered with physics
         self._stream = wp.stream_from_torch(torch.cuda.current_stream(self.device)) if self.wp_device.is_cuda else None
-        self._sensor_slices = {mjm.sensor(i).name: slice(mjm.sensor_adr[i], mjm.sensor_adr[i] + mjm.sensor_dim[i]) for i in range(mjm.nsensor)}
+        self._sensor_slices = {mjm.sensor(i).name: slice(int(mjm.sensor_adr[i]), int(mjm.sensor_adr[i] + mjm.sensor_dim[i])) for i in range(mjm.nsensor)}
 
     # -- model fields ---------------------------------------------------------------------
     def model_field(self, name: str) -> torch.Tensor:
