@@ -180,3 +180,22 @@ def test_overflow_is_counted_once_and_cleared_by_the_reset(env):
     assert dones[0] and int(env.overflow_count) == before + 1 and rew[0] == 0
     _, _, dones, _ = env.step(torch.zeros(N, 12))
     assert int(env.overflow_count) == before + 1, "overflow bits must be cleared on reset"
+
+
+def test_critic_frame_of_a_fresh_reset_is_the_reset_pose():
+    """Right after a reset the sensors still hold the pre-reset state: the critic/estimator frame
+    must give the reset pose's height (the commanded z_b*) and no foot contact instead."""
+    env = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"}, terminations={"episode_length_s": 0.05})
+    h = POLICY_DIM + 3  # critic layout: policy frame, base lin vel (3), base height, contacts (2), forces (2)
+    for _ in range(3):
+        env.step(torch.zeros(4, 12))
+    obs = env.get_observations()
+    assert (obs["critic"][:, h + 1:h + 5] > 0).any(), "feet should be loaded while standing"
+    for _ in range(2):
+        obs, _, dones, _ = env.step(torch.zeros(4, 12))  # step 5 times out every world
+    assert dones.all()
+    critic = obs["critic"]
+    torch.testing.assert_close(critic[:, h], env.commands.command[:, 3], atol=1e-5, rtol=0)
+    assert torch.all(critic[:, h + 1:h + 5] == 0)
+    # the estimator's label of the frame is the same (est_target = [v_b, z_b])
+    torch.testing.assert_close(obs["est_target"][:, 3], env.commands.command[:, 3], atol=1e-5, rtol=0)

@@ -49,6 +49,7 @@ class LaloEnv(VecEnv):
 
     RUNNING, TIME_OUT, FALL, NUMERICAL = 0, 1, 2, 3  # values of ``termination_reason``
     LOG_INTERVAL_STEPS = 4  # extras["log"] is filled every 4th policy step (fewer kernels per step)
+    RESET_CLEARANCE = 0.003  # m: the soles start this far above the floor after a reset
     GRAPH_WARMUP_STEPS = 8  # eager steps before the step graphs are captured (lazy buffers, caches)
 
     def __init__(self, cfg: EnvConfig):
@@ -134,7 +135,8 @@ class LaloEnv(VecEnv):
         self.randomizer.startup()
         all_envs = torch.ones(n, dtype=torch.bool, device=dev)
         self._reset(all_envs)
-        self._obs = self._wrap(self._observations(self._proprio_now(), self._privileged_frame()))
+        all_reset = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        self._obs = self._wrap(self._observations(self._proprio_now(), self._privileged_frame(fresh_reset=all_reset)))
 
     # ------------------------------------------------------------------ state helpers ----
     @property
@@ -255,7 +257,7 @@ class LaloEnv(VecEnv):
         # reset finished worlds, advance commands / randomization
         self._reset(dones, resample=dones | self.commands.tick())  # one command draw for resets and due timers
         self.randomizer.step(self.episode_length_buf)
-        obs = self._observations(self.proprio.read(self.randomizer.obs_delay), self._privileged_frame(), successor)
+        obs = self._observations(self.proprio.read(self.randomizer.obs_delay), self._privileged_frame(fresh_reset=dones), successor)
         return obs, reward, dones, time_outs, log_
 
     def _finish_step(self, obs: dict, reward: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor,
@@ -349,13 +351,21 @@ class LaloEnv(VecEnv):
         phase = torch.stack([torch.sin(phi), torch.cos(phi)], dim=1)
         return torch.cat([phase, grav, ang, qj, vj, self.commands.command, self.actions], dim=1)
 
-    def _privileged_frame(self, state: RewardState | None = None) -> torch.Tensor:
-        """Noise-free, latency-free frame + true base velocity/height + contacts + randomization parameters."""
+    def _privileged_frame(self, state: RewardState | None = None, fresh_reset: torch.Tensor | None = None) -> torch.Tensor:
+        """Noise-free, latency-free frame + true base velocity/height + contacts + randomization parameters.
+
+        ``fresh_reset`` (bool [N]): worlds reset since the last physics step. Their sensor data is still
+        that of the pre-reset state, so their height and contacts are those of the reset pose instead:
+        soles ``RESET_CLEARANCE`` above the floor (height = pelvis z - clearance), no contact."""
         sim = self.sim
         clean = self._policy_frame(self._proprio_now(), noisy=False)
         lin_vel = quat_rotate_inverse(self.base_quat, sim.qvel[:, 0:3])
         height = self._base_height(self._sensor_stack(self._foot_pos_s)).unsqueeze(1)
         force = -self._sensor_stack(self._foot_force_s)
+        if fresh_reset is not None:
+            m = fresh_reset.view(-1, 1)
+            height = torch.where(m, sim.qpos[:, 2:3] - self.RESET_CLEARANCE, height)
+            force = torch.where(m.unsqueeze(2), torch.zeros_like(force), force)
         contact = (force[:, :, 2] > 5.0).float()
         return torch.cat([clean, lin_vel, height, contact, force[:, :, 2] / 500.0, self.randomizer.privileged(),
                           self.upper_body.rho.expand(self.num_envs, 1)], dim=1)
@@ -386,7 +396,7 @@ class LaloEnv(VecEnv):
         joints = self.default_pos.expand(n, -1).clone()
         joints[:, self.leg_ids] = self.offsets(height)
         qpos[:, self._qadr] = joints
-        qpos[:, 2] = height + 0.003  # q_off(z) puts the soles z below the pelvis
+        qpos[:, 2] = height + self.RESET_CLEARANCE  # q_off(z) puts the soles z below the pelvis
         yaw = (2 * torch.rand(n, device=self.device, generator=self.gen) - 1) * torch.pi
         qpos[:, 3] = torch.cos(yaw / 2)
         qpos[:, 4:6] = 0
@@ -457,7 +467,8 @@ class LaloEnv(VecEnv):
 
     def reset(self) -> TensorDict:
         self._reset(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
-        self._obs = self._wrap(self._observations(self._proprio_now(), self._privileged_frame()))
+        all_reset = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        self._obs = self._wrap(self._observations(self._proprio_now(), self._privileged_frame(fresh_reset=all_reset)))
         return self._obs
 
     def curriculum_tensors(self) -> list[torch.Tensor]:
