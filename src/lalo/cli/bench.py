@@ -110,11 +110,7 @@ def main(argv: list[str] | None = None) -> int:
         mode = "graphed" if r["graphed_step"] else "eager"
         print(f"N={n:6d} ({mode:7s})  env {r['env_steps_per_s']:12.0f} steps/s  raw physics {r['raw_physics_steps_per_s']:12.0f} steps/s"
               f"  env/raw-bound {100 * r['env_over_raw']:5.1f} %", flush=True)
-    text = json.dumps(report, indent=2)
-    if args.out:
-        with open(args.out, "w") as f:
-            f.write(text)
-    print(text)
+    print(json.dumps(report, indent=2))
     return 0
 
 

@@ -119,7 +119,7 @@ class LaloEnv(VecEnv):
         self.q_target = self.default_pos.expand(n, -1).clone()
         self.termination_reason = torch.zeros(n, dtype=torch.long, device=dev)  # of the last step, see RUNNING..
         self.extras: dict[str, Any] = {"log": {}}
-        self._ep_held: torch.Tensor | None = None  # [n_terms] latest finished-episode means (per second)
+        self._ep_held = torch.zeros(len(self.rewards.weights), **f32)  # latest finished-episode means per term (per second)
         self._step_count = 0
         self._steps_since_rho = 0
         self._action_in = z(n, 12, **f32)          # step()'s input, a fixed address for the graphs
@@ -135,8 +135,7 @@ class LaloEnv(VecEnv):
         self.randomizer.startup()
         all_envs = torch.ones(n, dtype=torch.bool, device=dev)
         self._reset(all_envs)
-        all_reset = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
-        self._obs = self._wrap(self._observations(self._proprio_now(), self._privileged_frame(fresh_reset=all_reset)))
+        self._obs = self._wrap(self._observations(self._proprio_now(), self._privileged_frame(fresh_reset=all_envs)))
 
     # ------------------------------------------------------------------ state helpers ----
     @property
@@ -181,6 +180,11 @@ class LaloEnv(VecEnv):
             return self.offsets(height)
         return self._default_legs
 
+    @property
+    def _leg_nominal(self) -> torch.Tensor:
+        """This step's q_off: ``_q_stand`` = IK(z_b*) in the paper's method, the default pose in the fixed variants."""
+        return self._q_stand if self.cfg.actions.offset == "ik" else self._default_legs
+
     def _proprio_now(self) -> torch.Tensor:
         return torch.cat([self.base_quat, self.sim.qvel[:, 3:6], self.joint_pos, self.joint_vel], dim=1)
 
@@ -212,9 +216,8 @@ class LaloEnv(VecEnv):
         self.actions.copy_(a)
         # targets: legs = offset + residual, upper body = curriculum / external targets
         self._q_stand.copy_(self.offsets(self.commands.command[:, 3]))  # q_off(z_b*): one evaluation per step
-        leg_nominal = self._q_stand if cfg.actions.offset == "ik" else self._default_legs
         q = self.q_target
-        q[:, self.leg_ids] = leg_nominal + cfg.actions.scale * a
+        q[:, self.leg_ids] = self._leg_nominal + cfg.actions.scale * a
         q[:, self.upper_ids] = self.upper_body.step()
         self.action_delay.push(q + self.randomizer.joint_pos_offset)
         self.sim.ctrl_substeps.copy_(self.action_delay.substep_targets(self.randomizer.action_delay))
@@ -227,10 +230,8 @@ class LaloEnv(VecEnv):
         self.proprio.push(torch.cat([sim.qpos_substeps[:, :, 3:7], sim.qvel_substeps[:, :, 3:6],
                                      sim.qpos_substeps[:, :, self._qadr], sim.qvel_substeps[:, :, self._vadr]], dim=2))
         # rewards and terminations on the post-physics state
-        q_stand = self._q_stand
-        leg_nominal = q_stand if cfg.actions.offset == "ik" else self._default_legs
         ref = self.reference.update(self.commands.command, 1, self.commands.standing)
-        state = self._reward_state(ref, leg_nominal, q_stand)
+        state = self._reward_state(ref, self._leg_nominal, self._q_stand)
         reward, _ = self.rewards.compute(state)
         bad = ~torch.isfinite(sim.qpos).all(1) | ~torch.isfinite(sim.qvel).all(1) | (sim.qvel.abs() > 1e3).any(1)
         overflow = (sim.overflow & FATAL_OVERFLOW) != 0  # dropped contacts/rows: counted, reset
@@ -426,15 +427,12 @@ class LaloEnv(VecEnv):
         finished = dones.float().sum()
         lengths = (self.episode_length_buf.float() * dones.float()).sum() / finished.clamp(min=1)
         any_done = finished > 0
-        sums = self.rewards.reset_episode_sums(dones)
-        if sums:
+        sums = self.rewards.reset_episode_sum_means(dones)  # [n_terms], None before the first compute
+        if sums is not None:
             # hold the latest finished-episode means so steps without a finished episode don't log zeros
-            means = torch.stack(list(sums.values())) / self.cfg.terminations.episode_length_s
-            if self._ep_held is None or self._ep_held.shape != means.shape:
-                self._ep_held = torch.zeros_like(means)
-            self._ep_held.copy_(torch.where(any_done, means, self._ep_held))
+            self._ep_held.copy_(torch.where(any_done, sums / self.cfg.terminations.episode_length_s, self._ep_held))
             snapshot = self._ep_held.clone()
-            for i, k in enumerate(sums):
+            for i, k in enumerate(self.rewards.weights):
                 out[f"Episode_Reward/{k}"] = snapshot[i]
         # curriculum: lin-vel tracking per step of finished episodes vs its maximum (weight * dt)
         if self._rho_update_on:
@@ -466,9 +464,9 @@ class LaloEnv(VecEnv):
         self.commands.set(command, envs)
 
     def reset(self) -> TensorDict:
-        self._reset(torch.ones(self.num_envs, dtype=torch.bool, device=self.device))
-        all_reset = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
-        self._obs = self._wrap(self._observations(self._proprio_now(), self._privileged_frame(fresh_reset=all_reset)))
+        all_envs = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
+        self._reset(all_envs)
+        self._obs = self._wrap(self._observations(self._proprio_now(), self._privileged_frame(fresh_reset=all_envs)))
         return self._obs
 
     def curriculum_tensors(self) -> list[torch.Tensor]:

@@ -617,15 +617,17 @@ class RewardManager:
     def episode_means(self, envs: Tensor | None = None) -> dict[str, Tensor]:
         """Mean episode sum per term over the selected envs (bool mask [N] or env ids), as
         0-d tensors (no host sync); 0 where none is selected. ``None`` = all envs."""
+        means = self._mean_table(envs)
+        return {} if means is None else {name: means[i] for i, name in enumerate(self._sums)}
+
+    def _mean_table(self, envs: Tensor | None) -> Tensor | None:
         table = self._sum_table
         if table is None:
-            return {}
+            return None
         if envs is None:
-            means = table.mean(dim=0)
-        else:
-            m = self._as_mask(envs, table).to(table.dtype)
-            means = (table * m[:, None]).sum(dim=0) / m.sum().clamp(min=1.0)
-        return {name: means[i] for i, name in enumerate(self._sums)}
+            return table.mean(dim=0)
+        m = self._as_mask(envs, table).to(table.dtype)
+        return (table * m[:, None]).sum(dim=0) / m.sum().clamp(min=1.0)
 
     def reset_episode_sums(self, envs: Tensor | None = None) -> dict[str, Tensor]:
         """Zero the episode sums of the selected envs (bool mask or ids; ``None`` = all) and
@@ -635,6 +637,13 @@ class RewardManager:
         v in mgr.reset_episode_sums(done).items()})``.
         """
         means = self.episode_means(envs)
+        self.zero_episode_sums(envs)
+        return means
+
+    def reset_episode_sum_means(self, envs: Tensor | None = None) -> Tensor | None:
+        """As :meth:`reset_episode_sums`, as one tensor [n_terms] in the order of :attr:`weights`
+        (``None`` before the first :meth:`compute`)."""
+        means = self._mean_table(envs)
         self.zero_episode_sums(envs)
         return means
 

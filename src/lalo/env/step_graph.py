@@ -1,7 +1,7 @@
 """CUDA graphs of the torch side of ``LaloEnv.step`` and the contract that makes them valid.
 
 MuJoCo Warp's physics is already one CUDA graph per policy step (``Simulator.step``). What is
-left of a step is ~1.5k small torch kernels (actions, rewards, terminations, resets, observations)
+left of a step is ~1k small torch kernels (actions, rewards, terminations, resets, observations)
 whose launch cost, not their work, dominates at thousands of worlds. :class:`StepGraphs` captures
 
     pre   : actions -> joint targets -> latency buffers -> ``sim.ctrl_substeps``
@@ -72,19 +72,16 @@ def _targets_host(func, args, kwargs) -> bool:
     return dev is not None and torch.device(dev).type == "cpu" and src.device.type != "cpu"
 
 
-def tensor_addresses(root: Any, prefix: str = "env") -> dict[str, int]:
-    """``{attribute path: data_ptr}`` of every tensor held by ``root`` and the lalo objects below
-    it. A captured graph reads and writes fixed addresses: two snapshots around a step must agree."""
-    out: dict[str, int] = {}
+def _walk(root: Any, prefix: str, visit: Callable[[Any, str], bool]) -> None:
+    """Depth-first over ``root``, its dicts/lists/tuples and the lalo objects below it (each object
+    once). ``visit(obj, path)`` sees every value first; returning True stops the descent there."""
     seen: set[int] = set()
 
     def walk(obj: Any, path: str) -> None:
-        if id(obj) in seen:
+        if visit(obj, path) or id(obj) in seen:
             return
         seen.add(id(obj))
-        if isinstance(obj, torch.Tensor):
-            out[path] = obj.data_ptr()
-        elif isinstance(obj, dict):
+        if isinstance(obj, dict):
             for k, v in obj.items():
                 walk(v, f"{path}[{k}]")
         elif isinstance(obj, (list, tuple)):
@@ -95,6 +92,20 @@ def tensor_addresses(root: Any, prefix: str = "env") -> dict[str, int]:
                 walk(v, f"{path}.{k}")
 
     walk(root, prefix)
+
+
+def tensor_addresses(root: Any, prefix: str = "env") -> dict[str, int]:
+    """``{attribute path: data_ptr}`` of every tensor held by ``root`` and the lalo objects below
+    it. A captured graph reads and writes fixed addresses: two snapshots around a step must agree."""
+    out: dict[str, int] = {}
+
+    def visit(obj: Any, path: str) -> bool:
+        if isinstance(obj, torch.Tensor):
+            out[path] = obj.data_ptr()
+            return True
+        return False
+
+    _walk(root, prefix, visit)
     return out
 
 
@@ -103,28 +114,16 @@ def python_state(root: Any, prefix: str = "env") -> dict[str, Any]:
     lengths) held by ``root`` and the lalo objects below it. A replayed graph re-runs kernels, not
     Python: the captured step functions must leave these unchanged."""
     out: dict[str, Any] = {}
-    seen: set[int] = set()
 
-    def walk(obj: Any, path: str) -> None:
+    def visit(obj: Any, path: str) -> bool:
         if isinstance(obj, (bool, int, float, str)) or obj is None:
             out[path] = obj
-            return
-        if id(obj) in seen or isinstance(obj, torch.Tensor):
-            return
-        seen.add(id(obj))
-        if isinstance(obj, dict):
+            return True
+        if isinstance(obj, (dict, list, tuple)):
             out[f"{path}.__len__"] = len(obj)
-            for k, v in obj.items():
-                walk(v, f"{path}[{k}]")
-        elif isinstance(obj, (list, tuple)):
-            out[f"{path}.__len__"] = len(obj)
-            for i, v in enumerate(obj):
-                walk(v, f"{path}[{i}]")
-        elif type(obj).__module__.startswith("lalo") and hasattr(obj, "__dict__"):
-            for k, v in vars(obj).items():
-                walk(v, f"{path}.{k}")
+        return isinstance(obj, torch.Tensor)
 
-    walk(root, prefix)
+    _walk(root, prefix, visit)
     return out
 
 
@@ -141,23 +140,18 @@ class StepGraphs:
         self.post: dict[bool, torch.cuda.CUDAGraph] = {}
         self.outputs: dict[bool, Any] = {}
 
-    def _graph(self) -> torch.cuda.CUDAGraph:
+    def _capture(self, fn: Callable[[], Any]) -> tuple[torch.cuda.CUDAGraph, Any]:
+        torch.cuda.synchronize()
         g = torch.cuda.CUDAGraph()
         for gen in self._gens:
             g.register_generator_state(gen)
-        return g
+        with torch.cuda.graph(g, capture_error_mode="thread_local"), forbid_host_sync():
+            out = fn()
+        return g, out
 
     def capture_pre(self) -> None:
-        torch.cuda.synchronize()
-        g = self._graph()
-        with torch.cuda.graph(g, capture_error_mode="thread_local"), forbid_host_sync():
-            self._fns[0]()
-        self.pre = g
+        self.pre, _ = self._capture(self._fns[0])
 
     def capture_post(self) -> None:
-        torch.cuda.synchronize()
         for with_log in (False, True):
-            g = self._graph()
-            with torch.cuda.graph(g, capture_error_mode="thread_local"), forbid_host_sync():
-                self.outputs[with_log] = self._fns[1](with_log)
-            self.post[with_log] = g
+            self.post[with_log], self.outputs[with_log] = self._capture(lambda: self._fns[1](with_log))
