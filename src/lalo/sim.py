@@ -109,8 +109,7 @@ class Simulator:
         self.qpos0 = torch.tensor(mjd.qpos, dtype=torch.float32, device=self.device)
         self._graph = None
         self.generation = 0  # bumped when model arrays may have been rebound (graphs must be re-captured)
-        # Warp launches on torch's current stream, so torch ops on the zero-copy views are ordered with physics
-        self._stream = wp.stream_from_torch(torch.cuda.current_stream(self.device)) if self.wp_device.is_cuda else None
+        self._stream = _physics_stream(self.device, self.wp_device) if self.wp_device.is_cuda else None
         self._sensor_slices = {mjm.sensor(i).name: slice(int(mjm.sensor_adr[i]), int(mjm.sensor_adr[i] + mjm.sensor_dim[i])) for i in range(mjm.nsensor)}
 
     # -- model fields ---------------------------------------------------------------------
@@ -167,7 +166,8 @@ class Simulator:
                 with wp.ScopedCapture() as cap:
                     self._substeps()
             except Exception as exc:  # a capture failure must not stop training: run eagerly, loudly
-                log.warning("CUDA graph capture failed (%s: %s); stepping without a graph", type(exc).__name__, exc)
+                log.warning("CUDA graph capture failed (%s: %s); stepping without a graph", type(exc).__name__, exc,
+                            exc_info=True)
                 self.cfg.use_graph = False
                 return
             self._graph = cap.graph
@@ -196,3 +196,16 @@ class Simulator:
         qacc.copy_(torch.where(m, torch.zeros_like(qacc), qacc))
         # overflow bits are sticky until mjw.reset_data: clear them for the reset worlds
         self.overflow.copy_(torch.where(mask, torch.zeros_like(self.overflow), self.overflow))
+
+
+def _physics_stream(device: torch.device, wp_device) -> "wp.Stream":
+    """The CUDA stream physics runs on, ordered with torch's work on the zero-copy views.
+
+    torch's default stream is CUDA's legacy NULL stream, on which a graph cannot be captured.
+    Warp's own device stream is a *blocking* stream: CUDA orders it with the legacy stream both
+    ways, so torch ops before and after a physics step see its results without any sync. Where
+    torch runs on a stream of its own (``torch.cuda.stream(s)``), physics shares that stream."""
+    current = torch.cuda.current_stream(device)
+    if current.cuda_stream == 0:
+        return wp.get_stream(wp_device)
+    return wp.stream_from_torch(current)

@@ -12,6 +12,7 @@ def test_forbid_host_sync_catches_each_kind_of_sync():
     cases = [
         lambda: x.sum().item(), lambda: bool(x.any()), lambda: float(x.sum()), lambda: x[x > 0],
         lambda: x.nonzero(), lambda: torch.tensor([1.0, 2.0]), lambda: x.tolist(),
+        lambda: x[[0, 2]], lambda: x.view(2, 2)[:, [1]], lambda: x.new_tensor([1.0]),
     ]
     for case in cases:
         with forbid_host_sync(), pytest.raises(HostSyncError):

@@ -105,7 +105,8 @@ class LaloEnv(VecEnv):
         unknown = [s for s in cfg.terminations.contact_sensors if s not in self._undesired_s]
         if unknown:
             raise ValueError(f"terminations.contact_sensors: unknown sensor(s) {unknown}; known: {self._undesired_s}")
-        self._term_contact_idx = [self._undesired_s.index(s) for s in cfg.terminations.contact_sensors]
+        self._term_contact_idx = torch.tensor([self._undesired_s.index(s) for s in cfg.terminations.contact_sensors],
+                                              dtype=torch.long, device=dev)
         # buffers
         z = torch.zeros
         self.actions = z(n, 12, **f32)
@@ -239,7 +240,7 @@ class LaloEnv(VecEnv):
         self.overflow_count += overflow.sum()
         reward = torch.where(bad | overflow | ~torch.isfinite(reward), torch.zeros_like(reward), reward)
         fell = (state.base_height < cfg.terminations.min_base_height) | (state.projected_gravity[:, :2].norm(dim=1) > cfg.terminations.max_tilt)
-        if self._term_contact_idx:
+        if self._term_contact_idx.numel():
             contacts = self._sensor_stack(self._undesired_s)[:, self._term_contact_idx, 0]
             fell |= (contacts > 0).any(1)
         terminated = fell | bad | overflow
@@ -290,7 +291,8 @@ class LaloEnv(VecEnv):
             graphs.capture_pre()
             graphs.capture_post()
         except Exception as exc:  # never stop training over it: step eagerly, loudly
-            log.warning("CUDA graph capture of LaloEnv.step failed (%s: %s); stepping eagerly", type(exc).__name__, exc)
+            log.warning("CUDA graph capture of LaloEnv.step failed (%s: %s); stepping eagerly", type(exc).__name__, exc,
+                        exc_info=True)
             self._graph_wanted = False
             self._graphs = None
             torch.cuda.synchronize(self.device)

@@ -32,7 +32,7 @@ _SYNCING = {
     torch.Tensor.nonzero, torch.nonzero, torch.argwhere, torch.Tensor.masked_select, torch.masked_select,
     torch.unique, torch.Tensor.unique,
 }
-_FROM_HOST = {torch.tensor, torch.as_tensor, torch.from_numpy}
+_FROM_HOST = {torch.tensor, torch.as_tensor, torch.from_numpy, torch.Tensor.new_tensor}
 
 
 class HostSyncError(RuntimeError):
@@ -49,10 +49,16 @@ class forbid_host_sync(TorchFunctionMode):
         kwargs = kwargs or {}
         if func in _SYNCING:
             raise HostSyncError(f"host sync in the step path: {getattr(func, '__qualname__', func)}")
-        if func in _FROM_HOST and not isinstance(args[0] if args else kwargs.get("data"), torch.Tensor):
+        data = (args[1] if func is torch.Tensor.new_tensor else args[0]) if args else kwargs.get("data")
+        if func in _FROM_HOST and not isinstance(data, torch.Tensor):
             raise HostSyncError(f"tensor created from host data in the step path: {func.__name__}")
-        if func is torch.Tensor.__getitem__ and _has_bool_index(args[1] if len(args) > 1 else None):
-            raise HostSyncError("boolean-mask indexing in the step path (use torch.where)")
+        if func in (torch.Tensor.__getitem__, torch.Tensor.__setitem__):
+            index = args[1] if len(args) > 1 else None
+            if _has_bool_index(index):
+                raise HostSyncError("boolean-mask indexing in the step path (use torch.where)")
+            if _has_host_sequence_index(index):
+                raise HostSyncError("indexing with a Python list copies it to the device in the step path "
+                                    "(keep the index as a device tensor or a slice)")
         if func in (torch.Tensor.to, torch.Tensor.copy_) and _targets_host(func, args, kwargs):
             raise HostSyncError(f"device-to-host copy in the step path: {func.__name__}")
         return func(*args, **kwargs)
@@ -61,6 +67,11 @@ class forbid_host_sync(TorchFunctionMode):
 def _has_bool_index(index: Any) -> bool:
     items = index if isinstance(index, tuple) else (index,)
     return any(isinstance(i, torch.Tensor) and i.dtype == torch.bool for i in items)
+
+
+def _has_host_sequence_index(index: Any) -> bool:
+    items = index if isinstance(index, tuple) else (index,)
+    return any(isinstance(i, (list, tuple)) for i in items)
 
 
 def _targets_host(func, args, kwargs) -> bool:
