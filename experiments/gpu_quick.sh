@@ -9,8 +9,8 @@ left() { echo $(( END - $(date +%s) )); }
 nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | tee "$OUT/gpu.txt"
 timeout $(( $(left) - 5 )) python3 -m lalo.cli.bench --num-envs 4096 --steps 100 --eager-baseline --out "$OUT/bench_4096.json" 2>&1 \
   | grep -v "^Module" | tee "$OUT/bench.log" | grep "N=\|Error\|error"
-[ "$(left)" -gt 40 ] && timeout $(( $(left) - 5 )) python3 -m pytest -q -p no:cacheprovider tests/env/test_step_graph.py -k graphed 2>&1 \
-  | grep -v "^Module" | tail -12 | tee "$OUT/cuda_tests.log"
+[ "$(left)" -gt 40 ] && timeout $(( $(left) - 5 )) python3 -m pytest -q -p no:cacheprovider tests/env/test_step_graph.py -k graphed --tb=short 2>&1 \
+  | grep -v "^Module" | tail -40 | tee "$OUT/cuda_tests.log"
 [ "$(left)" -gt 30 ] && timeout $(( $(left) - 3 )) python3 -m lalo.cli.bench --num-envs 8192 16384 --steps 100 --out "$OUT/bench_large.json" 2>&1 \
   | grep -v "^Module" | tee -a "$OUT/bench.log" | grep "N="
 ls ~/.cache/warp/*/ | wc -l

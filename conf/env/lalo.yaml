@@ -7,6 +7,7 @@ sim:
   njmax: 160
   use_graph: true        # CUDA graph of the physics decimation loop
   graph_step: true       # CUDA graphs of the torch side of step() (rewards, resets, observations)
+  deterministic: false   # bitwise reproducible GPU physics (MuJoCo Warp opt.deterministic; slower)
 commands:
   resample_interval_s: [4.0, 8.0]
   lin_vel_x: [-0.6, 1.0]

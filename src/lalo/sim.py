@@ -55,6 +55,10 @@ class SimConfig:
     njmax: int = 160        # constraint rows per world (pyramidal: 4 per contact, + limits)
     use_graph: bool = True  # CUDA graph of the decimation loop (ignored on CPU)
     graph_step: bool = True  # also capture the torch side of LaloEnv.step as CUDA graphs (needs use_graph)
+    # Bitwise run-to-run reproducible GPU physics (MuJoCo Warp ``opt.deterministic``: sorted
+    # contacts, canonical constraint rows, order-invariant atomics). Off by default: GPU stepping
+    # then accumulates with float atomics in scheduling order, so two runs of one seed drift apart.
+    deterministic: bool = False
     batched_fields: tuple[str, ...] = DEFAULT_BATCHED_FIELDS
 
     def validate(self) -> None:
@@ -87,6 +91,7 @@ class Simulator:
         with wp.ScopedDevice(self.wp_device):
             self.m = mjw.put_model(mjm, batch_sizes={f: n for f in cfg.batched_fields})
             self.m.opt.warn_overflow = 0  # overflow is read from d.overflow, counted and handled
+            self.m.opt.deterministic = bool(cfg.deterministic)  # True = DeterminismType.ALL
             self.d = mjw.put_data(mjm, mjd, nworld=n, nconmax=cfg.nconmax, njmax=cfg.njmax)
             k = cfg.decimation
             self._ctrl_sub = wp.zeros((k, n, mjm.nu), dtype=float)

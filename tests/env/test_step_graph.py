@@ -84,8 +84,8 @@ def test_returned_observations_do_not_alias_env_state(short_env):
     assert torch.equal(obs["history"], hist)
 
 
-def _cuda_env(graph: bool, episode_s: float = 0.3):
-    return lalo.make_env(sim={"num_worlds": 64, "device": "cuda:0", "graph_step": graph},
+def _cuda_env(graph: bool, episode_s: float = 0.3, deterministic: bool = False):
+    return lalo.make_env(sim={"num_worlds": 64, "device": "cuda:0", "graph_step": graph, "deterministic": deterministic},
                          observations={"noise": False}, randomization={"enabled": False}, seed=7,
                          terminations={"episode_length_s": episode_s})
 
@@ -93,19 +93,28 @@ def _cuda_env(graph: bool, episode_s: float = 0.3):
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_graphed_step_matches_eager_step():
     """Same seed, no noise, no randomization, no reset inside the window: graphed and eager steps
-    give the same trajectories (up to float noise of the GPU physics)."""
-    envs = [_cuda_env(False), _cuda_env(True)]
+    give the same trajectories. GPU physics sums with float atomics in scheduling order, so even
+    two eager runs drift apart (on an H100 by more than 1e-3 in rewards within 28 steps); hence
+    ``sim.deterministic`` here, and the graphed run is held to the eager-vs-eager difference."""
+    envs = [_cuda_env(False, deterministic=True), _cuda_env(False, deterministic=True), _cuda_env(True, deterministic=True)]
     gen = torch.Generator(device="cuda:0").manual_seed(1)
-    steps = envs[1].GRAPH_WARMUP_STEPS + 20  # < 30 steps: no time-out yet
+    steps = envs[2].GRAPH_WARMUP_STEPS + 20  # < 30 steps: no time-out yet
     acts = [0.3 * torch.randn(64, 12, device="cuda:0", generator=gen) for _ in range(steps)]
     outs = [[env.step(a) for a in acts] for env in envs]
-    assert not envs[0].graphed and envs[1].graphed
+    assert not envs[0].graphed and envs[2].graphed
+
+    def diff(i: int, key: str) -> list[float]:
+        pick = (lambda o: o[1]) if key == "reward" else (lambda o: o[0][key])
+        return [float((pick(outs[i][k]) - pick(outs[0][k])).abs().max()) for k in range(steps)]
+
+    for key in ("reward", "policy", "critic"):
+        floor, graphed = diff(1, key), diff(2, key)
+        assert max(graphed) <= 10 * max(floor) + 1e-5, (
+            f"{key}: graphed vs eager differs by up to {max(graphed):.3g} (per step {[f'{d:.1e}' for d in graphed]}); "
+            f"eager vs eager by {max(floor):.3g}")
     for k in range(steps):
-        (o0, r0, d0, e0), (o1, r1, d1, e1) = outs[0][k], outs[1][k]
-        torch.testing.assert_close(r1, r0, atol=1e-3, rtol=1e-3, msg=lambda m: f"step {k} rewards: {m}")
-        torch.testing.assert_close(o1["policy"], o0["policy"], atol=1e-2, rtol=1e-3, msg=lambda m: f"step {k} obs: {m}")
-        assert set(e0["log"]) == set(e1["log"])
-    last, prev = outs[1][-1][0]["policy"], outs[1][-2][0]["policy"]
+        assert set(outs[0][k][3]["log"]) == set(outs[2][k][3]["log"])
+    last, prev = outs[2][-1][0]["policy"], outs[2][-2][0]["policy"]
     assert not torch.equal(last, prev), "graphed observations do not change from step to step"
 
 
