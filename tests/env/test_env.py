@@ -150,6 +150,22 @@ def test_upper_body_curriculum_intensity():
     assert float(ub.rho) == pytest.approx(0.05)
 
 
+def test_curriculum_statistic_counts_early_falls_against_rho():
+    """HOMIE normalises the finished episodes' tracking sum by a full-length episode: perfect
+    tracking until a fall half-way gives 0.5, below the 0.8 success ratio (rho stays)."""
+    from lalo.env.curriculum import tracking_success_ratio
+
+    w, steps = 0.01, 2000  # per-step maximum (weight x dt), 20 s episodes at 100 Hz
+    full = tracking_success_ratio(torch.tensor(w * steps), steps, w)
+    half = tracking_success_ratio(torch.tensor(w * steps / 2), steps, w)
+    assert float(full) == pytest.approx(1.0) and float(half) == pytest.approx(0.5)
+    env = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"}, terminations={"episode_length_s": 0.08},
+                        randomization={"enabled": False}, seed=1)
+    for _ in range(3 * env.LOG_INTERVAL_STEPS):  # zero actions and commands: episodes time out, ratio -> ~1
+        env.step(torch.zeros(4, 12))
+    assert 0.0 < float(env._rho_ratio) <= 1.0 + 1e-5
+
+
 def test_external_upper_body_targets():
     e = lalo.make_env(sim={"num_worlds": 2, "device": "cpu"}, curriculum={"mode": "external"},
                       randomization={"enabled": False})

@@ -10,6 +10,15 @@ import torch
 from lalo.env.config import CurriculumConfig
 
 
+def tracking_success_ratio(mean_episode_sum: torch.Tensor, max_episode_steps: int, step_max: float) -> torch.Tensor:
+    """HOMIE's curriculum statistic: the mean lin-vel tracking sum of the finished episodes as a
+    fraction of the sum a *full-length* episode of perfect tracking collects (``max_episode_steps``
+    x the per-step maximum ``step_max``). Normalising by the full length, as HOMIE's legged_gym code
+    does, means early falls count against rho: a policy that tracks well for a second and falls
+    must not raise the curriculum."""
+    return mean_episode_sum / (max_episode_steps * step_max)
+
+
 class UpperBodyTargets:
     """Upper-body joint targets [N, n_upper] for the waist and both arms."""
 

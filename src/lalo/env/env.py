@@ -23,7 +23,7 @@ from tensordict import TensorDict
 
 from lalo.env.commands import CommandSampler
 from lalo.env.config import EnvConfig, env_config_from_dict
-from lalo.env.curriculum import UpperBodyTargets
+from lalo.env.curriculum import UpperBodyTargets, tracking_success_ratio
 from lalo.env.observations import POLICY_DIM, ActionDelay, ProprioceptionDelay, projected_gravity, quat_rotate_inverse
 from lalo.env.randomization import RandomizationConfig, Randomizer
 from lalo.env.reference import GaitReference, GaitReferenceConfig
@@ -436,11 +436,12 @@ class LaloEnv(VecEnv):
             snapshot = self._ep_held.clone()
             for i, k in enumerate(self.rewards.weights):
                 out[f"Episode_Reward/{k}"] = snapshot[i]
-        # curriculum: lin-vel tracking per step of finished episodes vs its maximum (weight * dt)
+        # curriculum: lin-vel tracking of finished episodes vs a full-length episode at the maximum (weight * dt per step)
         if self._rho_update_on:
             w = self.rewards.weights["lin_vel_tracking"]
-            # held mean of the latest finished episodes (per second) -> per step, vs the per-step maximum w
-            self._rho_ratio.copy_(out["Episode_Reward/lin_vel_tracking"] * self.cfg.terminations.episode_length_s / (lengths.clamp(min=1) * w))
+            # held mean of the latest finished episodes (per second) -> episode sum, vs a full episode at the maximum
+            mean_sum = out["Episode_Reward/lin_vel_tracking"] * self.cfg.terminations.episode_length_s
+            self._rho_ratio.copy_(tracking_success_ratio(mean_sum, self.max_episode_length, w))
             self._rho_any.copy_(any_done)
         out["Episode/terminations"] = (dones & (self.episode_length_buf < self.max_episode_length)).float().sum()
         out["Sim/nonfinite_resets_total"] = self.nonfinite_count.float()
