@@ -212,6 +212,11 @@ def test_resume_continues_iterations_without_overwriting(make_runner, tmp_path: 
     assert names == ["model_0.pt", "model_1.pt", "model_2.pt", "model_3.pt"]
     assert {n: _sha(log_dir / n) for n in hashes} == hashes  # older checkpoints untouched
     assert load_checkpoint(log_dir / "model_3.pt")["iter"] == 3
+    per_iteration = a.env.num_envs * a.cfg["num_steps_per_env"]
+    # the logger's totals continue over the resume ("Total steps" of iteration 3 = 4 collections)
+    assert load_checkpoint(log_dir / "model_1.pt")["progress"]["env_steps"] == 2 * per_iteration
+    assert load_checkpoint(log_dir / "model_3.pt")["progress"]["env_steps"] == 4 * per_iteration
+    assert load_checkpoint(log_dir / "model_3.pt")["progress"]["train_time_s"] > load_checkpoint(log_dir / "model_1.pt")["progress"]["train_time_s"]
     assert not list(log_dir.glob(".*tmp*"))  # no temporary files left behind
     acc = EventAccumulator(str(log_dir))
     acc.Reload()

@@ -476,6 +476,8 @@ class LaloRunner(OnPolicyRunner):
         saved["iter"] = it
         saved["infos"] = infos
         saved["extra_state"] = self._env_state()
+        # the logger's totals, so a resumed run's "Total steps" / "Time elapsed" continue instead of restarting at 0
+        saved["progress"] = {"env_steps": int(self.logger.tot_timesteps), "train_time_s": float(self.logger.tot_time)}
         saved["lalo_checkpoint_version"] = CHECKPOINT_VERSION
         _atomic_torch_save(saved, target)
         self._last_save = (path, it, target)
@@ -497,6 +499,10 @@ class LaloRunner(OnPolicyRunner):
         if load_iteration:
             self.current_learning_iteration = int(ckpt["iter"])
             self._iteration_completed = True
+            progress = ckpt.get("progress")  # absent in checkpoints written before it was added
+            if progress is not None:
+                self.logger.tot_timesteps = int(progress["env_steps"])
+                self.logger.tot_time = float(progress["train_time_s"])
         extra_state = ckpt.get("extra_state")
         if extra_state is not None and (load_cfg is None or load_cfg.get("extra_state", True)):
             if callable(getattr(self.env, "load_state_dict", None)):
