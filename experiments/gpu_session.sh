@@ -31,7 +31,7 @@ ls /root/run_lalo
 last=$(ls -v /root/run_lalo/model_*.pt 2>/dev/null | tail -1); [ -n "$last" ] && cp "$last" "$OUT/"
 # a run stopped by the timeout has no export: export its last checkpoint (policy.pt/.onnx/.json)
 [ -n "$last" ] && timeout 120 python3 -m lalo.cli.export "$last" 2>&1 | grep -E "^(torchscript|metadata|lalo-export)"
-(cd /root/run_lalo && tar czf "$OUT/run.tgz" config.yaml launch.json events.out.tfevents.* exported_model_* 2>/dev/null) || true
+(cd /root/run_lalo && tar czf "$OUT/run.tgz" config.yaml launch.json events.out.tfevents.* exported_model_* profile.txt 2>/dev/null) || true
 if [ "${EVAL_S:-0}" -gt 0 ]; then
   timeout "$EVAL_S" python3 -m lalo.cli.eval /root/run_lalo --num-envs 2000 --duration 20 --device cuda:0 --out /root/eval 2>&1 \
     | grep -v "^Module" | tail -30

@@ -1,6 +1,7 @@
 """Sim-to-sim gap of an exported policy (issue 5, item 3): the same fixed commands in MuJoCo Warp
 (``LaloEnv``, Warp's CPU device) and in plain MuJoCo C (``Sim2SimRunner``, the deployment-style
-loop built only from the export's metadata), nominal model, equal action and observation latency.
+loop built only from the export's metadata), nominal model, no observation noise, equal action and
+observation latency.
 
     python experiments/sim2sim_gap.py <exported dir> --episodes 4 --duration 10 --latency-ms 20 --out gap.json
 
@@ -33,6 +34,7 @@ def warp_run(policy_dir: str, command: list[float], episodes: int, duration: flo
     cfg = env_config(source, EvalOptions(num_envs=episodes, randomization=False), seed, "cpu", "default")
     for row in ("action_latency", "obs_latency"):
         cfg["randomization"][row] = {**cfg["randomization"][row], "range": [latency_ms, latency_ms], "enabled": True}
+    cfg["observations"] = {**(cfg.get("observations") or {}), "noise": False}  # the MuJoCo C loop adds none
     env = lalo.make_env(cfg)
     set_upper_body(env, "default")
     env.commands.set(torch.tensor(command))

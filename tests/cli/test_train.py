@@ -71,3 +71,20 @@ def test_resume_missing_checkpoint(tmp_path):
         resolve_checkpoint(str(tmp_path))
     with pytest.raises(FileNotFoundError, match="no such"):
         resolve_checkpoint(str(tmp_path / "nope.pt"))
+
+
+def test_profile_iterations_writes_the_table_and_trace(tmp_path):
+    run = tmp_path / "prof"
+    train(_cfg("experiment=smoke", "num_envs=2", "max_iterations=3", "profile_iterations=1", "export=false"), str(run))
+    table = (run / "profile.txt").read_text()
+    assert "1 iteration(s)" in table
+    for marked in ("lalo/env.step", "lalo/ppo_update"):
+        assert marked in table, marked
+    assert (run / "profile_trace.json").stat().st_size > 0
+
+
+def test_bad_profile_settings_are_named(tmp_path):
+    with pytest.raises(ValueError, match="needs max_iterations >= 7"):
+        train(_cfg("experiment=smoke", "num_envs=2", "max_iterations=3", "profile_iterations=5"), str(tmp_path / "p"))
+    with pytest.raises(ValueError, match="profile_iterations must be"):
+        train(_cfg("experiment=smoke", "num_envs=2", "profile_iterations=-1"), str(tmp_path / "q"))

@@ -83,6 +83,17 @@ def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
     return train
 
 
+def _check_profile(cfg: DictConfig) -> None:
+    from lalo.learning.profiling import IterationProfiler
+
+    n = cfg.get("profile_iterations") or 0
+    if not isinstance(n, int) or n < 0:
+        raise ValueError(f"profile_iterations must be an integer >= 0, got {n!r}")
+    if n and int(cfg.max_iterations) < IterationProfiler.iterations_needed(n):
+        raise ValueError(f"profile_iterations={n} needs max_iterations >= {IterationProfiler.iterations_needed(n)} "
+                         f"(one wait and one warm-up iteration first), got max_iterations={cfg.max_iterations}")
+
+
 @dataclass
 class TrainResult:
     """What :func:`run_training` did on this rank."""
@@ -136,6 +147,7 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     t0 = time.time()
     seed = int(cfg.seed) + info.rank  # own env/torch streams per rank; the weights are broadcast from rank 0
     train_cfg = build_train_cfg(cfg)  # validate before any simulation work
+    _check_profile(cfg)
     run_dir = run_on_main(partial(os.path.abspath, run_dir), info)  # rank 0's directory is authoritative
     ckpt = run_on_main(lambda: os.path.abspath(resolve_checkpoint(cfg.resume)), info) if cfg.resume else None
     if info.is_distributed:
@@ -158,7 +170,16 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     if ckpt is not None:
         runner.load(ckpt)
         log.info("resumed from %s at iteration %d", ckpt, runner.current_learning_iteration)
-    runner.learn(int(cfg.max_iterations), init_at_random_ep_len=not cfg.resume)
+    profile_n = int(cfg.get("profile_iterations") or 0)
+    if profile_n and info.is_main:
+        from lalo.learning.profiling import IterationProfiler
+
+        profiler = IterationProfiler(run_dir, profile_n, device)
+        profiler.attach(runner)
+        with profiler:
+            runner.learn(int(cfg.max_iterations), init_at_random_ep_len=not cfg.resume)
+    else:
+        runner.learn(int(cfg.max_iterations), init_at_random_ep_len=not cfg.resume)
     if info.is_main:
         if cfg.export:
             out = export_policy(runner, os.path.join(run_dir, "exported"), metadata=env.metadata())

@@ -194,6 +194,10 @@ class LaloEnv(VecEnv):
         return self._obs
 
     def step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
+        with torch.profiler.record_function("lalo/env.step"):  # a marked range for lalo-train profile_iterations=N
+            return self._step(actions)
+
+    def _step(self, actions: torch.Tensor) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
         self._action_in.copy_(actions)
         with_log = (self._step_count + 1) % self.LOG_INTERVAL_STEPS == 0
         graphs = self._step_graphs()

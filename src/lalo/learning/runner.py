@@ -221,7 +221,8 @@ class LaloPPO(PPO):
     def update(self) -> dict[str, float]:
         """PPO update (rsl-rl) with one estimator step per mini-batch; estimator stats go to ``estimator_stats``."""
         self._est_sums, self._est_steps = {}, 0
-        loss_dict = super().update()
+        with torch.profiler.record_function("lalo/ppo_update"):  # a marked range for lalo-train profile_iterations=N
+            loss_dict = super().update()
         expected = self.num_learning_epochs * self.num_mini_batches
         if self._est_steps != expected:  # guards against rsl-rl changing how PPO.update draws mini-batches
             raise RuntimeError(f"estimator took {self._est_steps} steps in PPO.update, expected {expected}")
