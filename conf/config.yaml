@@ -16,6 +16,7 @@ max_iterations: 1500
 save_interval: 50        # iterations between checkpoints (all kept)
 resume: null             # a run directory or a model_*.pt checkpoint to continue from
 export: true             # write policy.pt / policy.onnx / policy.json at the end
+console: line            # line: one line per iteration | full: rsl-rl's block | none
 profile_iterations: 0    # > 0: torch.profiler over that many iterations -> profile.txt, profile_trace.json
 run_name: ${variant.name}_s${seed}
 

@@ -36,9 +36,10 @@ def main() -> int:
     import lalo
     import warp._src.context as wpc
 
-    env = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"})
-    for _ in range(3):
-        env.step(torch.zeros(4, env.num_actions))
+    for deterministic in (False, True):  # the default kernels and those of sim.deterministic (the CUDA tests use it)
+        env = lalo.make_env(sim={"num_worlds": 4, "device": "cpu", "deterministic": deterministic})
+        for _ in range(3):
+            env.step(torch.zeros(4, env.num_actions))
     modules = [m for m in wpc.user_modules.values() if m.execs]
     t = time.time()
     for m in modules:

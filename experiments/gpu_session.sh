@@ -23,7 +23,7 @@ nvidia-smi --query-gpu=timestamp,memory.used,utilization.gpu --format=csv -l 10 
 SMI=$!
 RES=(); [ "$RESUME" != "-" ] && RES=(resume="$RESUME")
 TRAIN_S=$(( DEADLINE - $(date +%s) - 45 - ${EVAL_S:-0} )); echo "training for ${TRAIN_S} s"
-timeout "$TRAIN_S" python3 -m lalo.cli.train num_envs=4096 max_iterations=100000 save_interval=25 \
+timeout "$TRAIN_S" python3 -m lalo.cli.train num_envs=4096 max_iterations=100000 save_interval=25 console=full \
     env.sim.graph_step=$GRAPH hydra.run.dir=/root/run_lalo "${RES[@]}" "$@" 2>&1 | grep -v "^Module" > "$OUT/train.log"
 kill $SMI 2>/dev/null
 grep -E "Learning iteration|Computation|Iteration time|Mean reward|Mean episode length|Total timesteps" "$OUT/train.log" | tail -14

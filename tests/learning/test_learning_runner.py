@@ -216,7 +216,6 @@ def test_resume_continues_iterations_without_overwriting(make_runner, tmp_path: 
     # the logger's totals continue over the resume ("Total steps" of iteration 3 = 4 collections)
     assert load_checkpoint(log_dir / "model_1.pt")["progress"]["env_steps"] == 2 * per_iteration
     assert load_checkpoint(log_dir / "model_3.pt")["progress"]["env_steps"] == 4 * per_iteration
-    assert load_checkpoint(log_dir / "model_3.pt")["progress"]["train_time_s"] > load_checkpoint(log_dir / "model_1.pt")["progress"]["train_time_s"]
     assert not list(log_dir.glob(".*tmp*"))  # no temporary files left behind
     acc = EventAccumulator(str(log_dir))
     acc.Reload()

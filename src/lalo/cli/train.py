@@ -74,7 +74,8 @@ def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
         raise ValueError(f"unknown agent config key(s) {sorted(unknown)}; known: {sorted(known)}")
     train = default_train_cfg(num_steps_per_env=agent["num_steps_per_env"], num_mini_batches=agent["num_mini_batches"],
                               max_iterations=cfg.max_iterations, save_interval=cfg.save_interval, init_std=agent["init_std"],
-                              estimator=agent["estimator"], experiment_name="lalo", run_name=cfg.run_name, seed=cfg.seed)
+                              estimator=agent["estimator"], experiment_name="lalo", run_name=cfg.run_name, seed=cfg.seed,
+                              console=str(cfg.get("console", "line")))
     for group in ("algorithm", "actor", "critic"):
         for k, v in (agent.get(group) or {}).items():
             if k not in train[group]:

@@ -42,6 +42,7 @@ from tensordict import TensorDict
 
 from lalo.learning.distributed import dist_info_from_env, init_distributed
 from lalo.learning.estimator import EST_TARGET_DIM, EstimatorConfig, HistoryEstimator
+from lalo.learning.progress import ProgressLine
 
 __all__ = [
     "POLICY_GROUP",
@@ -85,10 +86,12 @@ def default_train_cfg(
     run_name: str = "",
     logger: str | dict = "tensorboard",
     seed: int = 1,
+    console: str = "line",
 ) -> dict[str, Any]:
     """rsl-rl 5.5.1 ``train_cfg`` for :class:`LaloRunner` with the PPO settings of paper Table IV.
 
     ``max_iterations``, ``experiment_name`` and ``seed`` are not read by rsl-rl; they are carried for launch scripts.
+    ``console``: ``line`` (one line per iteration, :mod:`lalo.learning.progress`), ``full`` (rsl-rl's block) or ``none``.
     """
     est_cfg = EstimatorConfig.from_dict(estimator)
     return {
@@ -99,6 +102,7 @@ def default_train_cfg(
         "run_name": run_name,
         "logger": copy.deepcopy(logger),
         "seed": seed,
+        "console": console,
         "check_for_nan": True,
         "obs_groups": {"actor": [POLICY_GROUP, ESTIMATE_GROUP], "critic": [CRITIC_GROUP]},
         "actor": {
@@ -397,6 +401,7 @@ class LaloRunner(OnPolicyRunner):
         if not isinstance(self.alg, LaloPPO):
             raise TypeError(f"LaloRunner requires a LaloPPO algorithm, got {type(self.alg).__name__}")
         self.alg.estimator_log_hook = self._log_estimator_stats
+        self.progress = ProgressLine(self.logger, train_cfg.get("console", "line"), dt=getattr(env, "dt", None))
         if self.is_distributed and hasattr(env, "curriculum_tensors"):
             self.alg.post_update_hook = self._average_curriculum
         # True once ``current_learning_iteration`` is the index of a completed (or loaded) iteration.
@@ -421,7 +426,10 @@ class LaloRunner(OnPolicyRunner):
         if self._iteration_completed:
             # rsl-rl keeps the index of the last finished iteration; continue with the next one.
             self.current_learning_iteration += 1
-        super().learn(num_learning_iterations, init_at_random_ep_len)
+        try:
+            super().learn(num_learning_iterations, init_at_random_ep_len)
+        finally:
+            self.progress.close()
         self._iteration_completed = True
         writer = self.logger.writer
         if writer is not None and hasattr(writer, "flush"):
@@ -477,8 +485,8 @@ class LaloRunner(OnPolicyRunner):
         saved["iter"] = it
         saved["infos"] = infos
         saved["extra_state"] = self._env_state()
-        # the logger's totals, so a resumed run's "Total steps" / "Time elapsed" continue instead of restarting at 0
-        saved["progress"] = {"env_steps": int(self.logger.tot_timesteps), "train_time_s": float(self.logger.tot_time)}
+        # the logger's totals, so a resumed run's "Total steps" continues instead of restarting at 0
+        saved["progress"] = {"env_steps": int(self.logger.tot_timesteps)}
         saved["lalo_checkpoint_version"] = CHECKPOINT_VERSION
         _atomic_torch_save(saved, target)
         self._last_save = (path, it, target)
@@ -501,9 +509,8 @@ class LaloRunner(OnPolicyRunner):
             self.current_learning_iteration = int(ckpt["iter"])
             self._iteration_completed = True
             progress = ckpt.get("progress")  # absent in checkpoints written before it was added
-            if progress is not None:
+            if progress is not None:  # (not the elapsed time: rsl-rl's ETA divides it by this process's iterations)
                 self.logger.tot_timesteps = int(progress["env_steps"])
-                self.logger.tot_time = float(progress["train_time_s"])
         extra_state = ckpt.get("extra_state")
         if extra_state is not None and (load_cfg is None or load_cfg.get("extra_state", True)):
             if callable(getattr(self.env, "load_state_dict", None)):
