@@ -27,7 +27,7 @@ timeout "$TRAIN_S" python3 -m lalo.cli.train num_envs=4096 max_iterations=100000
     env.sim.graph_step=$GRAPH hydra.run.dir=/root/run_lalo "${RES[@]}" "$@" 2>&1 | grep -v "^Module" > "$OUT/train.log"
 kill $SMI 2>/dev/null
 grep -E "Learning iteration|Computation|Iteration time|Mean reward|Mean episode length|Total timesteps" "$OUT/train.log" | tail -14
-ls /root/run_lalo
+ls /root/run_lalo | grep -v "^model_"; echo "$(ls /root/run_lalo/model_*.pt 2>/dev/null | wc -l) checkpoints"
 last=$(ls -v /root/run_lalo/model_*.pt 2>/dev/null | tail -1); [ -n "$last" ] && cp "$last" "$OUT/"
 # a run stopped by the timeout has no export: export its last checkpoint (policy.pt/.onnx/.json)
 [ -n "$last" ] && timeout 120 python3 -m lalo.cli.export "$last" 2>&1 | grep -E "^(torchscript|metadata|lalo-export)"
