@@ -1,5 +1,12 @@
-"""``lalo-showcase``: load the robot, stand it under PD for 5 s in MuJoCo, print a summary and
-save a rendered image (the README's main job until a trained policy ships)."""
+"""``lalo-showcase``: the README's main job until the trained default policy ships.
+
+1. Load the robot, stand it under PD at q_off(z) for 5 s in MuJoCo at several heights, print a
+   summary and render ``robot.png``.
+2. Run the interim trained policy (``policies/interim-2026-12-13-h100-iter825``: the first GPU run;
+   it stands and squats but does not walk or rise from a squat yet) in the MuJoCo C deployment loop:
+   stand, squat to 0.80 m, then to 0.70 m; print its height tracking and save a filmstrip
+   ``policy_squat.png``.
+"""
 from __future__ import annotations
 
 import argparse
@@ -8,6 +15,11 @@ from pathlib import Path
 
 import mujoco
 import numpy as np
+
+INTERIM_POLICY = Path(__file__).resolve().parents[3] / "policies" / "interim-2026-12-13-h100-iter825"
+# stand, then squat in two steps. The interim policy cannot rise from a squat yet (it falls ~1 s after
+# any upward height step) nor take a 0.24 m step down at once: those are left out of the demo.
+SQUAT_SCHEDULE = [(0.0, [0.0, 0.0, 0.0, 0.891]), (2.0, [0.0, 0.0, 0.0, 0.80]), (4.0, [0.0, 0.0, 0.0, 0.70])]
 
 
 def render(robot, qpos: np.ndarray, path: Path, width: int = 640, height: int = 480) -> None:
@@ -22,6 +34,53 @@ def render(robot, qpos: np.ndarray, path: Path, width: int = 640, height: int = 
         Image.fromarray(r.render()).save(path)
 
 
+def filmstrip(frames: list[np.ndarray], path: Path, count: int = 8) -> None:
+    """``count`` evenly spaced frames side by side, each cropped to the robot (the camera tracks it)."""
+    from PIL import Image
+
+    idx = np.linspace(0, len(frames) - 1, min(count, len(frames))).round().astype(int)
+    h, w = frames[0].shape[:2]
+    box = (int(0.3125 * w), int(0.16 * h), int(0.6875 * w), int(0.72 * h))
+    tiles = [Image.fromarray(frames[i]).crop(box) for i in idx]
+    strip = Image.new("RGB", (sum(t.width for t in tiles), tiles[0].height))
+    x = 0
+    for t in tiles:
+        strip.paste(t, (x, 0))
+        x += t.width
+    strip.save(path)
+
+
+def policy_demo(policy_dir: Path, out: Path, duration: float, render: bool) -> bool:
+    """Stand, then squat in two steps, with a trained policy in MuJoCo C; print the tracking, save a filmstrip."""
+    from lalo.eval.sim2sim import Sim2SimRunner
+
+    runner = Sim2SimRunner(policy_dir, latency_ms=20.0, seed=0)
+    every = max(1, int(round(0.25 / runner.spec.policy_dt)))
+    try:
+        traj = runner.run(SQUAT_SCHEDULE, duration, render=render, render_every=every)
+    except Exception as e:  # rendering needs an OpenGL backend (MUJOCO_GL=egl|osmesa)
+        if not render:
+            raise
+        print(f"rendering skipped ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa")
+        traj = runner.run(SQUAT_SCHEDULE, duration)
+    t, h, z = traj["time"], traj["base_height"][0], traj["command"][0, :, 3]
+    print(f"\ntrained policy {policy_dir.name} in the MuJoCo C deployment loop (policy 100 Hz, PD 500 Hz, 20 ms latency):")
+    print(f"{'segment':>22} {'z* [m]':>7} {'mean h [m]':>11} {'mean |err| [cm]':>16}")
+    bounds = [s for s, _ in SQUAT_SCHEDULE] + [duration]
+    for (start, cmd), end in zip(SQUAT_SCHEDULE, bounds[1:]):
+        sel = (t >= start + 1.0) & (t < end) & np.isfinite(h)  # 1 s to settle after each change
+        if sel.any():
+            print(f"{f'{start:.0f}-{end:.0f} s (last {end - start - 1:.0f} s)':>22} {cmd[3]:7.3f} {h[sel].mean():11.4f} "
+                  f"{100 * np.abs(h[sel] - z[sel]).mean():16.2f}")
+    fell = bool(traj["fell"][0])
+    print("fell at %.2f s" % traj["fall_time"][0] if fell else f"no fall in {duration:.0f} s")
+    if traj.get("frames"):
+        img = out / "policy_squat.png"
+        filmstrip(traj["frames"], img)
+        print(f"rendered {img}")
+    return not fell
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("MUJOCO_GL", "egl")
     import lalo
@@ -32,6 +91,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robot", default="tiangong2pro")
     p.add_argument("--out", default="outputs/showcase")
     p.add_argument("--heights", type=float, nargs="+", default=[0.95, 0.891, 0.80, 0.75])
+    p.add_argument("--policy", default=str(INTERIM_POLICY), help="exported policy for the squat demo ('' = none)")
+    p.add_argument("--policy-duration", type=float, default=6.0, help="seconds of the squat demo (default 6)")
+    p.add_argument("--no-render", action="store_true", help="skip the images")
     args = p.parse_args(argv)
     robot = lalo.load_robot(args.robot)
     table = HeightOffsetTable.for_robot(robot)
@@ -50,12 +112,20 @@ def main(argv: list[str] | None = None) -> int:
     qpos[robot.qpos_adr(model)] = robot.default_pos
     qpos[2] = robot.default_base_height
     img = out / "robot.png"
-    try:
-        render(robot, qpos, img)
-        print(f"\nrendered {img}")
-    except Exception as e:  # rendering needs an OpenGL backend (MUJOCO_GL=egl|osmesa)
-        print(f"\nrendering skipped ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa")
-    return 0 if all(r.ok for r in results) else 1
+    if not args.no_render:
+        try:
+            render(robot, qpos, img)
+            print(f"\nrendered {img}")
+        except Exception as e:  # rendering needs an OpenGL backend (MUJOCO_GL=egl|osmesa)
+            print(f"\nrendering skipped ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa")
+    ok = all(r.ok for r in results)
+    if args.policy:
+        policy = Path(args.policy)
+        if (policy / "policy.pt").is_file():
+            ok &= policy_demo(policy, out, args.policy_duration, render=not args.no_render)
+        else:
+            print(f"\nno exported policy at {policy}: squat demo skipped")
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":
