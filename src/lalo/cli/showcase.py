@@ -17,7 +17,7 @@ import mujoco
 import numpy as np
 
 INTERIM_POLICY = Path(__file__).resolve().parents[3] / "policies" / "interim-2026-12-13-h100-iter825"
-# stand, then squat in two steps. The interim policy cannot rise from a squat yet (it falls ~1 s after
+# stand, then squat in two steps. The interim policy cannot rise from a squat yet (it falls 0.2-1.6 s after
 # any upward height step) nor take a 0.24 m step down at once: those are left out of the demo.
 SQUAT_SCHEDULE = [(0.0, [0.0, 0.0, 0.0, 0.891]), (2.0, [0.0, 0.0, 0.0, 0.80]), (4.0, [0.0, 0.0, 0.0, 0.70])]
 
