@@ -18,6 +18,7 @@ commands:
   stand_height: 0.891
   mode_probs: {walk: 0.6, stand: 0.15, squat: 0.25}
   zero_threshold: 0.1
+  height_rate: 0.5       # m/s: z_b* slews to a new height (null = steps); resets start at z_b*
 actions:
   offset: ik             # ik: q_off(z_b*) (ours) | fixed: default pose (set by conf/variant)
   scale: 0.25

@@ -124,12 +124,46 @@ def test_commands_and_height_range(env):
     c = env.commands.command
     assert ((c[:, 3] >= 0.6) & (c[:, 3] <= 0.93)).all()
     env.set_command(torch.tensor([0.5, 0.0, 0.0, 0.85]))
-    for _ in range(3):
-        env.step(torch.zeros(N, 12))
+    assert torch.allclose(env.commands.command[:, :3], torch.tensor([0.5, 0.0, 0.0]).expand(N, 3))  # at once
+    dz = 0.5 * env.dt  # commands.height_rate: z_b* slews to the new height
+    for _ in range(int(0.35 / dz) + 1):
+        before = env.commands.command[:, 3].clone()
+        _, _, dones, _ = env.step(torch.zeros(N, 12))
+        moved = (env.commands.command[:, 3] - before).abs()
+        assert ((moved <= dz + 1e-6) | dones).all()  # a reset snaps z_b* to the commanded height
     assert torch.allclose(env.commands.command, torch.tensor([0.5, 0.0, 0.0, 0.85]).expand(N, 4))
     with pytest.raises(ValueError, match="feasible"):
         env.set_command(torch.tensor([0.0, 0.0, 0.0, 0.30]))
     env.commands.release()
+
+
+def test_height_command_slews_and_resets_snap():
+    from lalo.env.commands import CommandSampler
+    from lalo.env.config import CommandConfig
+
+    g = torch.Generator().manual_seed(0)
+    cs = CommandSampler(CommandConfig(mode_probs={"squat": 1.0}), 64, 0.01, torch.device("cpu"), g, (0.55, 0.97))
+    every = torch.ones(64, dtype=torch.bool)
+    cs.resample(every, snap=every)
+    assert torch.equal(cs.command[:, 3], cs.height_target)  # a reset starts at the commanded height
+    start = cs.command[:, 3].clone()
+    cs.resample(every)  # a timer resample: new targets, z_b* follows at 0.5 m/s
+    assert torch.equal(cs.command[:, 3], start)
+    for k in range(1, 80):
+        cs.tick()
+        dist = (cs.height_target - start).abs()
+        expect = start + torch.sign(cs.height_target - start) * torch.minimum(dist, torch.tensor(0.005 * k))
+        torch.testing.assert_close(cs.command[:, 3], expect, atol=1e-5, rtol=0)
+    assert torch.allclose(cs.command[:, 3], cs.height_target)
+    steps = CommandSampler(CommandConfig(mode_probs={"squat": 1.0}, height_rate=None), 64, 0.01, torch.device("cpu"), g,
+                           (0.55, 0.97))
+    steps.resample(every)
+    assert torch.equal(steps.command[:, 3], steps.height_target)  # height_rate null: steps as sampled
+
+
+def test_bad_height_rate_is_named():
+    with pytest.raises(Exception, match="height_rate"):
+        lalo.make_env(sim={"num_worlds": 2, "device": "cpu"}, commands={"height_rate": -1.0})
 
 
 def test_upper_body_curriculum_intensity():

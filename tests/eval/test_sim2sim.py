@@ -70,6 +70,7 @@ def test_frame_from_metadata_equals_env_policy_frame(runner):
     for _ in range(8):
         a = 0.5 * torch.randn(n, 12, generator=gen)
         a[0, 0] = 12.0  # beyond action_clip: the last-actions entry must be clipped as in the env
+        z_acted = env.commands.command[:, 3].numpy().copy()  # the z_b* the policy saw (it may slew during the step)
         obs, _, dones, _ = env.step(a)
         assert not dones.any()
         builder.act(a.numpy())
@@ -77,7 +78,7 @@ def test_frame_from_metadata_equals_env_policy_frame(runner):
         np.testing.assert_allclose(builder.frame, obs["policy"].numpy(), atol=1e-4)
         np.testing.assert_allclose(history, obs["history"].numpy(), atol=1e-4)
         # PD targets from the metadata (offset table, scale, clip, default pose) == the env's
-        targets = spec.joint_targets(a.numpy(), env.commands.command[:, 3].numpy())
+        targets = spec.joint_targets(a.numpy(), z_acted)
         np.testing.assert_allclose(targets, env.q_target.numpy(), atol=1e-4)
     # the state is not trivial (tilted, moving), so the comparison covered every block
     sl = spec.slices()
@@ -195,7 +196,8 @@ def test_metrics_finite(runner, policy_dir):
 def test_command_schedule_segments(runner):
     traj = runner.run([(0.0, [0.0, 0.0, 0.0, 0.85]), (0.05, CMD)], 0.1)
     np.testing.assert_allclose(traj["command"][0, :5], [[0.0, 0.0, 0.0, 0.85]] * 5)
-    np.testing.assert_allclose(traj["command"][0, 5:], [CMD] * 5)
+    np.testing.assert_allclose(traj["command"][0, 5:, :3], [CMD[:3]] * 5)  # velocities switch at once
+    np.testing.assert_allclose(traj["command"][0, 5:, 3], 0.85 - 0.005 * np.arange(1, 6))  # z_b* slews at 0.5 m/s
     with pytest.raises(ValueError, match="height_range"):
         runner.run([0.0, 0.0, 0.0, 1.2], 0.05)
 
@@ -267,3 +269,23 @@ def test_lalo_play_writes_json_frames_and_gif(policy_dir, tmp_path, capsys):
     assert Image.open(pngs[0]).size == (160, 120)
     gif = Image.open(out / "play.gif")
     assert gif.n_frames == len(pngs)
+
+
+def test_commanded_height_slews_at_the_trained_rate(policy_dir):
+    """policy.json's command.height_rate (the env's commands.height_rate) is applied by the deployment loop."""
+    spec = DeploymentSpec.from_dir(policy_dir)
+    assert spec.height_rate == pytest.approx(0.5)
+    r = Sim2SimRunner(policy_dir, latency_ms=0.0, seed=0, policy=_zero_policy)
+    traj = r.run([(0.0, [0.0, 0.0, 0.0, 0.85]), (0.1, [0.0, 0.0, 0.0, 0.75])], 0.4)
+    z = traj["command"][0, :, 3]
+    valid = traj["valid"][0]
+    dz = np.diff(z[valid])
+    assert np.all(dz <= 1e-9) and np.all(dz >= -0.5 * spec.policy_dt - 1e-9)  # down at <= 0.5 m/s
+    assert z[valid][0] == pytest.approx(0.85) and z[valid][-1] == pytest.approx(0.75)
+    assert np.sum(np.abs(dz) > 1e-9) == 20  # 0.1 m at 0.5 m/s: 20 policy steps in transit
+    meta = json.load(open(os.path.join(policy_dir, "policy.json")))
+    meta["command"]["height_rate"] = None  # an export trained with steps: the loop steps too
+    assert DeploymentSpec.from_metadata(meta).height_rate is None
+    meta["command"]["height_rate"] = -1.0
+    with pytest.raises(MetadataError, match="height_rate"):
+        DeploymentSpec.from_metadata(meta)

@@ -208,6 +208,9 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
             env_cfg["observations"] = {"history_length": int(meta["history_length"])}
         if "gait_cycle_time" in meta:
             env_cfg["reference"] = {"cycle_time": float(meta["gait_cycle_time"])}
+        if meta:  # the height commands as trained: slewing at command.height_rate, or steps (older exports)
+            rate = meta["command"].get("height_rate") if isinstance(meta.get("command"), dict) else None
+            env_cfg["commands"] = {"height_rate": rate}
     if not opts.randomization:
         env_cfg["randomization"] = yaml.safe_load((CONF_DIR / "randomization" / "none.yaml").read_text())
     env_cfg["sim"] = {**(env_cfg.get("sim") or {}), "num_worlds": int(opts.num_envs), "device": device}

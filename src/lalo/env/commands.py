@@ -31,6 +31,8 @@ class CommandSampler:
         self._mode_cdf = self.mode_probs.cumsum(0)  # inverse-CDF sampling: graph-safe, no multinomial
         self.command = torch.zeros(num_envs, 4, device=device)
         self.command[:, 3] = cfg.stand_height
+        self.height_target = self.command[:, 3].clone()  # z_b* the command slews to (cfg.height_rate)
+        self._max_dz = None if cfg.height_rate is None else float(cfg.height_rate) * dt
         self.mode = torch.ones(num_envs, dtype=torch.long, device=device)
         self.time_left = torch.zeros(num_envs, device=device)
         self.fixed = torch.zeros(num_envs, dtype=torch.bool, device=device)  # set externally via set()
@@ -40,8 +42,10 @@ class CommandSampler:
         """[N] bool: zero planar velocity and yaw-rate command (stand-still or squat)."""
         return self.command[:, :3].abs().sum(dim=1) == 0
 
-    def resample(self, mask: torch.Tensor) -> None:
-        """Draw new commands for worlds in ``mask`` (bool [N])."""
+    def resample(self, mask: torch.Tensor, snap: torch.Tensor | None = None) -> None:
+        """Draw new commands for worlds in ``mask`` (bool [N]). Their velocities change at once; their
+        height becomes the target that :meth:`tick` slews z_b* to, except in ``snap`` (bool [N]; e.g.
+        the worlds being reset, which start at the commanded height) where z_b* jumps to it."""
         c, n, d, g = self.cfg, self.n, self.device, self.gen
         u = torch.rand(n, device=d, generator=g)
         mode = torch.searchsorted(self._mode_cdf, u, right=True).clamp(max=len(MODES) - 1)
@@ -53,14 +57,26 @@ class CommandSampler:
         vel[:, 2] = torch.where(vel[:, 2].abs() < c.zero_threshold, torch.zeros_like(vel[:, 2]), vel[:, 2])
         height = torch.where(walk, _uniform(*c.walk_height, n, d, g),
                              torch.where(mode == 2, _uniform(*c.squat_height, n, d, g), torch.full((n,), c.stand_height, device=d)))
-        new = torch.cat([vel, height.unsqueeze(1)], dim=1)
         m = mask & ~self.fixed
-        self.command.copy_(torch.where(m.unsqueeze(1), new, self.command))
+        self.height_target.copy_(torch.where(m, height, self.height_target))
+        self.command[:, :3].copy_(torch.where(m.unsqueeze(1), vel, self.command[:, :3]))
+        self._snap_heights(snap)
         self.mode.copy_(torch.where(m, mode, self.mode))
         self.time_left.copy_(torch.where(mask, _uniform(*c.resample_interval_s, n, d, g), self.time_left))
 
+    def _snap_heights(self, snap: torch.Tensor | None) -> None:
+        """z_b* = target in ``snap`` (everywhere without a height rate)."""
+        if self._max_dz is None:
+            self.command[:, 3].copy_(self.height_target)
+        elif snap is not None:
+            self.command[:, 3].copy_(torch.where(snap, self.height_target, self.command[:, 3]))
+
     def tick(self) -> torch.Tensor:
-        """Advance timers by one policy step; return the worlds whose command is due (bool [N])."""
+        """Advance one policy step: z_b* moves towards its target by at most ``height_rate * dt``;
+        timers run down. Returns the worlds whose command is due (bool [N])."""
+        if self._max_dz is not None:
+            dz = (self.height_target - self.command[:, 3]).clamp(-self._max_dz, self._max_dz)
+            self.command[:, 3].add_(dz)
         self.time_left -= self.dt
         return self.time_left <= 0
 
@@ -69,10 +85,13 @@ class CommandSampler:
         self.resample(self.tick())
 
     def set(self, command: torch.Tensor, envs: torch.Tensor | None = None) -> None:
-        """Hold ``command`` ([N,4] or [4]) fixed for ``envs`` (bool [N]; all if None) until :meth:`release`."""
+        """Hold ``command`` ([N,4] or [4]) fixed for ``envs`` (bool [N]; all if None) until :meth:`release`.
+        The velocities apply at once; z_b* slews to the new height at ``height_rate`` (a reset snaps it)."""
         mask = torch.ones(self.n, dtype=torch.bool, device=self.device) if envs is None else envs.to(self.device)
         cmd = command.to(self.device, torch.float32).expand(self.n, 4)
-        self.command.copy_(torch.where(mask.unsqueeze(1), cmd, self.command))
+        self.height_target.copy_(torch.where(mask, cmd[:, 3], self.height_target))
+        self.command[:, :3].copy_(torch.where(mask.unsqueeze(1), cmd[:, :3], self.command[:, :3]))
+        self._snap_heights(None)  # with a height rate, z_b* slews to the new height as in training
         self.mode.copy_(torch.where(mask, torch.where(cmd[:, :3].abs().sum(1) > 0, 0, 2), self.mode))
         self.fixed |= mask
 

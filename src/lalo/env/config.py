@@ -30,6 +30,10 @@ class CommandConfig:
     stand_height: float = 0.891          # z_b* in stand-still mode (the default pose)
     mode_probs: dict[str, float] = dataclasses.field(default_factory=lambda: {"walk": 0.6, "stand": 0.15, "squat": 0.25})
     zero_threshold: float = 0.1          # |planar command| below this is set to zero (stand-still)
+    # z_b* slews to a newly sampled height at this rate (m/s), like an operator's joystick; None = steps.
+    # A step in z_b* is a step in q_off(z_b*): under plain PD a 0.1 m step up topples the robot, a
+    # 0.5 s ramp of 0.24 m does not. Resets start at the commanded height (no slew).
+    height_rate: float | None = 0.5
 
 
 @dataclasses.dataclass
@@ -114,6 +118,8 @@ class EnvConfig:
             raise EnvConfigError(f"commands.mode_probs: unknown mode(s) {sorted(unknown)}; known: walk, stand, squat")
         if any(p < 0 for p in c.mode_probs.values()) or sum(c.mode_probs.values()) <= 0:
             raise EnvConfigError(f"commands.mode_probs must be >= 0 and not all zero, got {c.mode_probs}")
+        if c.height_rate is not None and not (isinstance(c.height_rate, (int, float)) and c.height_rate > 0):
+            raise EnvConfigError(f"commands.height_rate must be > 0 m/s or null (steps), got {c.height_rate!r}")
         if self.actions.offset not in ("ik", "fixed"):
             raise EnvConfigError(f"actions.offset must be 'ik' or 'fixed', got {self.actions.offset!r}")
         if self.actions.scale <= 0:

@@ -394,7 +394,7 @@ class LaloEnv(VecEnv):
 
         ``resample`` (default ``mask``) selects the worlds that draw a new command; it must include ``mask``."""
         sim, n = self.sim, self.num_envs
-        self.commands.resample(mask if resample is None else resample)
+        self.commands.resample(mask if resample is None else resample, snap=mask)  # reset worlds start at z_b*
         self.reference.reset(mask)
         self.upper_body.reset(mask)
         self.randomizer.reset(mask)
@@ -512,7 +512,9 @@ class LaloEnv(VecEnv):
                       "features": ["sin(2 pi phi)", "cos(2 pi phi)"], "advances_while_standing": True,
                       "phi0": "uniform [0, 1) per episode in training; any value at deployment"},
             "command": {"order": ["vx", "vy", "wz", "z_b"], "units": ["m/s", "m/s", "rad/s", "m"],
-                        "frame": "base (pelvis) frame; z_b = pelvis height above the lower sole"},
+                        "frame": "base (pelvis) frame; z_b = pelvis height above the lower sole",
+                        # trained with z_b slewing to new heights at this rate (m/s); null = steps
+                        "height_rate": self.cfg.commands.height_rate},
             "imu": {"frame": "pelvis", "orientation_sensor": "imu_quat", "gyro_sensor": "imu_gyro",
                     "projected_gravity": "R_pelvis^T (0, 0, -1)"},
             "last_actions": "the previous policy outputs after clipping to +-action_clip (not scaled)",

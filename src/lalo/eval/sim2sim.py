@@ -140,6 +140,7 @@ class DeploymentSpec:
     cycle_time: float
     height_range: tuple[float, float]
     derived: dict[str, str]
+    height_rate: float | None = None  # z_b* slews to a new commanded height at this rate (m/s); None = steps
     _offset_m: np.ndarray = dataclasses.field(repr=False, default=None)  # spline second derivatives
 
     @property
@@ -244,6 +245,11 @@ class DeploymentSpec:
         cycle = float(meta["gait_cycle_time"])
         if cycle <= 0:
             raise MetadataError(f"gait_cycle_time must be > 0, got {cycle}")
+        rate = (meta.get("command") or {}).get("height_rate") if isinstance(meta.get("command"), Mapping) else None
+        if rate is not None and not float(rate) > 0:
+            raise MetadataError(f"command.height_rate must be > 0 m/s or null, got {rate!r}")
+        if rate is None:
+            derived["height_rate"] = "no command.height_rate in the metadata: z_b* steps as commanded"
         return cls(
             robot=str(meta["robot"]), joint_names=names, leg_ids=leg_ids, other_ids=other, default_pos=default,
             kp=kp, kd=kd, policy_dt=policy_dt, physics_dt=physics_dt, decimation=dec,
@@ -251,6 +257,7 @@ class DeploymentSpec:
             offset_z=oz, offset_q=oq, layout=layout, frame_dim=frame_dim, history_length=history,
             num_actions=num_actions, cycle_time=cycle, height_range=(hr[0], hr[1]), derived=derived,
             _offset_m=_not_a_knot_second_derivatives(oz, oq),
+            height_rate=None if rate is None else float(rate),
         )
 
     @classmethod
@@ -704,6 +711,10 @@ class Sim2SimRunner:
                     k = j // dec
                     t = k * spec.policy_dt
                     c = self._check_command(cmd_fn(t))
+                    if spec.height_rate is not None and k > 0:  # z_b* slews as in training (the start is at c0)
+                        step = spec.height_rate * spec.policy_dt
+                        c = c.copy()
+                        c[3] = cmd[0, 3] + np.clip(c[3] - cmd[0, 3], -step, step)
                     cmd = np.repeat(c[None], E, axis=0)
                     prop = obs_line.read(Lo)
                     hist = obs.observe(prop[:, 0:4], prop[:, 4:7], prop[:, 7:7 + nj], prop[:, 7 + nj:7 + 2 * nj], cmd)
