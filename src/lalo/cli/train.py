@@ -171,6 +171,8 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     if ckpt is not None:
         runner.load(ckpt)
         log.info("resumed from %s at iteration %d", ckpt, runner.current_learning_iteration)
+    # Random initial episode lengths, also when resuming: a resumed run starts a fresh env, whose worlds would
+    # otherwise all time out together every 20 s (and the episode statistics restart from short episodes only).
     profile_n = int(cfg.get("profile_iterations") or 0)
     if profile_n and info.is_main:
         from lalo.learning.profiling import IterationProfiler
@@ -178,9 +180,9 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
         profiler = IterationProfiler(run_dir, profile_n, device)
         profiler.attach(runner)
         with profiler:
-            runner.learn(int(cfg.max_iterations), init_at_random_ep_len=not cfg.resume)
+            runner.learn(int(cfg.max_iterations), init_at_random_ep_len=True)
     else:
-        runner.learn(int(cfg.max_iterations), init_at_random_ep_len=not cfg.resume)
+        runner.learn(int(cfg.max_iterations), init_at_random_ep_len=True)
     if info.is_main:
         if cfg.export:
             out = export_policy(runner, os.path.join(run_dir, "exported"), metadata=env.metadata())
