@@ -217,3 +217,24 @@ def test_parse_payload_grid_and_options():
     with pytest.raises(ValueError, match="KEY=V1"):
         parse_payload_grid(["5kg"])
     EvalOptions().validate()  # the paper's defaults are valid
+
+
+def test_height_commands_are_evaluated_as_trained(smoke_run, tmp_path):
+    """lalo-eval ramps z_b* only for policies trained with commands.height_rate; older runs/exports step."""
+    from omegaconf import OmegaConf
+
+    from lalo.cli.eval import EvalOptions, env_config
+
+    opts = EvalOptions(num_envs=2, device="cpu")
+    run = resolve_source(smoke_run)
+    assert env_config(run, opts, 0, "cpu")["commands"]["height_rate"] == 0.5
+    exported = resolve_source(smoke_run / "exported")
+    exported.config = None  # as if the export had been copied away from its run directory
+    assert env_config(exported, opts, 0, "cpu")["commands"]["height_rate"] == 0.5  # from policy.json
+    old = tmp_path / "old_run"
+    old.mkdir()
+    cfg = OmegaConf.load(smoke_run / "config.yaml")
+    del cfg.env.commands["height_rate"]  # a run from before the option existed
+    OmegaConf.save(cfg, old / "config.yaml")
+    shutil.copy(smoke_run / "model_1.pt", old / "model_1.pt")
+    assert env_config(resolve_source(old), opts, 0, "cpu")["commands"]["height_rate"] is None

@@ -195,6 +195,9 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
         for key in ("reward", "randomization"):
             if key in cfg and cfg[key] is not None:
                 env_cfg[key] = OmegaConf.to_container(cfg[key], resolve=True)
+        commands = env_cfg.setdefault("commands", {})
+        if "height_rate" not in commands:  # runs from before commands.height_rate were trained with height steps
+            commands["height_rate"] = None
     else:
         env_cfg = {}
         meta = source.metadata or {}
