@@ -245,6 +245,22 @@ def build_env(source: Source, opts: EvalOptions, seed: int, device: str, upper_b
     return env
 
 
+def load_runner(source: Source, env: Any) -> Any:
+    """A :class:`~lalo.learning.runner.LaloRunner` on ``env`` (the run's agent config, else the defaults) with the
+    actor, estimator and iteration of the checkpoint ``source`` loaded (no critic, optimisers or env state)."""
+    from lalo.cli.train import build_train_cfg
+    from lalo.learning.runner import LaloRunner, default_train_cfg
+
+    has_agent = source.config is not None and "agent" in source.config
+    train_cfg = build_train_cfg(source.config) if has_agent else default_train_cfg()
+    train_cfg["num_steps_per_env"] = 1  # no rollout storage needed
+    with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model structure
+        runner = LaloRunner(env, train_cfg, log_dir=None, device=str(env.device))
+    runner.load(source.policy_path, load_cfg={"actor": True, "estimator": True, "critic": False, "optimizer": False,
+                                              "iteration": True, "extra_state": False}, map_location=str(env.device))
+    return runner
+
+
 def load_policy(source: Source, env: Any) -> Any:
     """A callable ``history -> actions`` with ``.estimate(history)``, on the env's device.
 
@@ -264,17 +280,9 @@ def load_policy(source: Source, env: Any) -> Any:
             raise ValueError(f"{source.policy_path!r}: the policy takes a history of {policy.input_dim} values, "
                              f"the env gives {hist_dim}")
         return policy
-    from lalo.cli.train import build_train_cfg
     from lalo.learning.export import make_deployable_policy
-    from lalo.learning.runner import LaloRunner, default_train_cfg
 
-    has_agent = source.config is not None and "agent" in source.config
-    train_cfg = build_train_cfg(source.config) if has_agent else default_train_cfg()
-    train_cfg["num_steps_per_env"] = 1  # no rollout storage needed
-    with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model structure
-        runner = LaloRunner(env, train_cfg, log_dir=None, device=device)
-    runner.load(source.policy_path, load_cfg={"actor": True, "estimator": True, "critic": False, "optimizer": False,
-                                              "iteration": False, "extra_state": False}, map_location=device)
+    runner = load_runner(source, env)
     policy = make_deployable_policy(runner).to(device).eval()
     del runner
     for p in policy.parameters():

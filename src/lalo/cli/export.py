@@ -12,8 +12,6 @@ used, and the command says so.
 from __future__ import annotations
 
 import argparse
-import contextlib
-import io
 import logging
 import sys
 from pathlib import Path
@@ -28,10 +26,8 @@ def export_checkpoint(path: str | Path, out: str | Path | None = None) -> dict[s
     :func:`lalo.learning.export.export_policy`). Raises ``FileNotFoundError`` / ``CheckpointError``
     for a missing or corrupt checkpoint and ``ValueError`` for an exported policy given as input.
     """
-    from lalo.cli.eval import EvalOptions, build_env, resolve_source
-    from lalo.cli.train import build_train_cfg
+    from lalo.cli.eval import EvalOptions, build_env, load_runner, resolve_source
     from lalo.learning.export import export_policy
-    from lalo.learning.runner import LaloRunner, default_train_cfg, load_checkpoint
 
     source = resolve_source(path)
     if source.kind != "checkpoint":
@@ -42,16 +38,9 @@ def export_checkpoint(path: str | Path, out: str | Path | None = None) -> dict[s
     ckpt = Path(source.policy_path)
     out_dir = Path(out) if out is not None else ckpt.parent / f"exported_{ckpt.stem}"
     env = build_env(source, EvalOptions(num_envs=1, randomization=False), seed=0, device="cpu", upper_body="default")
-    has_agent = source.config is not None and "agent" in source.config
-    train_cfg = build_train_cfg(source.config) if has_agent else default_train_cfg()
-    train_cfg["num_steps_per_env"] = 1
-    with contextlib.redirect_stdout(io.StringIO()):  # rsl-rl prints the model structure
-        runner = LaloRunner(env, train_cfg, log_dir=None, device="cpu")
-    runner.load(str(ckpt), load_cfg={"actor": True, "estimator": True, "critic": False, "optimizer": False,
-                                     "iteration": False, "extra_state": False}, map_location="cpu")
+    runner = load_runner(source, env)
     metadata = env.metadata()
-    iteration = load_checkpoint(ckpt, map_location="cpu").get("iter")
-    metadata["source_checkpoint"] = {"path": str(ckpt.resolve()), "iteration": iteration}
+    metadata["source_checkpoint"] = {"path": str(ckpt.resolve()), "iteration": runner.current_learning_iteration}
     return export_policy(runner, out_dir, metadata=metadata)
 
 

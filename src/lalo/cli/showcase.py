@@ -50,16 +50,16 @@ def filmstrip(frames: list[np.ndarray], path: Path, count: int = 8) -> None:
     strip.save(path)
 
 
-def policy_demo(policy_dir: Path, out: Path, duration: float, render: bool) -> bool:
+def policy_demo(policy_dir: Path, out: Path, duration: float, images: bool) -> bool:
     """Stand, then squat in two steps, with a trained policy in MuJoCo C; print the tracking, save a filmstrip."""
     from lalo.eval.sim2sim import Sim2SimRunner
 
     runner = Sim2SimRunner(policy_dir, latency_ms=20.0, seed=0)
     every = max(1, int(round(0.25 / runner.spec.policy_dt)))
     try:
-        traj = runner.run(SQUAT_SCHEDULE, duration, render=render, render_every=every)
+        traj = runner.run(SQUAT_SCHEDULE, duration, render=images, render_every=every)
     except Exception as e:  # rendering needs an OpenGL backend (MUJOCO_GL=egl|osmesa)
-        if not render:
+        if not images:
             raise
         print(f"rendering skipped ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa")
         traj = runner.run(SQUAT_SCHEDULE, duration)
@@ -122,7 +122,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.policy:
         policy = Path(args.policy)
         if (policy / "policy.pt").is_file():
-            ok &= policy_demo(policy, out, args.policy_duration, render=not args.no_render)
+            ok &= policy_demo(policy, out, args.policy_duration, images=not args.no_render)
         else:
             print(f"\nno exported policy at {policy}: squat demo skipped")
     return 0 if ok else 1

@@ -13,6 +13,7 @@ included: the other ranks log to the console only).
 from __future__ import annotations
 
 import glob
+import contextlib
 import json
 import logging
 import os
@@ -84,7 +85,8 @@ def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
     return train
 
 
-def _check_profile(cfg: DictConfig) -> None:
+def _check_profile(cfg: DictConfig) -> int:
+    """The validated ``profile_iterations`` (0 = no profiling)."""
     from lalo.learning.profiling import IterationProfiler
 
     n = cfg.get("profile_iterations") or 0
@@ -93,6 +95,7 @@ def _check_profile(cfg: DictConfig) -> None:
     if n and int(cfg.max_iterations) < IterationProfiler.iterations_needed(n):
         raise ValueError(f"profile_iterations={n} needs max_iterations >= {IterationProfiler.iterations_needed(n)} "
                          f"(one wait and one warm-up iteration first), got max_iterations={cfg.max_iterations}")
+    return n
 
 
 @dataclass
@@ -148,7 +151,7 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     t0 = time.time()
     seed = int(cfg.seed) + info.rank  # own env/torch streams per rank; the weights are broadcast from rank 0
     train_cfg = build_train_cfg(cfg)  # validate before any simulation work
-    _check_profile(cfg)
+    profile_n = _check_profile(cfg)
     run_dir = run_on_main(partial(os.path.abspath, run_dir), info)  # rank 0's directory is authoritative
     ckpt = run_on_main(lambda: os.path.abspath(resolve_checkpoint(cfg.resume)), info) if cfg.resume else None
     if info.is_distributed:
@@ -171,17 +174,15 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     if ckpt is not None:
         runner.load(ckpt)
         log.info("resumed from %s at iteration %d", ckpt, runner.current_learning_iteration)
-    # Random initial episode lengths, also when resuming: a resumed run starts a fresh env, whose worlds would
-    # otherwise all time out together every 20 s (and the episode statistics restart from short episodes only).
-    profile_n = int(cfg.get("profile_iterations") or 0)
+    profiler = contextlib.nullcontext()
     if profile_n and info.is_main:
         from lalo.learning.profiling import IterationProfiler
 
         profiler = IterationProfiler(run_dir, profile_n, device)
         profiler.attach(runner)
-        with profiler:
-            runner.learn(int(cfg.max_iterations), init_at_random_ep_len=True)
-    else:
+    with profiler:
+        # Random initial episode lengths, also when resuming: a resumed run starts a fresh env, whose worlds would
+        # otherwise all time out together every 20 s (and the episode statistics restart from short episodes only).
         runner.learn(int(cfg.max_iterations), init_at_random_ep_len=True)
     if info.is_main:
         if cfg.export:

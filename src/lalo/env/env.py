@@ -431,7 +431,6 @@ class LaloEnv(VecEnv):
             return {}
         out: dict[str, torch.Tensor] = {}
         finished = dones.float().sum()
-        lengths = (self.episode_length_buf.float() * dones.float()).sum() / finished.clamp(min=1)
         any_done = finished > 0
         sums = self.rewards.reset_episode_sum_means(dones)  # [n_terms], None before the first compute
         if sums is not None:

@@ -245,7 +245,7 @@ class DeploymentSpec:
         cycle = float(meta["gait_cycle_time"])
         if cycle <= 0:
             raise MetadataError(f"gait_cycle_time must be > 0, got {cycle}")
-        rate = (meta.get("command") or {}).get("height_rate") if isinstance(meta.get("command"), Mapping) else None
+        rate = meta["command"].get("height_rate") if isinstance(meta.get("command"), Mapping) else None
         if rate is not None and not float(rate) > 0:
             raise MetadataError(f"command.height_rate must be > 0 m/s or null, got {rate!r}")
         if rate is None:
