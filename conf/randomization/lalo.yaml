@@ -19,6 +19,18 @@
 enabled: true
 max_latency_ms: 50.0          # longest latency the env's delay buffers hold (25 physics steps at 2 ms)
 
+# Randomization curriculum (ours, not in the paper; enabled: false = the fixed Table III throughout).
+# A level l in [0, 1] blends the per-episode and push rows (push velocities, joint offset, PD and
+# torque factors, both latencies) from nominal (l = 0: zero offsets and pushes, factors 1, 10 ms
+# latency) to the table's draws (l = 1). l rises by level_step whenever finished episodes track
+# lin-vel above success_ratio of a full perfect episode (the statistic of the upper-body rho).
+# Startup rows (friction, masses, ...) always use the full table; lalo-eval always uses l = 1.
+curriculum:
+  enabled: true
+  level_init: 0.0
+  level_step: 0.05
+  success_ratio: 0.7
+
 pushes:
   enabled: true
   interval_s: [8.0, 12.0]     # per world: next push U[8, 12] s after the last one (or the episode start)

@@ -200,6 +200,29 @@ def test_curriculum_statistic_counts_early_falls_against_rho():
     assert 0.0 < float(env._rho_ratio) <= 1.0 + 1e-5
 
 
+def test_randomization_level_in_the_env_state_and_logs():
+    """The env's randomization curriculum: level in the checkpoint state, the log, and multi-GPU averaging;
+    lalo-eval's env config turns it off (level 1, the full Table III)."""
+    from lalo.cli.eval import EvalOptions, Source, env_config
+
+    env = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"}, seed=2)  # conf/randomization/lalo.yaml: on, l = 0
+    assert float(env.randomizer.level) == 0.0 and env._level_update_on
+    assert any(t is env.randomizer.level for t in env.curriculum_tensors())
+    env.randomizer.level.fill_(0.4)
+    state = env.get_state_dict()
+    assert state["randomization"] == {"level": pytest.approx(0.4)}
+    fresh = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"}, seed=2)
+    fresh.load_state_dict(state)
+    assert float(fresh.randomizer.level) == pytest.approx(0.4)
+    log = {}
+    for _ in range(env.LOG_INTERVAL_STEPS):
+        log = env.step(torch.zeros(4, 12))[3]["log"] or log
+    assert float(log["Curriculum/randomization_level"]) == pytest.approx(0.4)
+    cfg = env_config(Source(path="x", kind="exported", policy_path="x", run_dir=None, metadata={}), EvalOptions(num_envs=2), 0, "cpu", "default")
+    assert cfg["randomization"]["curriculum"]["enabled"] is False
+    assert float(lalo.make_env(cfg).randomizer.level) == 1.0
+
+
 def test_external_upper_body_targets():
     e = lalo.make_env(sim={"num_worlds": 2, "device": "cpu"}, curriculum={"mode": "external"},
                       randomization={"enabled": False})

@@ -17,6 +17,7 @@ from torch.utils._python_dispatch import TorchDispatchMode
 import lalo
 from lalo.env.randomization import (
     ROW_NAMES,
+    LevelCurriculum,
     RandomizationConfig,
     Randomizer,
     damping_ratio_from_restitution,
@@ -59,8 +60,15 @@ def sim(robot):
     return Simulator(robot.compile(), SimConfig(num_worlds=N, device="cpu", batched_fields=DEFAULT_BATCHED_FIELDS))
 
 
+def table_iii() -> RandomizationConfig:
+    """conf/randomization/lalo.yaml at the full table (its curriculum off: level 1)."""
+    cfg = RandomizationConfig.from_yaml(LALO_YAML)
+    cfg.curriculum.enabled = False
+    return cfg
+
+
 def make(sim, robot, cfg=None, seed=0) -> Randomizer:
-    cfg = RandomizationConfig.from_yaml(LALO_YAML) if cfg is None else cfg
+    cfg = table_iii() if cfg is None else cfg
     if isinstance(cfg, dict):
         cfg = RandomizationConfig.from_dict(cfg)
     rz = Randomizer(cfg, sim, robot, torch.Generator().manual_seed(seed))
@@ -122,7 +130,9 @@ def test_yaml_is_table_iii():
     for name, (rng, op) in TABLE_III.items():
         row = getattr(cfg, name)
         assert row.range == rng and row.operator == op and row.enabled, name
-    assert cfg == RandomizationConfig()  # the dataclass defaults are the table too
+    assert cfg.curriculum == LevelCurriculum(enabled=True, level_init=0.0, level_step=0.05, success_ratio=0.7)
+    cfg.curriculum.enabled = False
+    assert cfg == RandomizationConfig()  # the dataclass defaults are the table too (curriculum off)
     assert cfg.pushes.enabled and cfg.pushes.interval_s == (8.0, 12.0)
     text = LALO_YAML.read_text()
     for title in ("Ground Friction", "Restitution Coefficient", "Motor/IMU Observation Latency", "PD Factors"):
@@ -443,3 +453,62 @@ def test_friction_sampled_at_reset(sim, robot):
     assert torch.equal(rz.joint_friction[~mask], jf[~mask]) and not torch.equal(rz.joint_friction[mask], jf[mask])
     assert torch.allclose(sim.model_field("geom_friction")[:, floor, 0], rz.ground_friction)
     assert torch.equal(sim.model_field("body_mass"), mass)
+
+
+# ------------------------------------------------------------------------------------------
+# randomization curriculum (level l)
+# ------------------------------------------------------------------------------------------
+PER_EPISODE = ("kp_factor", "kd_factor", "torque_factor", "joint_pos_offset", "action_delay", "obs_delay")
+
+
+def test_level_zero_is_nominal_and_level_one_is_the_table(sim, robot):
+    cur = RandomizationConfig.from_yaml(LALO_YAML)  # curriculum on, level_init 0
+    rz = make(sim, robot, cur, seed=11)
+    assert float(rz.level) == 0.0
+    for f in (rz.kp_factor, rz.kd_factor, rz.torque_factor):
+        assert torch.equal(f, torch.ones_like(f))
+    assert torch.equal(rz.joint_pos_offset, torch.zeros_like(rz.joint_pos_offset))
+    assert bool((rz.action_delay == 5).all() and (rz.obs_delay == 5).all())  # the table's shortest latency, 10 ms
+    assert in_range(rz.ground_friction, 0.1, 3.0) and varies(rz.ground_friction)  # startup rows: full table
+    sim.reset_worlds(torch.ones(N, dtype=torch.bool), sim.qpos0.expand(N, -1))
+    qv = sim.qvel.clone()
+    rz.step(torch.full((N,), 10_000))  # every timer fires, with zero push velocity
+    assert bool(rz.push_active.all()) and torch.equal(sim.qvel, qv)
+    # half way: every row within half its spread about nominal
+    rz.level.fill_(0.5)
+    rz.reset()
+    assert in_range(rz.kp_factor, 0.95, 1.05) and varies(rz.kp_factor) and in_range(rz.torque_factor, 0.9, 1.1)
+    assert in_range(rz.joint_pos_offset, -0.025, 0.025) and in_range(rz.action_delay, 5, 15)
+    # level 1 draws exactly what the fixed table draws from the same generator state
+    a, b = make(sim, robot, cur, seed=12), make(sim, robot, seed=12)
+    a.level.fill_(1.0)
+    a.reset(), b.reset()
+    for name in PER_EPISODE:
+        assert torch.equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_level_rises_on_tracking_success_only(sim, robot):
+    rz = make(sim, robot, RandomizationConfig.from_yaml(LALO_YAML))
+    with NoHostSync():
+        rz.update_level(torch.tensor(0.9), torch.tensor(False))  # no finished episode: no evidence
+    assert float(rz.level) == 0.0
+    rz.update_level(torch.tensor(0.6), torch.tensor(True))  # below success_ratio 0.7
+    assert float(rz.level) == 0.0
+    for _ in range(25):
+        rz.update_level(torch.tensor(0.75), torch.tensor(True))
+    assert float(rz.level) == pytest.approx(1.0)  # capped
+    assert rz.state_dict() == {"level": pytest.approx(1.0)}
+    rz.load_state_dict({"level": 0.35})
+    assert float(rz.level) == pytest.approx(0.35)
+    fixed = make(sim, robot)  # curriculum off: always the full table, nothing moves it
+    fixed.update_level(torch.tensor(0.0), torch.tensor(True))
+    fixed.load_state_dict({"level": 0.2})
+    assert float(fixed.level) == 1.0
+
+
+@pytest.mark.parametrize("key,val", [("level_init", 1.5), ("level_step", -0.1), ("success_ratio", float("nan"))])
+def test_bad_curriculum_is_named(key, val):
+    with pytest.raises(ValueError, match=f"randomization.curriculum.{key}"):
+        RandomizationConfig.from_dict({"curriculum": {key: val}})
+    with pytest.raises(ValueError, match="randomization.curriculum"):
+        RandomizationConfig.from_dict({"curriculum": {"levl_step": 0.1}})

@@ -288,3 +288,21 @@ def test_update_fails_loudly_if_estimator_hook_is_bypassed(make_runner, rollout)
     runner.alg.storage.batch_hook = None
     with pytest.raises(RuntimeError, match="estimator took 0 steps"):
         runner.alg.update()
+
+
+def test_fused_adam_keeps_parameters_and_settings():
+    """On CUDA LaloPPO swaps rsl-rl's and the estimator's Adam for fused ones: same parameters, same settings."""
+    import torch
+
+    from lalo.learning.runner import _fused_adam
+
+    net = torch.nn.Sequential(torch.nn.Linear(4, 8), torch.nn.Linear(8, 2))
+    opt = torch.optim.Adam(net.parameters(), lr=3e-4, eps=1e-6)
+    fused = _fused_adam(opt)
+    assert fused.defaults["fused"] and fused.defaults["lr"] == 3e-4 and fused.defaults["eps"] == 1e-6
+    assert [id(p) for p in fused.param_groups[0]["params"]] == [id(p) for p in net.parameters()]
+    sgd = torch.optim.SGD(net.parameters(), lr=0.1)
+    assert _fused_adam(sgd) is sgd  # other optimisers are left alone
+    net(torch.randn(3, 4)).sum().backward()
+    opt.step()
+    assert _fused_adam(opt) is opt  # never drops existing optimiser state

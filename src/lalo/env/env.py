@@ -127,7 +127,9 @@ class LaloEnv(VecEnv):
         self._q_stand = z(n, 12, **f32)            # q_off(z_b*) of this step
         self._rho_ratio = torch.zeros((), **f32)   # curriculum statistic of the last log step
         self._rho_any = torch.zeros((), dtype=torch.bool, device=dev)
-        self._rho_update_on = bool(self.rewards.weights.get("lin_vel_tracking")) and cfg.curriculum.mode == "curriculum"
+        tracks = bool(self.rewards.weights.get("lin_vel_tracking"))
+        self._rho_update_on = tracks and cfg.curriculum.mode == "curriculum"
+        self._level_update_on = tracks and self.randomizer.cfg.curriculum.enabled
         self._graph_wanted = dev.type == "cuda" and cfg.sim.use_graph and cfg.sim.graph_step
         self._graphs: StepGraphs | None = None
         self._graphs_generation = -1
@@ -272,9 +274,12 @@ class LaloEnv(VecEnv):
         self._step_count += 1
         self._steps_since_rho += 1
         if with_log:
-            if self._rho_update_on and self._steps_since_rho >= self.cfg.curriculum.update_interval_steps:
+            if self._steps_since_rho >= self.cfg.curriculum.update_interval_steps:
                 self._steps_since_rho = 0
-                self.upper_body.update_rho(self._rho_ratio, self._rho_any)
+                if self._rho_update_on:
+                    self.upper_body.update_rho(self._rho_ratio, self._rho_any)
+                if self._level_update_on:
+                    self.randomizer.update_level(self._rho_ratio, self._rho_any)
             log_["Curriculum/rho"] = self.upper_body.rho.clone()
         self._obs = self._wrap(obs)
         self.extras = {"time_outs": time_outs, "log": log_}
@@ -440,7 +445,7 @@ class LaloEnv(VecEnv):
             for i, k in enumerate(self.rewards.weights):
                 out[f"Episode_Reward/{k}"] = snapshot[i]
         # curriculum: lin-vel tracking of finished episodes vs a full-length episode at the maximum (weight * dt per step)
-        if self._rho_update_on:
+        if self._rho_update_on or self._level_update_on:
             w = self.rewards.weights["lin_vel_tracking"]
             # held mean of the latest finished episodes (per second) -> episode sum, vs a full episode at the maximum
             mean_sum = out["Episode_Reward/lin_vel_tracking"] * self.cfg.terminations.episode_length_s
@@ -476,16 +481,19 @@ class LaloEnv(VecEnv):
         return self._obs
 
     def curriculum_tensors(self) -> list[torch.Tensor]:
-        """Training-time state that data-parallel ranks average (in place) once per iteration: the curriculum ρ."""
-        return [self.upper_body.rho]
+        """Training-time state that data-parallel ranks average (in place) once per iteration: the curriculum ρ
+        and the randomization level ℓ."""
+        return [self.upper_body.rho, self.randomizer.level]
 
     def get_state_dict(self) -> dict:
-        """Training state saved with checkpoints (the curriculum's rho)."""
-        return {"curriculum": self.upper_body.state_dict()}
+        """Training state saved with checkpoints (the curriculum's ρ, the randomization level ℓ)."""
+        return {"curriculum": self.upper_body.state_dict(), "randomization": self.randomizer.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
         if "curriculum" in state:
             self.upper_body.load_state_dict(state["curriculum"])
+        if "randomization" in state:
+            self.randomizer.load_state_dict(state["randomization"])
 
     def metadata(self) -> dict:
         """What a deployment loop needs, for the exported policy."""

@@ -40,6 +40,9 @@ Interpretations (also in ``docs/randomization.md``):
   (qvel[0:2] of the free joint); angular velocity of magnitude U[0, 0.6] about a uniformly
   random axis added to the body-frame angular velocity (qvel[3:6]).
 
+* Curriculum (``curriculum.enabled``, not in the paper): a level ℓ in [0, 1] blends the
+  per-episode and push rows from nominal to the table (:class:`LevelCurriculum`); ℓ = 1 when off.
+
 Nothing in ``reset``/``step``/``privileged``/``log_stats`` reads values back to the host.
 """
 
@@ -125,6 +128,25 @@ class PushConfig:
     active_s: float = 1.0
 
 
+@dataclass
+class LevelCurriculum:
+    """Randomization curriculum (not in the paper; ``enabled: false`` = the paper's fixed Table III).
+
+    A level ℓ in [0, 1] blends every per-episode and push row from its nominal value to the
+    Table III draw, v = nominal + ℓ (sample - nominal): joint offsets ℓ·u, PD/torque factors
+    1 + ℓ(u - 1), latencies lo + ℓ(u - lo) (ℓ = 0: the table's shortest latency), push
+    velocities ℓ·u. ``sampled: startup`` rows (friction, masses, ...) are always drawn from the full
+    table. ℓ starts at ``level_init`` and rises by ``level_step`` whenever the finished episodes'
+    lin-vel tracking exceeds ``success_ratio`` of a full-length episode at the maximum (the statistic
+    of the upper-body curriculum ρ, §III-C-2), so the policy first learns to walk against mild
+    disturbances and meets the full table once it tracks commands."""
+
+    enabled: bool = False
+    level_init: float = 0.0
+    level_step: float = 0.05
+    success_ratio: float = 0.7
+
+
 @dataclass(frozen=True)
 class _Spec:
     title: str  # row name in Table III
@@ -161,7 +183,10 @@ _SPECS: dict[str, _Spec] = {
 ROW_NAMES: tuple[str, ...] = tuple(_SPECS)
 """Config rows in Table III order."""
 
-_TOP_KEYS = ("enabled", "max_latency_ms", "pushes", *ROW_NAMES)
+_TOP_KEYS = ("enabled", "max_latency_ms", "curriculum", "pushes", *ROW_NAMES)
+LEVEL_ROWS = ("push_lin_vel_xy", "push_ang_vel", "joint_pos_offset", "pd_factors", "torque_scaling",
+              "action_latency", "obs_latency")
+"""Rows the :class:`LevelCurriculum` scales (when they are sampled per episode or by the push timer)."""
 
 
 def _default_row(name: str) -> Row:
@@ -183,6 +208,7 @@ class RandomizationConfig:
 
     enabled: bool = True
     max_latency_ms: float = 50.0
+    curriculum: LevelCurriculum = field(default_factory=LevelCurriculum)
     pushes: PushConfig = field(default_factory=PushConfig)
     ground_friction: Row = _row_field("ground_friction")
     restitution: RestitutionRow = _row_field("restitution")
@@ -226,6 +252,8 @@ class RandomizationConfig:
                 cfg.max_latency_ms = _num(val, "randomization.max_latency_ms")
             elif key == "pushes":
                 cfg.pushes = _parse_dataclass(PushConfig(), val, "randomization.pushes")
+            elif key == "curriculum":
+                cfg.curriculum = _parse_dataclass(LevelCurriculum(), val, "randomization.curriculum")
             else:
                 setattr(cfg, key, _parse_dataclass(_default_row(key), val, f"randomization.{key}"))
         cfg.validate()
@@ -276,6 +304,11 @@ class RandomizationConfig:
             if row.unit != spec.unit:
                 raise ValueError(f"{where}: unit is {spec.unit!r} (Table III), got {row.unit!r}")
             _check_physical(name, row, lo, hi, self.max_latency_ms, where)
+        cur = self.curriculum
+        for k in ("level_init", "level_step", "success_ratio"):
+            v = getattr(cur, k)
+            if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+                raise ValueError(f"randomization.curriculum.{k} must be in [0, 1], got {v}")
         p = self.pushes
         lo, hi = _range(p.interval_s, "randomization.pushes.interval_s")
         p.interval_s = (lo, hi)
@@ -561,6 +594,10 @@ class Randomizer:
         """Longest delay (physics steps) any latency can take: size of the env's delay buffers."""
         self._delay_steps = {r: self._steps(getattr(c, r)) for r in ("action_latency", "obs_latency")}
 
+        # -- randomization curriculum level (0-dim tensor: read inside CUDA graphs, updated in place) --
+        self.level = torch.tensor(float(c.curriculum.level_init) if c.curriculum.enabled else 1.0, device=dev)
+        """ℓ of :class:`LevelCurriculum` (1 = the full Table III; always 1 when the curriculum is off)."""
+
         # -- per-world state ------------------------------------------------------------------
         z, o = (lambda *s: torch.zeros(s, device=dev)), (lambda *s: torch.ones(s, device=dev))  # noqa: E731
         self.ground_friction = torch.full((n,), self._mu_nom, device=dev)
@@ -623,16 +660,17 @@ class Randomizer:
             v = {"absolute": v, "additive": nom + v, "scaling": nom * v}[row.operator]
             return {name: v}
         if name == "joint_pos_offset":
-            return {name: self._u(lo, hi, n, nj)}
+            return {name: self.level * self._u(lo, hi, n, nj)}
         if name in ("pd_factors", "torque_scaling"):
             k = nj if row.per_joint else 1
-            draw = lambda: self._u(lo, hi, n, k).expand(n, nj)  # noqa: E731
+            draw = lambda: (1.0 + self.level * (self._u(lo, hi, n, k) - 1.0)).expand(n, nj)  # noqa: E731
             if name == "pd_factors":
                 return {"kp_factor": draw(), "kd_factor": draw()}
             return {"torque_factor": draw()}
         if name in ("action_latency", "obs_latency"):
             a, b = self._delay_steps[name]
             v = torch.randint(a, b + 1, (n,), generator=self.gen, device=self.device)
+            v = a + torch.round(self.level * (v - a)).long()
             return {"action_delay" if name == "action_latency" else "obs_delay": v}
         raise KeyError(name)  # pragma: no cover
 
@@ -729,12 +767,12 @@ class Randomizer:
             lin, ang = torch.zeros(n, 2, device=dev), torch.zeros(n, 3, device=dev)
             if self.cfg.is_on("push_lin_vel_xy"):
                 r = self.cfg.push_lin_vel_xy
-                lin = self._u(r.lo, r.hi, n, 2)
+                lin = self.level * self._u(r.lo, r.hi, n, 2)
             if self.cfg.is_on("push_ang_vel"):
                 r = self.cfg.push_ang_vel
                 axis = torch.randn(n, 3, generator=self.gen, device=dev)
                 axis = axis / axis.norm(dim=-1, keepdim=True).clamp(min=1e-6)
-                ang = axis * self._u(r.lo, r.hi, n, 1)
+                ang = axis * (self.level * self._u(r.lo, r.hi, n, 1))
             a, q, f = self._vadr, self.sim.qvel, fire[:, None]
             q[:, a:a + 2].copy_(torch.where(f, q[:, a:a + 2] + lin, q[:, a:a + 2]))
             q[:, a + 3:a + 6].copy_(torch.where(f, q[:, a + 3:a + 6] + ang, q[:, a + 3:a + 6]))
@@ -749,6 +787,22 @@ class Randomizer:
         since = ep - self._last_push_step
         self.time_since_push.copy_(since.to(torch.float32) * self.policy_dt)
         self.push_active.copy_(self._pushed & (since < self._active_steps))
+
+    def update_level(self, tracking_ratio: Tensor, any_finished: Tensor) -> None:
+        """ℓ += ``level_step`` (capped at 1) when finished episodes tracked lin-vel above ``success_ratio``
+        of the maximum (:class:`LevelCurriculum`). Tensors in, in place: no host sync. Off: no-op."""
+        cur = self.cfg.curriculum
+        if not cur.enabled:
+            return
+        up = any_finished & (tracking_ratio > cur.success_ratio)
+        self.level.copy_(torch.where(up, (self.level + cur.level_step).clamp(max=1.0), self.level))
+
+    def state_dict(self) -> dict:
+        return {"level": float(self.level)}
+
+    def load_state_dict(self, state: dict) -> None:
+        if self.cfg.curriculum.enabled and "level" in state:
+            self.level.fill_(float(state["level"]))
 
     _PARAM_GROUPS = {
         "ground_friction": ("contact", "ground_friction"), "restitution": ("contact", "restitution"),
@@ -851,4 +905,5 @@ class Randomizer:
             "randomization/obs_delay_ms": self.obs_delay.to(torch.float32).mean() * ms,
             "randomization/pushes": self.num_pushes.clone(),
             "randomization/push_active": self.push_active.to(torch.float32).mean(),
+            "Curriculum/randomization_level": self.level.clone(),
         }

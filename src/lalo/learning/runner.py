@@ -139,6 +139,15 @@ def default_train_cfg(
     }
 
 
+def _fused_adam(opt: torch.optim.Optimizer) -> torch.optim.Optimizer:
+    """The same Adam/AdamW (parameters and settings) with ``fused=True``; other optimisers unchanged. Call it
+    before any state exists (the optimiser state is not carried over)."""
+    if type(opt) not in (torch.optim.Adam, torch.optim.AdamW) or opt.state:
+        return opt
+    params = [p for g in opt.param_groups for p in g["params"]]
+    return type(opt)(params, **{**opt.defaults, "foreach": None, "fused": True})
+
+
 class EstimatorRolloutStorage(RolloutStorage):
     """:class:`RolloutStorage` whose feed-forward mini-batch generator calls ``batch_hook`` on every mini-batch."""
 
@@ -172,6 +181,9 @@ class LaloPPO(PPO):
             raise ValueError("Symmetry augmentation is not supported by LaloPPO (estimate group).")
         super().__init__(actor, critic, storage, **kwargs)
         self.estimator = estimator.to(self.device)
+        if torch.device(self.device).type == "cuda":  # one fused kernel per Adam step instead of a foreach chain
+            self.optimizer = _fused_adam(self.optimizer)
+            self.estimator.optimizer = _fused_adam(self.estimator.optimizer)
         self.storage.batch_hook = self._estimator_step
         self.estimator_stats: dict[str, float] = {}
         """Mean estimator losses/MSEs of the last :meth:`update`."""
