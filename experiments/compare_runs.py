@@ -1,0 +1,54 @@
+"""Training curves of several runs side by side (TensorBoard scalars vs env steps), e.g. before and after a
+change of the training setup.
+
+    python experiments/compare_runs.py runs/a=first runs/b=second --out docs/images/compare.png
+
+Each argument is a run directory (its event files are merged, so a resumed run reads as one curve),
+optionally ``=label``. Env steps come from the run's ``config.yaml``; without one,
+``--steps-per-iteration`` (default 4096 x 24) is used.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from lalo.eval.report import _plt, read_training_curves
+
+TAGS = ("Metrics/lin_vel_error", "Train/mean_episode_length", "Episode_Reward/lin_vel_tracking",
+        "Episode_Reward/feet_contact_consistency", "Curriculum/randomization_level", "Curriculum/rho")
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("runs", nargs="+", help="run_dir[=label]")
+    p.add_argument("--out", required=True)
+    p.add_argument("--steps-per-iteration", type=int, default=4096 * 24)
+    a = p.parse_args(argv)
+    plt = _plt()
+    fig, axes = plt.subplots(2, 3, figsize=(14, 7))
+    for spec in a.runs:
+        run, _, label = spec.partition("=")
+        cfg = None
+        if (Path(run) / "config.yaml").is_file():
+            from omegaconf import OmegaConf
+
+            cfg = OmegaConf.load(Path(run) / "config.yaml")
+        curves = read_training_curves(run, cfg, TAGS)
+        per_iter = curves["env_steps_per_iteration"] or a.steps_per_iteration
+        for ax, tag in zip(axes.flat, TAGS):
+            s = curves["tags"].get(tag)
+            if s:
+                ax.plot([(k + 1) * per_iter for k in s["iteration"]], s["value"], lw=1.2, label=label or run)
+    for ax, tag in zip(axes.flat, TAGS):
+        ax.set_title(tag, fontsize=10)
+        ax.set_xlabel("env steps")
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(a.out, dpi=110)
+    print(a.out)
+
+
+if __name__ == "__main__":
+    main()
