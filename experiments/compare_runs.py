@@ -18,7 +18,8 @@ TAGS = ("Metrics/lin_vel_error", "Train/mean_episode_length", "Episode_Reward/li
         "Episode_Reward/feet_contact_consistency", "Curriculum/randomization_level", "Curriculum/rho")
 
 
-def main(argv: list[str] | None = None) -> None:
+def main(argv: list[str] | None = None) -> dict[str, int]:
+    """Write the figure; returns the number of runs drawn on each panel."""
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("runs", nargs="+", help="run_dir[=label]")
     p.add_argument("--out", required=True)
@@ -39,6 +40,7 @@ def main(argv: list[str] | None = None) -> None:
             s = curves["tags"].get(tag)
             if s:
                 ax.plot([(k + 1) * per_iter for k in s["iteration"]], s["value"], lw=1.2, label=label or run)
+    drawn = {tag: len(ax.lines) for ax, tag in zip(axes.flat, TAGS)}
     for ax, tag in zip(axes.flat, TAGS):
         ax.set_title(tag, fontsize=10)
         ax.set_xlabel("env steps")
@@ -48,6 +50,7 @@ def main(argv: list[str] | None = None) -> None:
     fig.tight_layout()
     fig.savefig(a.out, dpi=110)
     print(a.out)
+    return drawn
 
 
 if __name__ == "__main__":

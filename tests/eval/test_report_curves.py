@@ -25,3 +25,29 @@ def test_env_steps_single_process(tmp_path):
 
 def test_env_steps_count_every_rank(tmp_path):
     assert _run(tmp_path, world_size=2)["env_steps"] == [64, 128, 192]
+
+
+def test_compare_runs_plots_each_run(tmp_path):
+    """experiments/compare_runs.py: one line per run on each panel, env steps from the run's config."""
+    import importlib.util
+    from pathlib import Path
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    spec = importlib.util.spec_from_file_location(
+        "compare_runs", Path(__file__).resolve().parents[2] / "experiments" / "compare_runs.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    runs = []
+    for name, slope in (("a", 1.0), ("b", 2.0)):
+        d = tmp_path / name
+        with SummaryWriter(log_dir=str(d)) as w:
+            for it in range(4):
+                w.add_scalar("Metrics/lin_vel_error", 0.5 - 0.1 * slope * it / 4, it)
+                w.add_scalar("Curriculum/randomization_level", 0.05 * it, it)
+        runs.append(f"{d}={name}")
+    out = tmp_path / "cmp.png"
+    drawn = mod.main([*runs, "--out", str(out), "--steps-per-iteration", "96"])
+    assert drawn["Metrics/lin_vel_error"] == 2 and drawn["Curriculum/randomization_level"] == 2
+    assert drawn["Curriculum/rho"] == 0 and out.stat().st_size > 10_000
