@@ -14,6 +14,8 @@ algorithm:
   learning_rate: 1.0e-3      # Table IV (adaptive)
   schedule: adaptive
   max_grad_norm: 1.0
+  graph_update: false        # ours: the learning phase as static-buffer mini-batch steps replayed as one CUDA graph
+                             # (same arithmetic as rsl-rl's PPO.update, tested; CPU: eager). Not yet timed on a GPU.
 actor:
   hidden_dims: [512, 256, 256]   # Table IV
   activation: elu

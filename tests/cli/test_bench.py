@@ -11,3 +11,12 @@ def test_bench_cpu_json(tmp_path, capsys):
     (r,) = report["results"]
     assert r["num_envs"] == 2 and r["env_steps_per_s"] > 0 and r["raw_physics_steps_per_s"] > 0
     assert 0 < r["env_over_raw"] < 2
+
+
+def test_bench_learning_phase_cpu(tmp_path):
+    """--learning times rsl-rl's update and graph_update on a real rollout (eager on the CPU: no capture)."""
+    out = tmp_path / "learn.json"
+    assert main(["--num-envs", "4", "--learning", "--repeats", "2", "--device", "cpu", "--out", str(out)]) == 0
+    (r,) = json.loads(out.read_text())["learning"]
+    assert r["rsl_rl_update_s"] > 0 and r["graph_update_update_s"] > 0 and r["speedup"] > 0
+    assert r["graph_captured"] is False and r["graph_fallback"] is None

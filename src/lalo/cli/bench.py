@@ -2,6 +2,11 @@
 the raw MuJoCo Warp physics rate of the same model, measured in the same run. JSON output.
 
     lalo-bench --num-envs 4096 8192 16384 --steps 200 --out bench.json
+    lalo-bench --num-envs 4096 --learning --out learn.json    # the PPO + estimator learning phase instead
+
+``--learning`` times one learning phase (Table IV: 5 epochs x 4 mini-batches, one estimator step each) on a
+real rollout of the env, with rsl-rl's ``PPO.update`` and with the static-buffer / CUDA-graph update
+(``agent.algorithm.graph_update``), in the same process.
 """
 from __future__ import annotations
 
@@ -84,6 +89,41 @@ def bench(num_envs: int, steps: int, device: str, warmup: int = 20, graph_step: 
     return out
 
 
+def bench_learning(num_envs: int, device: str, repeats: int = 5) -> dict:
+    """Seconds per learning phase (median of ``repeats`` after a first, warm-up one that also captures the graph),
+    with rsl-rl's update and with ``graph_update``, on the storage of one real rollout each."""
+    import statistics
+
+    import torch
+
+    import lalo
+    from lalo.learning.runner import LaloRunner, default_train_cfg
+
+    env = lalo.make_env(sim={"num_worlds": num_envs, "device": device})
+    out: dict = {"num_envs": num_envs, "device": str(env.device), "repeats": repeats}
+    for name, graph in (("rsl_rl", False), ("graph_update", True)):
+        cfg = default_train_cfg(console="none")
+        cfg["algorithm"]["graph_update"] = graph
+        runner = LaloRunner(env, cfg, log_dir=None, device=str(env.device))
+        runner.learn(1)  # one rollout + the first update (optimiser state; the capture with graph_update)
+        times = []
+        for _ in range(repeats):  # the rollout's data stays in the storage; update() only rewinds it
+            _sync(env.device)
+            t = time.perf_counter()
+            runner.alg.update()
+            _sync(env.device)
+            times.append(time.perf_counter() - t)
+        out[f"{name}_update_s"] = statistics.median(times)
+        if graph:
+            g = runner.alg._graphed
+            out["graph_captured"] = g.graph is not None
+            out["graph_fallback"] = g.fallback
+    out["speedup"] = out["rsl_rl_update_s"] / out["graph_update_update_s"]
+    if env.device.type == "cuda":
+        out["gpu"] = torch.cuda.get_device_name(env.device)
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     import torch
 
@@ -94,8 +134,22 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="write the JSON report here")
     p.add_argument("--eager-baseline", action="store_true",
                    help="also measure the first size with the torch side stepped eagerly (sim.graph_step=false)")
+    p.add_argument("--learning", action="store_true",
+                   help="time the PPO + estimator learning phase (rsl-rl's update vs graph_update) instead")
+    p.add_argument("--repeats", type=int, default=5, help="learning phases timed per variant (--learning)")
     args = p.parse_args(argv)
     device = ("cuda:0" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
+    if args.learning:
+        report = {"date": time.strftime("%Y-%m-%d"), "host": platform.node(), "torch": torch.__version__,
+                  "learning": [bench_learning(n, device, args.repeats) for n in args.num_envs]}
+        for r in report["learning"]:
+            print(f"N={r['num_envs']:6d}  learning phase: rsl-rl {r['rsl_rl_update_s']:.4f} s  graph_update "
+                  f"{r['graph_update_update_s']:.4f} s  ({r['speedup']:.2f}x)", flush=True)
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(report, f, indent=2)
+        print(json.dumps(report, indent=2))
+        return 0
     runs = [(n, True) for n in args.num_envs]
     if args.eager_baseline:
         runs.insert(1, (args.num_envs[0], False))

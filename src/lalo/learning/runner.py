@@ -134,18 +134,19 @@ def default_train_cfg(
             "use_clipped_value_loss": True,
             "normalize_advantage_per_mini_batch": False,
             "optimizer": "adam",
+            "graph_update": False,  # ours: static-buffer mini-batch steps, CUDA-graphed (lalo.learning.graphed_update)
             "estimator_cfg": est_cfg.to_dict(),
         },
     }
 
 
-def _fused_adam(opt: torch.optim.Optimizer) -> torch.optim.Optimizer:
-    """The same Adam/AdamW (parameters and settings) with ``fused=True``; other optimisers unchanged. Call it
-    before any state exists (the optimiser state is not carried over)."""
+def _fused_adam(opt: torch.optim.Optimizer, capturable: bool = False) -> torch.optim.Optimizer:
+    """The same Adam/AdamW (parameters and settings) with ``fused=True`` (and ``capturable`` for CUDA graphs);
+    other optimisers unchanged. Call it before any state exists (the optimiser state is not carried over)."""
     if type(opt) not in (torch.optim.Adam, torch.optim.AdamW) or opt.state:
         return opt
     params = [p for g in opt.param_groups for p in g["params"]]
-    return type(opt)(params, **{**opt.defaults, "foreach": None, "fused": True})
+    return type(opt)(params, **{**opt.defaults, "foreach": None, "fused": True, "capturable": capturable})
 
 
 class EstimatorRolloutStorage(RolloutStorage):
@@ -173,6 +174,7 @@ class LaloPPO(PPO):
         critic: MLPModel,
         storage: EstimatorRolloutStorage,
         estimator: HistoryEstimator,
+        graph_update: bool = False,
         **kwargs: Any,
     ) -> None:
         if actor.is_recurrent or critic.is_recurrent:
@@ -181,9 +183,20 @@ class LaloPPO(PPO):
             raise ValueError("Symmetry augmentation is not supported by LaloPPO (estimate group).")
         super().__init__(actor, critic, storage, **kwargs)
         self.estimator = estimator.to(self.device)
+        self.graph_update = bool(graph_update)
+        """Learning phase by :class:`lalo.learning.graphed_update.GraphedMiniBatchUpdate` (a CUDA graph per
+        mini-batch step on CUDA) instead of rsl-rl's ``PPO.update``."""
+        if self.graph_update:
+            from lalo.learning.graphed_update import unsupported_reason
+
+            reason = unsupported_reason(self)
+            if reason is not None:
+                warnings.warn(f"graph_update is off: it does not support {reason}; using rsl-rl's PPO.update")
+                self.graph_update = False
         if torch.device(self.device).type == "cuda":  # one fused kernel per Adam step instead of a foreach chain
-            self.optimizer = _fused_adam(self.optimizer)
-            self.estimator.optimizer = _fused_adam(self.estimator.optimizer)
+            self.optimizer = _fused_adam(self.optimizer, capturable=self.graph_update)
+            self.estimator.optimizer = _fused_adam(self.estimator.optimizer, capturable=self.graph_update)
+        self._graphed: Any = None
         self.storage.batch_hook = self._estimator_step
         self.estimator_stats: dict[str, float] = {}
         """Mean estimator losses/MSEs of the last :meth:`update`."""
@@ -238,16 +251,24 @@ class LaloPPO(PPO):
         """PPO update (rsl-rl) with one estimator step per mini-batch; estimator stats go to ``estimator_stats``."""
         self._est_sums, self._est_steps = {}, 0
         with torch.profiler.record_function("lalo/ppo_update"):  # a marked range for lalo-train profile_iterations=N
-            loss_dict = super().update()
-        expected = self.num_learning_epochs * self.num_mini_batches
-        if self._est_steps != expected:  # guards against rsl-rl changing how PPO.update draws mini-batches
-            raise RuntimeError(f"estimator took {self._est_steps} steps in PPO.update, expected {expected}")
+            if self.graph_update:
+                if self._graphed is None:
+                    from lalo.learning.graphed_update import GraphedMiniBatchUpdate
+
+                    self._graphed = GraphedMiniBatchUpdate(self)
+                loss_dict, self.estimator_stats = self._graphed.run()
+            else:
+                loss_dict = super().update()
+        if not self.graph_update:
+            expected = self.num_learning_epochs * self.num_mini_batches
+            if self._est_steps != expected:  # guards against rsl-rl changing how PPO.update draws mini-batches
+                raise RuntimeError(f"estimator took {self._est_steps} steps in PPO.update, expected {expected}")
+            keys = list(self._est_sums)
+            means = (torch.stack([self._est_sums[k] for k in keys]) / expected).tolist() if keys else []  # one sync
+            self.estimator_stats = dict(zip(keys, means))
         # Normaliser statistics are refreshed after the epochs, as rsl-rl does for the actor and critic.
         obs = self.storage.observations.flatten(0, 1)
         self.estimator.update_normalization(obs[HISTORY_GROUP], obs[SUCCESSOR_GROUP])
-        keys = list(self._est_sums)
-        means = (torch.stack([self._est_sums[k] for k in keys]) / expected).tolist() if keys else []  # one sync
-        self.estimator_stats = dict(zip(keys, means))
         if self.estimator_log_hook is not None:
             self.estimator_log_hook(self.estimator_stats)
         if self.post_update_hook is not None:
