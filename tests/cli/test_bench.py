@@ -11,6 +11,7 @@ def test_bench_cpu_json(tmp_path, capsys):
     (r,) = report["results"]
     assert r["num_envs"] == 2 and r["env_steps_per_s"] > 0 and r["raw_physics_steps_per_s"] > 0
     assert 0 < r["env_over_raw"] < 2
+    assert r["randomization_level"] == 1.0  # the full Table III, not the training curriculum's start
 
 
 def test_bench_learning_phase_cpu(tmp_path):

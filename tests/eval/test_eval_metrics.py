@@ -129,6 +129,7 @@ def test_contact_metrics_by_hand():
     step(3, [0, 0], [120, 0])                                  # right window closes at 120 N
     m = acc.results()[0]["metrics"]
     assert m["touchdowns"] == 2
+    assert m["touchdowns_per_s"] == pytest.approx(2 / (m["env_steps"] * acc.cfg.policy_dt))
     assert m["impact_force_peak"] == pytest.approx(500.0)
     assert m["impact_force_mean"] == pytest.approx((500.0 + 120.0) / 2)
     assert m["slip_speed_mean"] == pytest.approx(0.7 / 7)     # 0.5 + 0.1 + 0.1 over 7 valid contact samples

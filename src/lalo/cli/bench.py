@@ -23,6 +23,13 @@ def _sync(device) -> None:
         torch.cuda.synchronize(device)
 
 
+def full_table() -> dict:
+    """conf/randomization/lalo.yaml at the full Table III (its training curriculum off), so figures stay comparable."""
+    from lalo.env.randomization import load_config
+
+    return {**load_config(), "curriculum": {"enabled": False}}
+
+
 def raw_physics_rate(env, steps: int) -> float:
     """Physics steps/s of plain ``mjw.step`` on the env's model/data (CUDA graph of ``decimation`` steps on GPU)."""
     import mujoco_warp as mjw
@@ -56,7 +63,8 @@ def bench(num_envs: int, steps: int, device: str, warmup: int = 20, graph_step: 
     import lalo
 
     t0 = time.perf_counter()
-    env = lalo.make_env(sim={"num_worlds": num_envs, "device": device, "graph_step": graph_step})
+    env = lalo.make_env(sim={"num_worlds": num_envs, "device": device, "graph_step": graph_step},
+                        randomization=full_table())
     setup = time.perf_counter() - t0
     gen = torch.Generator(device=env.device).manual_seed(0)
     acts = torch.empty(num_envs, env.num_actions, device=env.device)
@@ -80,6 +88,7 @@ def bench(num_envs: int, steps: int, device: str, warmup: int = 20, graph_step: 
         "env_steps_per_s": env_rate, "physics_steps_per_s_in_env": env_rate * dec,
         "raw_physics_steps_per_s": raw, "raw_env_rate_bound": raw / dec,
         "env_over_raw": env_rate / (raw / dec), "setup_s": setup, "graphed_step": env.graphed,
+        "randomization_level": float(env.randomizer.level),
         "nonfinite_resets": int(env.nonfinite_count), "overflow_resets": int(env.overflow_count),
         "episodes_ended_per_1k_env_steps": 1000 * float(done_sum) / (steps * num_envs), "mean_step_reward": float(rew_sum) / steps,
     }
@@ -99,7 +108,7 @@ def bench_learning(num_envs: int, device: str, repeats: int = 5) -> dict:
     import lalo
     from lalo.learning.runner import LaloRunner, default_train_cfg
 
-    env = lalo.make_env(sim={"num_worlds": num_envs, "device": device})
+    env = lalo.make_env(sim={"num_worlds": num_envs, "device": device}, randomization=full_table())
     out: dict = {"num_envs": num_envs, "device": str(env.device), "repeats": repeats}
     for name, graph in (("rsl_rl", False), ("graph_update", True)):
         cfg = default_train_cfg(console="none")

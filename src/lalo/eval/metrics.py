@@ -63,6 +63,8 @@ METRICS: dict[str, tuple[str, str]] = {
     "est_mse_vz": ("(m/s)^2", "mean (v_hat_z - v_z)^2"),
     "est_mse_height": ("m^2", "mean (z_hat - h_b)^2"),
     "touchdowns": ("-", "counted foot touch-downs (F_z crosses 5 N upwards, after the settle time)"),
+    "touchdowns_per_s": ("1/s", "touch-downs per world-second: ~0 for a policy that stands on every command, "
+                                "2 / T_c (3.1 at T_c = 0.64 s) for one that steps with the reference gait"),
     "impact_force_peak": ("N", "largest touch-down impact force (max F_z within the impact window after a touch-down)"),
     "impact_force_mean": ("N", "mean touch-down impact force"),
     "slip_speed_mean": ("m/s", "mean planar foot speed ||v_foot,xy|| over physics substeps in contact (F_z > 5 N)"),
@@ -348,6 +350,7 @@ class MetricAccumulator:
                 m[f"est_mse_{k}"] = ratio(c["est_se"][g, i], c["est_n"][g])
             m.update({
                 "touchdowns": float(c["impact_n"][g]),
+                "touchdowns_per_s": ratio(c["impact_n"][g], n_track * self.cfg.policy_dt),
                 "impact_force_peak": if_any(c["impact_max"][g], c["impact_n"][g]),
                 "impact_force_mean": ratio(c["impact_sum"][g], c["impact_n"][g]),
                 "slip_speed_mean": ratio(c["slip_sum"][g], c["slip_n"][g]),
