@@ -88,3 +88,17 @@ def test_bad_profile_settings_are_named(tmp_path):
         train(_cfg("experiment=smoke", "num_envs=2", "max_iterations=3", "profile_iterations=5"), str(tmp_path / "p"))
     with pytest.raises(ValueError, match="profile_iterations must be"):
         train(_cfg("experiment=smoke", "num_envs=2", "profile_iterations=-1"), str(tmp_path / "q"))
+
+
+def test_graph_update_trains_the_real_env(tmp_path):
+    """agent.algorithm.graph_update=true end to end on the real env (eager on the CPU): the static-buffer update
+    runs, checkpoints carry its learning rate, the logs have the estimator stats."""
+    from lalo.learning.runner import load_checkpoint
+
+    run = tmp_path / "gu"
+    train(_cfg("experiment=smoke", "num_envs=2", "max_iterations=2", "export=false", "agent.algorithm.graph_update=true"),
+          str(run))
+    assert build_train_cfg(_cfg("agent.algorithm.graph_update=true"))["algorithm"]["graph_update"] is True
+    ckpt = load_checkpoint(sorted(glob.glob(str(run / "model_*.pt")))[-1])
+    group_lr = ckpt["optimizer_state_dict"]["param_groups"][0]["lr"]
+    assert isinstance(group_lr, float) and 1e-5 <= group_lr <= 1e-2  # a float: loadable with either update

@@ -129,7 +129,8 @@ def test_contact_metrics_by_hand():
     step(3, [0, 0], [120, 0])                                  # right window closes at 120 N
     m = acc.results()[0]["metrics"]
     assert m["touchdowns"] == 2
-    assert m["touchdowns_per_s"] == pytest.approx(2 / (m["env_steps"] * acc.cfg.policy_dt))
+    assert m["steps_per_s"] == 0.0  # no foot was in the air for min_air_time (0.1 s) before landing
+
     assert m["impact_force_peak"] == pytest.approx(500.0)
     assert m["impact_force_mean"] == pytest.approx((500.0 + 120.0) / 2)
     assert m["slip_speed_mean"] == pytest.approx(0.7 / 7)     # 0.5 + 0.1 + 0.1 over 7 valid contact samples
@@ -157,3 +158,27 @@ def test_height_bins_and_histogram_quantiles():
     q = histogram_quantiles(edges, torch.tensor([[0.0, 5.0, 5.0, 0.0]]), (0.25, 0.5, 0.75))
     assert q["q25"] == pytest.approx([0.5]) and q["q50"] == pytest.approx([1.0]) and q["q75"] == pytest.approx([1.5])
     assert histogram_quantiles(edges, torch.zeros(1, 4), (0.5,)) is None
+
+
+def test_steps_need_air_time():
+    """A touch-down is a foot-step only after min_air_time without contact: a lift-off of one substep (chatter)
+    is not; reset worlds start on the ground."""
+    acc = MetricAccumulator(1, _cfg(physics_dt=0.005, min_air_time=0.015, trace_env=None, num_actions=2))
+    Z = torch.zeros
+    one = dict(command=torch.tensor([[0.3, 0.0, 0.0, 0.8]]), lin_vel=Z(1, 3), yaw_rate=Z(1), height=torch.tensor([0.8]),
+               mode=torch.tensor([0]), standing=torch.tensor([False]), est=Z(1, 4), est_target=Z(1, 4), actions=Z(1, 2))
+
+    def step(fz_left, done=False):
+        f = Z(2, 1, 2, 3)
+        f[:, 0, 0, 2] = torch.tensor(fz_left, dtype=torch.float32)
+        f[:, 0, 1, 2] = 100.0  # the right foot stands throughout
+        acc.update(_step(1, done=[done], fell=[False], episode_step=[5], k=2, force=f, vel=Z(2, 1, 2, 3), **one))
+
+    step([100, 0])     # lift-off
+    step([100, 0])     # 1 substep in the air, lands: chatter, not a step
+    step([0, 0])       # 3 substeps in the air (>= 0.015 s / 0.005 s)
+    step([0, 100])     # ... lands: a step
+    step([0, 0], done=True)  # in the air at a reset: the new episode starts on the ground
+    step([100, 100])
+    m = acc.results()[0]["metrics"]
+    assert m["touchdowns"] == 2 and m["steps_per_s"] == pytest.approx(1 / (6 * 0.01))

@@ -63,8 +63,9 @@ METRICS: dict[str, tuple[str, str]] = {
     "est_mse_vz": ("(m/s)^2", "mean (v_hat_z - v_z)^2"),
     "est_mse_height": ("m^2", "mean (z_hat - h_b)^2"),
     "touchdowns": ("-", "counted foot touch-downs (F_z crosses 5 N upwards, after the settle time)"),
-    "touchdowns_per_s": ("1/s", "touch-downs per world-second: ~0 for a policy that stands on every command, "
-                                "2 / T_c (3.1 at T_c = 0.64 s) for one that steps with the reference gait"),
+    "steps_per_s": ("1/s", "foot-steps per world-second: touch-downs after >= min_air_time (0.1 s) without "
+                           "contact; ~0 for a policy that stands (contact chatter is not a step), "
+                           "2 / T_c (3.1 at T_c = 0.64 s) for one that walks with the reference gait"),
     "impact_force_peak": ("N", "largest touch-down impact force (max F_z within the impact window after a touch-down)"),
     "impact_force_mean": ("N", "mean touch-down impact force"),
     "slip_speed_mean": ("m/s", "mean planar foot speed ||v_foot,xy|| over physics substeps in contact (F_z > 5 N)"),
@@ -101,6 +102,7 @@ class MetricConfig:
     contact_threshold: float = 5.0     # N: a foot is in contact when F_z > this (the env's contact flag)
     stumble_ratio: float = 3.0         # ||F_xy|| > ratio * |F_z| is a stumble
     impact_window: int = 10            # physics substeps (20 ms) after a touch-down over which the peak F_z is taken
+    min_air_time: float = 0.1          # s without contact before a touch-down counts as a foot-step (steps_per_s)
     settle_steps: int = 10             # policy steps after each reset that the contact metrics ignore (the drop-in)
     steady_steps: int = 200            # policy steps into an episode after which walking counts as steady (2 s)
     action_range: tuple[float, float] = (-3.0, 3.0)
@@ -185,6 +187,9 @@ class MetricAccumulator:
         self.win = torch.zeros(self.n, 2, dtype=torch.long, device=dev)
         self.wmax = torch.zeros(self.n, 2, device=dev)
         self.wvalid = torch.zeros(self.n, 2, dtype=torch.bool, device=dev)
+        self.air = torch.zeros(self.n, 2, dtype=torch.long, device=dev)  # physics substeps since the last contact
+        self._min_air = max(1, round(cfg.min_air_time / cfg.physics_dt))
+        self.steps_n = z(G)
         self.impact_sum, self.impact_n, self.impact_max = z(G), z(G), z(G)
         self.slip_sum, self.slip_n, self.slip_max = z(G), z(G), z(G)
         self.stumble_steps, self.loaded_steps = z(G), z(G)
@@ -283,9 +288,14 @@ class MetricAccumulator:
             self._gadd(self.impact_sum, (self.wmax * closed).sum(dim=1))
             self._gadd(self.impact_n, closed.sum(dim=1))
             self._gmax(self.impact_max, torch.where(closed, self.wmax, torch.zeros_like(self.wmax)).amax(dim=1))
+            # foot-steps: touch-downs that end at least min_air_time in the air
+            step = c & ~self.c_prev & (self.air >= self._min_air) & valid
+            self._gadd(self.steps_n, step.sum(dim=1))
+            self.air = torch.where(c, torch.zeros_like(self.air), self.air + 1)
             self.c_prev = c
         d = s.done[:, None]                                   # reset worlds start a new episode
         self.win = torch.where(d, torch.zeros_like(self.win), self.win)
+        self.air = torch.where(d, torch.zeros_like(self.air), self.air)
         self.c_prev = self.c_prev & ~d
 
     def _actions(self, s: StepSample) -> None:
@@ -350,7 +360,7 @@ class MetricAccumulator:
                 m[f"est_mse_{k}"] = ratio(c["est_se"][g, i], c["est_n"][g])
             m.update({
                 "touchdowns": float(c["impact_n"][g]),
-                "touchdowns_per_s": ratio(c["impact_n"][g], n_track * self.cfg.policy_dt),
+                "steps_per_s": ratio(c["steps_n"][g], n_track * self.cfg.policy_dt),
                 "impact_force_peak": if_any(c["impact_max"][g], c["impact_n"][g]),
                 "impact_force_mean": ratio(c["impact_sum"][g], c["impact_n"][g]),
                 "slip_speed_mean": ratio(c["slip_sum"][g], c["slip_n"][g]),

@@ -26,6 +26,8 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from lalo.learning.runner import EST_TARGET_GROUP, HISTORY_GROUP, SUCCESSOR_GROUP
+
 if TYPE_CHECKING:  # pragma: no cover
     from lalo.learning.runner import LaloPPO
 
@@ -115,8 +117,6 @@ class GraphedMiniBatchUpdate:
     def _step(self) -> None:
         """Estimator step, then PPO's loss, adaptive learning rate, backward, clipping and Adam step (rsl-rl 5.5.1
         ``PPO.update``, feed-forward branch), on the static buffers. No host reads."""
-        from lalo.learning.runner import EST_TARGET_GROUP, HISTORY_GROUP, SUCCESSOR_GROUP
-
         alg, obs = self.alg, self.obs
         stats = alg.estimator.update(obs[HISTORY_GROUP], obs[EST_TARGET_GROUP], obs[SUCCESSOR_GROUP])
         if self.est_keys is None:

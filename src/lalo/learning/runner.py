@@ -288,6 +288,10 @@ class LaloPPO(PPO):
         saved = super().save()
         saved["estimator_state_dict"] = self.estimator.state_dict()
         saved["estimator_optimizer_state_dict"] = self.estimator.optimizer.state_dict()
+        for key in ("optimizer_state_dict", "estimator_optimizer_state_dict"):  # graph_update's device lr -> float,
+            for group in saved.get(key, {}).get("param_groups", []):           # loadable with either update
+                if isinstance(group.get("lr"), torch.Tensor):
+                    group["lr"] = float(group["lr"])
         return saved
 
     def load(self, loaded_dict: dict, load_cfg: dict | None, strict: bool) -> bool:
