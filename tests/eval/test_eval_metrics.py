@@ -130,7 +130,6 @@ def test_contact_metrics_by_hand():
     m = acc.results()[0]["metrics"]
     assert m["touchdowns"] == 2
     assert m["steps_per_s"] == 0.0  # no foot was in the air for min_air_time (0.1 s) before landing
-
     assert m["impact_force_peak"] == pytest.approx(500.0)
     assert m["impact_force_mean"] == pytest.approx((500.0 + 120.0) / 2)
     assert m["slip_speed_mean"] == pytest.approx(0.7 / 7)     # 0.5 + 0.1 + 0.1 over 7 valid contact samples
