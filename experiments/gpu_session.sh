@@ -18,7 +18,8 @@ if [ "${SKIP_BENCH:-0}" != 1 ]; then
 fi
 [ "${SKIP_TRAIN:-0}" = 1 ] && exit 0
 GRAPH=${GRAPH:-true}
-grep -q "failed" "$OUT/cuda_tests.log" 2>/dev/null && GRAPH=false && echo "graphed step test failed: training eagerly"
+grep -q "FAILED tests/env/test_step_graph" "$OUT/cuda_tests.log" 2>/dev/null && GRAPH=false && echo "graphed step test failed: training eagerly"
+grep -q "FAILED tests/learning/test_graphed_update" "$OUT/cuda_tests.log" 2>/dev/null && echo "graph_update test failed: keep agent.algorithm.graph_update=false"
 nvidia-smi --query-gpu=timestamp,memory.used,utilization.gpu --format=csv -l 10 > "$OUT/gpu_mem.csv" 2>/dev/null &
 SMI=$!
 RES=(); [ "$RESUME" != "-" ] && RES=(resume="$RESUME")
