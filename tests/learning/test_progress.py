@@ -45,3 +45,16 @@ def test_terminal_rewrites_the_line_in_place(make_runner, tmp_path):
 def test_unknown_console_mode_is_named(make_runner):
     with pytest.raises(ValueError, match="console must be one of"):
         make_runner(console="fancy")
+
+
+def test_line_shows_both_curricula(make_runner):
+    """rho and the randomization level ("dr") appear when the env logs them."""
+    from lalo.learning.progress import ProgressLine
+
+    runner = make_runner(console="none")
+    line = ProgressLine(runner.logger, mode="none", dt=0.01)
+    kw = {"it": 3, "start_it": 0, "total_it": 10, "collect_time": 0.4, "learn_time": 0.4}
+    extras = {"Metrics/base_height_error": None, "Metrics/lin_vel_error": 0.3, "Curriculum/rho": 0.1,
+              "Curriculum/randomization_level": 0.45, "Estimator/vx_mse": None}
+    text = line.format(kw, extras)
+    assert "rho 0.10" in text and "dr 0.45" in text and "v-err 0.30 m/s" in text

@@ -1,6 +1,6 @@
 """The console display of ``lalo-train``: one line per iteration instead of rsl-rl's 50-line block.
 
-    it  843/2000 | 116k steps/s (collect 0.42 s, learn 0.43 s) | reward 30.9 | ep 6.96 s | h-err 1.19 cm | v-err 0.37 m/s | rho 1.00 | est vx 5.2e-03 | ETA 0:16:12
+    it  843/2000 | 116k steps/s (collect 0.42 s, learn 0.43 s) | reward 30.9 | ep 6.96 s | h-err 1.19 cm | v-err 0.37 m/s | rho 1.00 | dr 1.00 | est vx 5.2e-03 | ETA 0:16:12
 
 On a terminal the line is rewritten in place; in a log file there is one line per iteration.
 Everything rsl-rl computes still goes to TensorBoard. ``console=full`` (the ``lalo-train`` option)
@@ -48,7 +48,8 @@ class ProgressLine:
         if lg.writer is None:  # rsl-rl logs nothing without a writer (ranks > 0, no log_dir)
             return self._log(**kw)
         extras = {k: _mean_extra(lg.ep_extras, k) for k in
-                  ("Metrics/base_height_error", "Metrics/lin_vel_error", "Curriculum/rho", "Estimator/vx_mse")}
+                  ("Metrics/base_height_error", "Metrics/lin_vel_error", "Curriculum/rho",
+                   "Curriculum/randomization_level", "Estimator/vx_mse")}
         with contextlib.redirect_stdout(io.StringIO()):
             self._log(**kw)
         if self.mode == "none":
@@ -73,6 +74,8 @@ class ProgressLine:
             parts.append(f"v-err {extras['Metrics/lin_vel_error']:.2f} m/s")
         if extras["Curriculum/rho"] is not None:
             parts.append(f"rho {extras['Curriculum/rho']:.2f}")
+        if extras.get("Curriculum/randomization_level") is not None:
+            parts.append(f"dr {extras['Curriculum/randomization_level']:.2f}")
         if extras["Estimator/vx_mse"] is not None:
             parts.append(f"est vx {extras['Estimator/vx_mse']:.1e}")
         done = it + 1 - start
