@@ -43,6 +43,7 @@ from tensordict import TensorDict
 from lalo.learning.distributed import dist_info_from_env, init_distributed
 from lalo.learning.estimator import EST_TARGET_DIM, EstimatorConfig, HistoryEstimator
 from lalo.learning.progress import ProgressLine
+from lalo.learning.rollout_checks import DeferredEpisodeStats, DeferredNaNCheck
 
 __all__ = [
     "POLICY_GROUP",
@@ -197,6 +198,8 @@ class LaloPPO(PPO):
             self.optimizer = _fused_adam(self.optimizer, capturable=self.graph_update)
             self.estimator.optimizer = _fused_adam(self.estimator.optimizer, capturable=self.graph_update)
         self._graphed: Any = None
+        self.nan_check: DeferredNaNCheck | None = None
+        """Set by :class:`LaloRunner` (``check_for_nan``): NaN flags of the rollout, raised in :meth:`compute_returns`."""
         self.storage.batch_hook = self._estimator_step
         self.estimator_stats: dict[str, float] = {}
         """Mean estimator losses/MSEs of the last :meth:`update`."""
@@ -227,10 +230,14 @@ class LaloPPO(PPO):
         self, obs: TensorDict, rewards: torch.Tensor, dones: torch.Tensor, extras: dict[str, Any]
     ) -> None:
         """Record one step; the successor observation returned by ``env.step`` pairs with the previous obs."""
+        if self.nan_check is not None:
+            self.nan_check.update(obs, rewards, dones)
         self.transition.observations[SUCCESSOR_GROUP] = obs[SUCCESSOR_GROUP]  # type: ignore[index]
         super().process_env_step(obs, rewards, dones, extras)
 
     def compute_returns(self, obs: TensorDict) -> None:
+        if self.nan_check is not None:  # the rollout's NaN flags, before anything is computed from it
+            self.nan_check.raise_if_nan()
         super().compute_returns(self.augment_obs(obs, clone=False))
 
     # ------------------------------------------------------------------ update
@@ -439,6 +446,11 @@ class LaloRunner(OnPolicyRunner):
             raise TypeError(f"LaloRunner requires a LaloPPO algorithm, got {type(self.alg).__name__}")
         self.alg.estimator_log_hook = self._log_estimator_stats
         self.progress = ProgressLine(self.logger, train_cfg.get("console", "line"), dt=getattr(env, "dt", None))
+        # rsl-rl's per-step NaN check and episode bookkeeping read the GPU back every env step; these read once
+        # per iteration (lalo.learning.rollout_checks). ``check_for_nan`` keeps its meaning: a NaN raises.
+        self.episode_stats = DeferredEpisodeStats(self.logger)
+        self.alg.nan_check = DeferredNaNCheck() if self.cfg.get("check_for_nan", True) else None
+        self.cfg = {**self.cfg, "check_for_nan": False}
         if self.is_distributed and hasattr(env, "curriculum_tensors"):
             self.alg.post_update_hook = self._average_curriculum
         # True once ``current_learning_iteration`` is the index of a completed (or loaded) iteration.
