@@ -254,6 +254,15 @@ class LaloPPO(PPO):
             self._est_sums[key] = self._est_sums[key] + value if key in self._est_sums else value
         self._est_steps += 1
 
+    def _estimator_means(self) -> dict[str, float]:
+        """Means of the estimator stats over the mini-batches of rsl-rl's update (one host read)."""
+        expected = self.num_learning_epochs * self.num_mini_batches
+        if self._est_steps != expected:  # guards against rsl-rl changing how PPO.update draws mini-batches
+            raise RuntimeError(f"estimator took {self._est_steps} steps in PPO.update, expected {expected}")
+        keys = list(self._est_sums)
+        means = (torch.stack([self._est_sums[k] for k in keys]) / expected).tolist() if keys else []
+        return dict(zip(keys, means))
+
     def update(self) -> dict[str, float]:
         """PPO update (rsl-rl) with one estimator step per mini-batch; estimator stats go to ``estimator_stats``."""
         self._est_sums, self._est_steps = {}, 0
@@ -266,13 +275,7 @@ class LaloPPO(PPO):
                 loss_dict, self.estimator_stats = self._graphed.run()
             else:
                 loss_dict = super().update()
-        if not self.graph_update:
-            expected = self.num_learning_epochs * self.num_mini_batches
-            if self._est_steps != expected:  # guards against rsl-rl changing how PPO.update draws mini-batches
-                raise RuntimeError(f"estimator took {self._est_steps} steps in PPO.update, expected {expected}")
-            keys = list(self._est_sums)
-            means = (torch.stack([self._est_sums[k] for k in keys]) / expected).tolist() if keys else []  # one sync
-            self.estimator_stats = dict(zip(keys, means))
+                self.estimator_stats = self._estimator_means()
         # Normaliser statistics are refreshed after the epochs, as rsl-rl does for the actor and critic.
         obs = self.storage.observations.flatten(0, 1)
         self.estimator.update_normalization(obs[HISTORY_GROUP], obs[SUCCESSOR_GROUP])
