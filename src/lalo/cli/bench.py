@@ -23,13 +23,6 @@ def _sync(device) -> None:
         torch.cuda.synchronize(device)
 
 
-def full_table() -> dict:
-    """conf/randomization/lalo.yaml at the full Table III (its training curriculum off), so figures stay comparable."""
-    from lalo.env.randomization import load_config
-
-    return {**load_config(), "curriculum": {"enabled": False}}
-
-
 def raw_physics_rate(env, steps: int) -> float:
     """Physics steps/s of plain ``mjw.step`` on the env's model/data (CUDA graph of ``decimation`` steps on GPU)."""
     import mujoco_warp as mjw
@@ -61,10 +54,11 @@ def bench(num_envs: int, steps: int, device: str, warmup: int = 20, graph_step: 
     import torch
 
     import lalo
+    from lalo.env.randomization import at_full_table  # the full Table III, not the curriculum's start
 
     t0 = time.perf_counter()
     env = lalo.make_env(sim={"num_worlds": num_envs, "device": device, "graph_step": graph_step},
-                        randomization=full_table())
+                        randomization=at_full_table())
     setup = time.perf_counter() - t0
     gen = torch.Generator(device=env.device).manual_seed(0)
     acts = torch.empty(num_envs, env.num_actions, device=env.device)
@@ -106,9 +100,10 @@ def bench_learning(num_envs: int, device: str, repeats: int = 5) -> dict:
     import torch
 
     import lalo
+    from lalo.env.randomization import at_full_table
     from lalo.learning.runner import LaloRunner, default_train_cfg
 
-    env = lalo.make_env(sim={"num_worlds": num_envs, "device": device}, randomization=full_table())
+    env = lalo.make_env(sim={"num_worlds": num_envs, "device": device}, randomization=at_full_table())
     out: dict = {"num_envs": num_envs, "device": str(env.device), "repeats": repeats}
     for name, graph in (("rsl_rl", False), ("graph_update", True)):
         cfg = default_train_cfg(console="none")

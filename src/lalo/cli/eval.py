@@ -188,6 +188,7 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
     from omegaconf import OmegaConf
 
     from lalo.env.env import CONF_DIR
+    from lalo.env.randomization import at_full_table
 
     if source.config is not None:
         cfg = source.config
@@ -216,9 +217,8 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
             env_cfg["commands"] = {"height_rate": rate}
     if not opts.randomization:
         env_cfg["randomization"] = yaml.safe_load((CONF_DIR / "randomization" / "none.yaml").read_text())
-    rand = env_cfg.get("randomization") or yaml.safe_load((CONF_DIR / "randomization" / "lalo.yaml").read_text())
     # evaluation always meets the full Table III: a training-time randomization curriculum (level < 1) is off
-    env_cfg["randomization"] = {**rand, "curriculum": {**(rand.get("curriculum") or {}), "enabled": False}}
+    env_cfg["randomization"] = at_full_table(env_cfg.get("randomization") or None)
     env_cfg["sim"] = {**(env_cfg.get("sim") or {}), "num_worlds": int(opts.num_envs), "device": device}
     env_cfg["seed"] = int(seed)
     ub = upper_body or opts.upper_body

@@ -184,9 +184,6 @@ ROW_NAMES: tuple[str, ...] = tuple(_SPECS)
 """Config rows in Table III order."""
 
 _TOP_KEYS = ("enabled", "max_latency_ms", "curriculum", "pushes", *ROW_NAMES)
-LEVEL_ROWS = ("push_lin_vel_xy", "push_ang_vel", "joint_pos_offset", "pd_factors", "torque_scaling",
-              "action_latency", "obs_latency")
-"""Rows the :class:`LevelCurriculum` scales (when they are sampled per episode or by the push timer)."""
 
 
 def _default_row(name: str) -> Row:
@@ -350,6 +347,13 @@ def load_config(path: str | Path = DEFAULT_CONFIG_PATH) -> dict[str, Any]:
 
     with open(path) as f:
         return yaml.safe_load(f) or {}
+
+
+def at_full_table(d: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """A randomization config (default ``conf/randomization/lalo.yaml``) with its training curriculum off, so
+    that every row is drawn from its full range (ℓ = 1): what evaluation and benchmarks run under."""
+    d = load_config() if d is None else dict(_plain(d))
+    return {**d, "curriculum": {**(d.get("curriculum") or {}), "enabled": False}}
 
 
 def _plain(d: Any) -> Any:
