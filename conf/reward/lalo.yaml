@@ -11,7 +11,7 @@
 # paper's constants. weight 0 also disables a term. Command-line examples:
 #   reward.terms.foot_slip.weight=-0.5
 #   reward.terms.collision.enabled=false
-#   reward.terms.contact_force.max_force=600
+#   reward.terms.contact_force.max_force=900
 #   reward.terms.torque.joints=all
 # Floats need a dot before an exponent (1.0e-5, not 1e-5: YAML 1.1 reads that as a string).
 # Implementation and interpretations: src/lalo/env/rewards.py, docs/rewards.md.
@@ -97,11 +97,12 @@ terms:
     enabled: true
     ratio: 3.0
 
-  # sum_f (||F_f|| - F_max)_+    F_max not given in the paper: 550 N ~ 0.75 x robot weight (74 kg)
+  # sum_f (||F_f|| - F_max)_+    F_max not given in the paper: 1100 N ~ 1.5 x robot weight (74 kg, 726 N);
+  # a foot in single support carries the whole weight, so F_max must lie above it
   contact_force:
     weight: -0.005
     enabled: true
-    max_force: 550.0
+    max_force: 1100.0
 
   # printed: sum_f min(v_z,f, 0) max(F_z,f - 50, 0)  (<= 0: a negative weight would reward impacts)
   # ours:    sum_f |min(v_z,f, 0)| max(F_z,f - 50, 0)

@@ -253,8 +253,12 @@ def test_foot_stumble() -> None:
 def test_contact_force() -> None:
     s = neutral_state()
     s.foot_force[:, 0] = torch.tensor([0.0, 360.0, 480.0])  # ||F|| = 600
-    assert val("contact_force", s) == pytest.approx(50.0)
+    assert val("contact_force", s, max_force=550.0) == pytest.approx(50.0)
     assert val("contact_force", s, max_force=700.0) == 0.0
+    # the default F_max lies above the weight of the robot with the paper's +15 kg on one foot
+    s.foot_force[:, 0] = torch.tensor([0.0, 0.0, (74.0 + 15.0) * 9.81])
+    s.foot_force[:, 1] = 0.0
+    assert val("contact_force", s) == 0.0
 
 
 def test_contact_momentum_is_a_non_negative_impact_measure() -> None:

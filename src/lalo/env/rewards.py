@@ -231,11 +231,13 @@ def foot_stumble(s: RewardState, ratio: float = 3.0) -> Tensor:
 
 
 @reward_term
-def contact_force(s: RewardState, max_force: float = 550.0) -> Tensor:
+def contact_force(s: RewardState, max_force: float = 1100.0) -> Tensor:
     """Contact force: sum_f (||F_f|| - F_max)_+. Weight -0.005. Range [0, inf) (N).
 
-    Interpretation: the paper gives no F_max; 550 N ~ 0.75 x the weight of the 74 kg robot
-    (726 N) per foot. Unclipped, as printed.
+    Interpretation: the paper gives no F_max; 1100 N ~ 1.5 x the weight of the 74 kg robot
+    (726 N), 1.26 x with the +15 kg of payload the paper tests. A foot in single support carries
+    the whole weight, so an F_max below it (this was 550 N) taxes every step a walker takes and
+    none a stander takes. Unclipped, as printed.
     """
     return (s.foot_force.norm(dim=-1) - max_force).clamp(min=0.0).sum(-1)
 
