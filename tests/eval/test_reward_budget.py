@@ -1,0 +1,32 @@
+"""The reward budget of fixed behaviours (lalo.eval.reward_budget) on the CPU."""
+import math
+
+import pytest
+
+from lalo.eval.reward_budget import format_budgets, main, reward_budget
+
+
+def test_standing_under_a_walk_command_pays_the_tracking_kernel_of_the_command() -> None:
+    b = reward_budget("stand", [0.5, 0.0, 0.0, 0.891], num_envs=2, duration=0.3)
+    assert b.survived == 1.0 and b.mean_alive_s == pytest.approx(0.3)
+    # a stander's speed error is the command: 1.2 exp(-4 * 0.5^2) per second, up to its small drift
+    assert b.per_second["lin_vel_tracking"] == pytest.approx(1.2 * math.exp(-1.0), abs=0.1)
+    assert b.per_second["low_speed_consistency"] < 0  # |vx| < 0.5 |vx*| is penalised
+    assert b.per_second["contact_force"] == 0.0       # two feet share the weight: far below F_max
+    assert b.total == pytest.approx(sum(b.per_second.values()))
+    assert "| **total** |" in format_budgets([b])
+
+
+def test_the_reference_behaviour_moves_the_feet() -> None:
+    b = reward_budget("reference", [0.5, 0.0, 0.0, 0.891], num_envs=2, duration=0.3)
+    s = reward_budget("stand", [0.5, 0.0, 0.0, 0.891], num_envs=2, duration=0.3)
+    assert b.per_second["action_smoothness"] < s.per_second["action_smoothness"] == 0.0
+
+
+def test_bad_input_is_named() -> None:
+    with pytest.raises(ValueError, match="unknown behaviour 'walk'"):
+        reward_budget("walk", [0.5, 0.0, 0.0, 0.891])
+    with pytest.raises(ValueError, match="vx, vy, wz"):
+        reward_budget("stand", [0.5, 0.0])
+    with pytest.raises(SystemExit):
+        main(["--behaviours", "dance"])
