@@ -28,7 +28,7 @@ start)
   GRAPH_UPDATE=${GRAPH_UPDATE:-auto}
   if [ "${SKIP_TESTS:-0}" != 1 ]; then
     timeout 150 python3 -m pytest -q -p no:cacheprovider tests/env/test_step_graph.py tests/learning/test_graphed_update.py \
-      -k "graphed or cuda" --tb=short 2>&1 | grep -v "^Module" | tail -40 | tee "$OUT/cuda_tests.log"
+      -k "graphed or cuda" -rfE --tb=short 2>&1 | grep -v "^Module" > "$OUT/cuda_tests.log"; grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/cuda_tests.log" | tail -8  # whole log in $OUT
     timeout 120 python3 -m lalo.cli.bench --num-envs 4096 --learning --repeats 3 --out "$OUT/learn_4096.json" 2>&1 \
       | grep -v "^Module" | tee "$OUT/bench.log" | grep "N=\|Error\|error"
   fi

@@ -11,7 +11,7 @@ nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv,noheader | 
 timeout $(( $(left) - 5 )) python3 -m lalo.cli.bench --num-envs 4096 --steps 100 --eager-baseline --out "$OUT/bench_4096.json" 2>&1 \
   | grep -v "^Module" | tee "$OUT/bench.log" | grep "N=\|Error\|error"
 [ "$(left)" -gt 40 ] && timeout $(( $(left) - 5 )) python3 -m pytest -q -p no:cacheprovider tests/env/test_step_graph.py \
-  tests/learning/test_graphed_update.py -k "graphed or cuda" --tb=short 2>&1 | grep -v "^Module" | tail -40 | tee "$OUT/cuda_tests.log"
+  tests/learning/test_graphed_update.py -k "graphed or cuda" -rfE --tb=short 2>&1 | grep -v "^Module" > "$OUT/cuda_tests.log"; grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/cuda_tests.log" | tail -8  # whole log in $OUT
 # the learning phase: rsl-rl's PPO.update vs graph_update (same process, same rollout)
 [ "$(left)" -gt 60 ] && timeout $(( $(left) - 5 )) python3 -m lalo.cli.bench --num-envs 4096 --learning --out "$OUT/learn_4096.json" 2>&1 \
   | grep -v "^Module" | tee -a "$OUT/bench.log" | grep "N=\|Error\|error"

@@ -14,7 +14,7 @@ if [ "${SKIP_BENCH:-0}" != 1 ]; then
   python3 -m lalo.cli.bench --num-envs 4096 8192 16384 --steps 200 --eager-baseline --out "$OUT/bench.json" 2>&1 \
     | grep -v "^Module" | tee "$OUT/bench.log" | grep "N="
   python3 -m pytest -q -p no:cacheprovider tests/env/test_step_graph.py tests/env/test_reference.py tests/env/test_rewards.py \
-    tests/learning/test_graphed_update.py -k "cuda or graphed or CUDA" --tb=short 2>&1 | grep -v "^Module" | tail -40 | tee "$OUT/cuda_tests.log"
+    tests/learning/test_graphed_update.py -k "cuda or graphed or CUDA" -rfE --tb=short 2>&1 | grep -v "^Module" > "$OUT/cuda_tests.log"; grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/cuda_tests.log" | tail -8  # whole log in $OUT
 fi
 [ "${SKIP_TRAIN:-0}" = 1 ] && exit 0
 GRAPH=${GRAPH:-true}

@@ -80,22 +80,54 @@ def test_unsupported_setups_fall_back_with_a_warning():
         GraphedMiniBatchUpdate(_runner(True).alg, capture=True)
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_cuda_graph_replays_the_eager_step():
-    """On CUDA the step is captured after the warm-up and replayed; training stays finite and matches the eager
-    static-buffer step closely over the first iterations."""
-    def run(capture: bool) -> tuple[torch.Tensor, LaloRunner]:
-        torch.manual_seed(0)
-        env = ToyLaloEnv(num_envs=64, max_episode_length=30, seed=0, device="cuda")
-        cfg = small_train_cfg(console="none")
-        cfg["algorithm"].update(graph_update=True)
-        r = LaloRunner(env, cfg, log_dir=None, device="cuda")
-        r.alg._graphed = GraphedMiniBatchUpdate(r.alg, capture=capture)
-        r.learn(3)
-        return _params(r), r
+def _snapshot(r: LaloRunner) -> list[tuple[torch.Tensor, torch.Tensor]]:
+    """(tensor, copy) of everything one mini-batch step writes: parameters, optimiser states, lr, loss sums."""
+    g = r.alg._graphed
+    live = [p.data for m in (r.alg.actor, r.alg.critic, r.alg.estimator) for p in m.parameters()]
+    for opt in (r.alg.optimizer, r.alg.estimator.optimizer):
+        live += [v for st in opt.state.values() for v in st.values() if torch.is_tensor(v)]
+    live += [g.lr, g.loss_sums] + ([g.est_sums] if g.est_sums is not None else [])
+    return [(t, t.detach().clone()) for t in live]
 
-    eager, _ = run(False)
-    graphed, r = run(True)
-    assert r.alg._graphed.graph is not None and r.alg._graphed.fallback is None
-    assert bool(torch.isfinite(graphed).all())
-    assert torch.allclose(eager, graphed, rtol=1e-3, atol=1e-4), float((eager - graphed).abs().max())
+
+def test_a_step_from_a_restored_snapshot_repeats_exactly():
+    """The snapshot of the CUDA test below holds all the state a step reads and writes (CPU, eager)."""
+    r = _runner(True)
+    r.learn(1)
+    g = r.alg._graphed
+    state = _snapshot(r)
+    g._step()
+    first = [t.detach().clone() for t, _ in state]
+    assert any(not torch.equal(f, saved) for f, (_, saved) in zip(first, state))
+    for t, saved in state:
+        t.copy_(saved)
+    g._step()
+    assert all(torch.equal(t, f) for (t, _), f in zip(state, first))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_cuda_graph_replay_equals_an_eager_step():
+    """On CUDA the first update captures the mini-batch step (no fallback), and one replay from a given state
+    writes what one eager step from that state writes. (Whole runs are not compared: the captured step draws
+    from the CUDA generator in another order, so later rollouts differ.)"""
+    torch.manual_seed(0)
+    env = ToyLaloEnv(num_envs=64, max_episode_length=30, seed=0, device="cuda")
+    cfg = small_train_cfg(console="none")
+    cfg["algorithm"].update(graph_update=True)
+    r = LaloRunner(env, cfg, log_dir=None, device="cuda")
+    r.learn(1)  # 20 mini-batch steps: WARMUP eager ones, the capture, then replays
+    g = r.alg._graphed
+    assert g.fallback is None, f"capture failed: {g.fallback}"
+    assert g.graph is not None
+    state = _snapshot(r)
+    g._step()  # eager, from the state after the first update, on the same static buffers
+    torch.cuda.synchronize()
+    eager = [t.detach().clone() for t, _ in state]
+    for t, saved in state:
+        t.copy_(saved)
+    g.graph.replay()
+    torch.cuda.synchronize()
+    for (t, saved), e in zip(state, eager):
+        assert torch.allclose(t, e, rtol=1e-4, atol=1e-6), float((t - e).abs().max())
+    r.learn(2)  # replays keep training finite
+    assert all(bool(torch.isfinite(p).all()) for p in r.alg.actor.parameters())
