@@ -20,16 +20,18 @@ enabled: true
 max_latency_ms: 50.0          # longest latency the env's delay buffers hold (25 physics steps at 2 ms)
 
 # Randomization curriculum (ours, not in the paper; enabled: false = the fixed Table III throughout).
-# A level l in [0, 1] blends the per-episode and push rows (push velocities, joint offset, PD and
-# torque factors, both latencies) from nominal (l = 0: zero offsets and pushes, factors 1, 10 ms
-# latency) to the table's draws (l = 1). l rises by level_step whenever finished episodes track
-# lin-vel above success_ratio of a full perfect episode (the statistic of the upper-body rho).
-# Startup rows (friction, masses, ...) always use the full table; lalo-eval always uses l = 1.
+# Each world has a level l in [0, 1] that blends its per-episode and push rows (push velocities,
+# joint offset, PD and torque factors, both latencies) from nominal (l = 0: zero offsets and pushes,
+# factors 1, 10 ms latency) to the table's draws (l = 1). Like legged_gym's terrain levels, a
+# world's l moves when its episode ends: +level_step if it lasted the full 20 s with a mean lin-vel
+# tracking kernel exp(-4 e^2) >= success_ratio (a walker within 0.15 m/s: 0.91; standing through
+# every command: ~0.66), -level_step if it fell. Startup rows (friction, masses, ...) always use the
+# full table; lalo-eval always uses l = 1.
 curriculum:
   enabled: true
   level_init: 0.0
-  level_step: 0.05
-  success_ratio: 0.7
+  level_step: 0.2
+  success_ratio: 0.8
 
 pushes:
   enabled: true

@@ -206,21 +206,21 @@ def test_randomization_level_in_the_env_state_and_logs():
     from lalo.cli.eval import EvalOptions, Source, env_config
 
     env = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"}, seed=2)  # conf/randomization/lalo.yaml: on, l = 0
-    assert float(env.randomizer.level) == 0.0 and env._level_update_on
-    assert any(t is env.randomizer.level for t in env.curriculum_tensors())
+    assert bool((env.randomizer.level == 0.0).all()) and env._level_update_on
+    assert not any(t is env.randomizer.level for t in env.curriculum_tensors())  # per rank, not averaged
     env.randomizer.level.fill_(0.4)
     state = env.get_state_dict()
-    assert state["randomization"] == {"level": pytest.approx(0.4)}
+    assert state["randomization"]["level"] == pytest.approx(0.4)
     fresh = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"}, seed=2)
     fresh.load_state_dict(state)
-    assert float(fresh.randomizer.level) == pytest.approx(0.4)
+    assert torch.allclose(fresh.randomizer.level, torch.full((4,), 0.4))
     log = {}
     for _ in range(env.LOG_INTERVAL_STEPS):
         log = env.step(torch.zeros(4, 12))[3]["log"] or log
     assert float(log["Curriculum/randomization_level"]) == pytest.approx(0.4)
     cfg = env_config(Source(path="x", kind="exported", policy_path="x", run_dir=None, metadata={}), EvalOptions(num_envs=2), 0, "cpu", "default")
     assert cfg["randomization"]["curriculum"]["enabled"] is False
-    assert float(lalo.make_env(cfg).randomizer.level) == 1.0
+    assert bool((lalo.make_env(cfg).randomizer.level == 1.0).all())
 
 
 def test_external_upper_body_targets():
@@ -272,3 +272,20 @@ def test_critic_frame_of_a_fresh_reset_is_the_reset_pose():
     assert torch.all(critic[:, h + 1:h + 5] == 0)
     # the estimator's label of the frame is the same (est_target = [v_b, z_b])
     torch.testing.assert_close(obs["est_target"][:, 3], env.commands.command[:, 3], atol=1e-5, rtol=0)
+
+
+def test_randomization_levels_follow_each_worlds_episodes():
+    """Full episodes that track the command raise a world's level; falls lower it (conf/randomization/lalo.yaml:
+    level_step 0.2). Standing still under a zero command tracks it."""
+    env = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"}, seed=3, terminations={"episode_length_s": 0.2})
+    steps = env.max_episode_length
+    cmd = torch.tensor([[0.0, 0.0, 0.0, 0.891]]).repeat(4, 1)
+    for _ in range(3 * steps):
+        env.set_command(cmd)
+        env.step(torch.zeros(4, 12))
+    assert torch.allclose(env.randomizer.level, torch.full((4,), 0.6))
+    falling = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"}, seed=3,
+                            terminations={"episode_length_s": 0.2, "min_base_height": 2.0})  # every step is a fall
+    falling.randomizer.level.fill_(0.5)
+    falling.step(torch.zeros(4, 12))
+    assert torch.allclose(falling.randomizer.level, torch.full((4,), 0.3))

@@ -130,7 +130,7 @@ def test_yaml_is_table_iii():
     for name, (rng, op) in TABLE_III.items():
         row = getattr(cfg, name)
         assert row.range == rng and row.operator == op and row.enabled, name
-    assert cfg.curriculum == LevelCurriculum(enabled=True, level_init=0.0, level_step=0.05, success_ratio=0.7)
+    assert cfg.curriculum == LevelCurriculum(enabled=True, level_init=0.0, level_step=0.2, success_ratio=0.8)
     cfg.curriculum.enabled = False
     assert cfg == RandomizationConfig()  # the dataclass defaults are the table too (curriculum off)
     assert cfg.pushes.enabled and cfg.pushes.interval_s == (8.0, 12.0)
@@ -464,7 +464,7 @@ PER_EPISODE = ("kp_factor", "kd_factor", "torque_factor", "joint_pos_offset", "a
 def test_level_zero_is_nominal_and_level_one_is_the_table(sim, robot):
     cur = RandomizationConfig.from_yaml(LALO_YAML)  # curriculum on, level_init 0
     rz = make(sim, robot, cur, seed=11)
-    assert float(rz.level) == 0.0
+    assert rz.level.shape == (N,) and bool((rz.level == 0.0).all())
     for f in (rz.kp_factor, rz.kd_factor, rz.torque_factor):
         assert torch.equal(f, torch.ones_like(f))
     assert torch.equal(rz.joint_pos_offset, torch.zeros_like(rz.joint_pos_offset))
@@ -487,23 +487,44 @@ def test_level_zero_is_nominal_and_level_one_is_the_table(sim, robot):
         assert torch.equal(getattr(a, name), getattr(b, name)), name
 
 
-def test_level_rises_on_tracking_success_only(sim, robot):
-    rz = make(sim, robot, RandomizationConfig.from_yaml(LALO_YAML))
+def test_each_world_draws_at_its_own_level(sim, robot):
+    rz = make(sim, robot, RandomizationConfig.from_yaml(LALO_YAML), seed=13)
+    rz.level.copy_(torch.tensor([0.0, 1.0]).repeat(N // 2))
+    rz.reset()
+    nominal, full = rz.level == 0.0, rz.level == 1.0
+    assert bool((rz.kp_factor[nominal] == 1.0).all()) and bool((rz.joint_pos_offset[nominal] == 0.0).all())
+    assert bool((rz.action_delay[nominal] == 5).all())
+    assert varies(rz.kp_factor[full]) and in_range(rz.kp_factor[full], 0.9, 1.1)
+    sim.reset_worlds(torch.ones(N, dtype=torch.bool), sim.qpos0.expand(N, -1))
+    rz.step(torch.full((N,), 10_000))  # every push timer fires: only the level-1 worlds get a velocity
+    assert bool((rz.push_lin_vel[nominal] == 0.0).all()) and bool((rz.push_lin_vel[full].abs() > 0).any())
+
+
+def test_level_moves_per_world_on_episode_outcomes(sim, robot):
+    rz = make(sim, robot, RandomizationConfig.from_yaml(LALO_YAML))  # level_step 0.2, success_ratio 0.8
+    t, f = torch.ones(N, dtype=torch.bool), torch.zeros(N, dtype=torch.bool)
+    world = torch.arange(N)
     with NoHostSync():
-        rz.update_level(torch.tensor(0.9), torch.tensor(False))  # no finished episode: no evidence
-    assert float(rz.level) == 0.0
-    rz.update_level(torch.tensor(0.6), torch.tensor(True))  # below success_ratio 0.7
-    assert float(rz.level) == 0.0
-    for _ in range(25):
-        rz.update_level(torch.tensor(0.75), torch.tensor(True))
-    assert float(rz.level) == pytest.approx(1.0)  # capped
-    assert rz.state_dict() == {"level": pytest.approx(1.0)}
-    rz.load_state_dict({"level": 0.35})
-    assert float(rz.level) == pytest.approx(0.35)
+        # world 0: full episode, good tracking -> up; 1: full episode, standing-like tracking -> stays;
+        # 2: fell -> down (clamped at 0); others: still running -> unchanged
+        rz.update_level(torch.where(world == 1, 0.66, 0.9), (world <= 1), (world == 2))
+    assert rz.level[0] == pytest.approx(0.2) and float(rz.level[1:].abs().max()) == 0.0
+    for _ in range(10):
+        rz.update_level(torch.full((N,), 0.95), t, f)
+    assert bool((rz.level == 1.0).all())  # capped
+    rz.update_level(torch.zeros(N), f, world == 3)
+    assert rz.level[3] == pytest.approx(0.8) and bool((rz.level[world != 3] == 1.0).all())
+    state = rz.state_dict()
+    assert state["level"] == pytest.approx(1.0 - 0.2 / N) and torch.equal(state["levels"], rz.level.cpu())
+    other = make(sim, robot, RandomizationConfig.from_yaml(LALO_YAML))
+    other.load_state_dict(state)
+    assert torch.equal(other.level, rz.level)
+    other.load_state_dict({"level": 0.35})  # a checkpoint from before the per-world levels
+    assert bool((other.level == 0.35).all())
     fixed = make(sim, robot)  # curriculum off: always the full table, nothing moves it
-    fixed.update_level(torch.tensor(0.0), torch.tensor(True))
+    fixed.update_level(torch.zeros(N), f, t)
     fixed.load_state_dict({"level": 0.2})
-    assert float(fixed.level) == 1.0
+    assert bool((fixed.level == 1.0).all())
 
 
 @pytest.mark.parametrize("key,val", [("level_init", 1.5), ("level_step", -0.1), ("success_ratio", float("nan"))])

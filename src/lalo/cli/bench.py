@@ -82,7 +82,7 @@ def bench(num_envs: int, steps: int, device: str, warmup: int = 20, graph_step: 
         "env_steps_per_s": env_rate, "physics_steps_per_s_in_env": env_rate * dec,
         "raw_physics_steps_per_s": raw, "raw_env_rate_bound": raw / dec,
         "env_over_raw": env_rate / (raw / dec), "setup_s": setup, "graphed_step": env.graphed,
-        "randomization_level": float(env.randomizer.level),
+        "randomization_level": float(env.randomizer.level.mean()),
         "nonfinite_resets": int(env.nonfinite_count), "overflow_resets": int(env.overflow_count),
         "episodes_ended_per_1k_env_steps": 1000 * float(done_sum) / (steps * num_envs), "mean_step_reward": float(rew_sum) / steps,
     }

@@ -261,6 +261,11 @@ class LaloEnv(VecEnv):
         # bookkeeping before reset
         self.joint_vel_prev.copy_(self.joint_vel)
         self.root_vel_prev.copy_(sim.qvel[:, 0:3])
+        if self._level_update_on:  # per-world randomization levels, before the episode sums are zeroed
+            w = self.rewards.weights["lin_vel_tracking"]
+            steps = self.episode_length_buf.clamp(min=1).to(torch.float32)
+            tracking = self.rewards.episode_sums["lin_vel_tracking"] / (steps * w)
+            self.randomizer.update_level(tracking, time_outs & ~terminated, fell & ~(bad | overflow))
         log_ = self._episode_log(dones, state, with_log)
         # reset finished worlds, advance commands / randomization
         self._reset(dones, resample=dones | self.commands.tick())  # one command draw for resets and due timers
@@ -278,8 +283,6 @@ class LaloEnv(VecEnv):
                 self._steps_since_rho = 0
                 if self._rho_update_on:
                     self.upper_body.update_rho(self._rho_ratio, self._rho_any)
-                if self._level_update_on:
-                    self.randomizer.update_level(self._rho_ratio, self._rho_any)
             log_["Curriculum/rho"] = self.upper_body.rho.clone()
         self._obs = self._wrap(obs)
         self.extras = {"time_outs": time_outs, "log": log_}
@@ -445,7 +448,7 @@ class LaloEnv(VecEnv):
             for i, k in enumerate(self.rewards.weights):
                 out[f"Episode_Reward/{k}"] = snapshot[i]
         # curriculum: lin-vel tracking of finished episodes vs a full-length episode at the maximum (weight * dt per step)
-        if self._rho_update_on or self._level_update_on:
+        if self._rho_update_on:
             w = self.rewards.weights["lin_vel_tracking"]
             # held mean of the latest finished episodes (per second) -> episode sum, vs a full episode at the maximum
             mean_sum = out["Episode_Reward/lin_vel_tracking"] * self.cfg.terminations.episode_length_s
@@ -481,9 +484,9 @@ class LaloEnv(VecEnv):
         return self._obs
 
     def curriculum_tensors(self) -> list[torch.Tensor]:
-        """Training-time state that data-parallel ranks average (in place) once per iteration: the curriculum ρ
-        and the randomization level ℓ."""
-        return [self.upper_body.rho, self.randomizer.level]
+        """Training-time state that data-parallel ranks average (in place) once per iteration: the curriculum ρ.
+        (The randomization levels belong to each rank's own worlds.)"""
+        return [self.upper_body.rho]
 
     def get_state_dict(self) -> dict:
         """Training state saved with checkpoints (the curriculum's ρ, the randomization level ℓ)."""

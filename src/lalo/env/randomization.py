@@ -132,19 +132,21 @@ class PushConfig:
 class LevelCurriculum:
     """Randomization curriculum (not in the paper; ``enabled: false`` = the paper's fixed Table III).
 
-    A level ℓ in [0, 1] blends every per-episode and push row from its nominal value to the
-    Table III draw, v = nominal + ℓ (sample - nominal): joint offsets ℓ·u, PD/torque factors
-    1 + ℓ(u - 1), latencies lo + ℓ(u - lo) (ℓ = 0: the table's shortest latency), push
-    velocities ℓ·u. ``sampled: startup`` rows (friction, masses, ...) are always drawn from the full
-    table. ℓ starts at ``level_init`` and rises by ``level_step`` whenever the finished episodes'
-    lin-vel tracking exceeds ``success_ratio`` of a full-length episode at the maximum (the statistic
-    of the upper-body curriculum ρ, §III-C-2), so the policy first learns to walk against mild
-    disturbances and meets the full table once it tracks commands."""
+    Each world has a level ℓ_i in [0, 1] that blends its per-episode and push rows from the nominal
+    value to the Table III draw, v = nominal + ℓ_i (sample - nominal): joint offsets ℓ·u, PD/torque
+    factors 1 + ℓ(u - 1), latencies lo + ℓ(u - lo) (ℓ = 0: the table's shortest latency), push
+    velocities ℓ·u. ``sampled: startup`` rows (friction, masses, ...) always use the full table.
+    As legged_gym's terrain levels, ℓ_i moves when world i's episode ends: up by ``level_step`` when
+    it lasted the full episode while tracking lin-vel at ``success_ratio`` of the maximum on average
+    (mean of exp(-4 e²) per step: a walker within 0.15 m/s scores 0.91, a robot that stands through
+    every command ~0.66), down by ``level_step`` when it fell. So each world meets as much of the table
+    as the policy copes with, and one lucky or unlucky batch cannot ratchet every world up at once.
+    """
 
     enabled: bool = False
     level_init: float = 0.0
-    level_step: float = 0.05
-    success_ratio: float = 0.7
+    level_step: float = 0.2
+    success_ratio: float = 0.8
 
 
 @dataclass(frozen=True)
@@ -598,9 +600,9 @@ class Randomizer:
         """Longest delay (physics steps) any latency can take: size of the env's delay buffers."""
         self._delay_steps = {r: self._steps(getattr(c, r)) for r in ("action_latency", "obs_latency")}
 
-        # -- randomization curriculum level (0-dim tensor: read inside CUDA graphs, updated in place) --
-        self.level = torch.tensor(float(c.curriculum.level_init) if c.curriculum.enabled else 1.0, device=dev)
-        """ℓ of :class:`LevelCurriculum` (1 = the full Table III; always 1 when the curriculum is off)."""
+        # -- randomization curriculum levels (per world: read inside CUDA graphs, updated in place) --
+        self.level = torch.full((n,), float(c.curriculum.level_init) if c.curriculum.enabled else 1.0, device=dev)
+        """ℓ_i [N] of :class:`LevelCurriculum` (1 = the full Table III; always 1 when the curriculum is off)."""
 
         # -- per-world state ------------------------------------------------------------------
         z, o = (lambda *s: torch.zeros(s, device=dev)), (lambda *s: torch.ones(s, device=dev))  # noqa: E731
@@ -664,10 +666,10 @@ class Randomizer:
             v = {"absolute": v, "additive": nom + v, "scaling": nom * v}[row.operator]
             return {name: v}
         if name == "joint_pos_offset":
-            return {name: self.level * self._u(lo, hi, n, nj)}
+            return {name: self.level[:, None] * self._u(lo, hi, n, nj)}
         if name in ("pd_factors", "torque_scaling"):
             k = nj if row.per_joint else 1
-            draw = lambda: (1.0 + self.level * (self._u(lo, hi, n, k) - 1.0)).expand(n, nj)  # noqa: E731
+            draw = lambda: (1.0 + self.level[:, None] * (self._u(lo, hi, n, k) - 1.0)).expand(n, nj)  # noqa: E731
             if name == "pd_factors":
                 return {"kp_factor": draw(), "kd_factor": draw()}
             return {"torque_factor": draw()}
@@ -771,12 +773,12 @@ class Randomizer:
             lin, ang = torch.zeros(n, 2, device=dev), torch.zeros(n, 3, device=dev)
             if self.cfg.is_on("push_lin_vel_xy"):
                 r = self.cfg.push_lin_vel_xy
-                lin = self.level * self._u(r.lo, r.hi, n, 2)
+                lin = self.level[:, None] * self._u(r.lo, r.hi, n, 2)
             if self.cfg.is_on("push_ang_vel"):
                 r = self.cfg.push_ang_vel
                 axis = torch.randn(n, 3, generator=self.gen, device=dev)
                 axis = axis / axis.norm(dim=-1, keepdim=True).clamp(min=1e-6)
-                ang = axis * (self.level * self._u(r.lo, r.hi, n, 1))
+                ang = axis * (self.level[:, None] * self._u(r.lo, r.hi, n, 1))
             a, q, f = self._vadr, self.sim.qvel, fire[:, None]
             q[:, a:a + 2].copy_(torch.where(f, q[:, a:a + 2] + lin, q[:, a:a + 2]))
             q[:, a + 3:a + 6].copy_(torch.where(f, q[:, a + 3:a + 6] + ang, q[:, a + 3:a + 6]))
@@ -792,20 +794,29 @@ class Randomizer:
         self.time_since_push.copy_(since.to(torch.float32) * self.policy_dt)
         self.push_active.copy_(self._pushed & (since < self._active_steps))
 
-    def update_level(self, tracking_ratio: Tensor, any_finished: Tensor) -> None:
-        """ℓ += ``level_step`` (capped at 1) when finished episodes tracked lin-vel above ``success_ratio``
-        of the maximum (:class:`LevelCurriculum`). Tensors in, in place: no host sync. Off: no-op."""
+    def update_level(self, tracking: Tensor, timed_out: Tensor, fell: Tensor) -> None:
+        """Per-world ℓ_i update at episode ends (:class:`LevelCurriculum`), before the reset draws the next
+        episode: ``tracking`` [N] mean lin-vel tracking kernel of the ending episode, ``timed_out`` [N] it
+        lasted the full episode, ``fell`` [N] it ended in a fall. In place, no host sync. Off: no-op."""
         cur = self.cfg.curriculum
         if not cur.enabled:
             return
-        up = any_finished & (tracking_ratio > cur.success_ratio)
-        self.level.copy_(torch.where(up, (self.level + cur.level_step).clamp(max=1.0), self.level))
+        up = timed_out & (tracking >= cur.success_ratio)
+        step = torch.where(up, cur.level_step, torch.where(fell, -cur.level_step, 0.0))
+        self.level.copy_((self.level + step).clamp(0.0, 1.0))
 
     def state_dict(self) -> dict:
-        return {"level": float(self.level)}
+        return {"level": float(self.level.mean()), "levels": self.level.detach().cpu().clone()}
 
     def load_state_dict(self, state: dict) -> None:
-        if self.cfg.curriculum.enabled and "level" in state:
+        """Per-world levels when the world count matches, else every world at the saved mean (also for
+        checkpoints from before the per-world levels, which hold one ``level``)."""
+        if not (self.cfg.curriculum.enabled and "level" in state):
+            return
+        levels = state.get("levels")
+        if torch.is_tensor(levels) and levels.shape == self.level.shape:
+            self.level.copy_(levels.to(self.level))
+        else:
             self.level.fill_(float(state["level"]))
 
     _PARAM_GROUPS = {
@@ -909,5 +920,6 @@ class Randomizer:
             "randomization/obs_delay_ms": self.obs_delay.to(torch.float32).mean() * ms,
             "randomization/pushes": self.num_pushes.clone(),
             "randomization/push_active": self.push_active.to(torch.float32).mean(),
-            "Curriculum/randomization_level": self.level.clone(),
+            "Curriculum/randomization_level": self.level.mean(),
+            "Curriculum/randomization_full_fraction": (self.level >= 1.0).to(torch.float32).mean(),
         }
