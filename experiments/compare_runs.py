@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
     a = p.parse_args(argv)
     plt = _plt()
     fig, axes = plt.subplots(2, 3, figsize=(14, 7))
-    for spec in a.runs:
+    for i, spec in enumerate(a.runs):
         run, _, label = spec.partition("=")
         cfg = None
         if (Path(run) / "config.yaml").is_file():
@@ -39,7 +39,8 @@ def main(argv: list[str] | None = None) -> dict[str, int]:
         for ax, tag in zip(axes.flat, TAGS):
             s = curves["tags"].get(tag)
             if s:
-                ax.plot([(k + 1) * per_iter for k in s["iteration"]], s["value"], lw=1.2, label=label or run)
+                ax.plot([(k + 1) * per_iter for k in s["iteration"]], s["value"], lw=1.2, label=label or run,
+                        color=f"C{i % 10}")  # one colour per run on every panel
     drawn = {tag: len(ax.lines) for ax, tag in zip(axes.flat, TAGS)}
     for ax, tag in zip(axes.flat, TAGS):
         ax.set_title(tag, fontsize=10)

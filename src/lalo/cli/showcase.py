@@ -2,10 +2,10 @@
 
 1. Load the robot, stand it under PD at q_off(z) for 5 s in MuJoCo at several heights, print a
    summary and render ``robot.png``.
-2. Run the interim trained policy (``policies/interim-2026-12-13-h100-iter825``: the first GPU run;
-   it stands and squats but does not walk or rise from a squat yet) in the MuJoCo C deployment loop:
-   stand, squat to 0.80 m, then to 0.70 m; print its height tracking and save a filmstrip
-   ``policy_squat.png``.
+2. Run the interim trained policy (``policies/interim-2026-12-14-h100-iter950``: 16 min of training on
+   one H100; it walks, slower than commanded, and squats) in the MuJoCo C deployment loop: stand, walk
+   at a commanded 0.8 m/s, stop, squat to 0.70 m; print its speed and height tracking per segment and
+   save a filmstrip ``policy_demo.png``.
 """
 from __future__ import annotations
 
@@ -16,10 +16,10 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-INTERIM_POLICY = Path(__file__).resolve().parents[3] / "policies" / "interim-2026-12-13-h100-iter825"
-# stand, then squat in two steps. The interim policy cannot rise from a squat yet (it falls 0.2-1.6 s after
-# any upward height step) nor take a 0.24 m step down at once: those are left out of the demo.
-SQUAT_SCHEDULE = [(0.0, [0.0, 0.0, 0.0, 0.891]), (2.0, [0.0, 0.0, 0.0, 0.80]), (4.0, [0.0, 0.0, 0.0, 0.70])]
+INTERIM_POLICY = Path(__file__).resolve().parents[3] / "policies" / "interim-2026-12-14-h100-iter950"
+# stand, walk forward, stop, squat (segments: start time [s], command [vx, vy, wz, z_b*])
+DEMO_SCHEDULE = [(0.0, [0.0, 0.0, 0.0, 0.891]), (2.0, [0.8, 0.0, 0.0, 0.85]), (6.0, [0.0, 0.0, 0.0, 0.85]),
+                 (8.0, [0.0, 0.0, 0.0, 0.70])]
 
 
 def render(robot, qpos: np.ndarray, path: Path, width: int = 640, height: int = 480) -> None:
@@ -51,32 +51,33 @@ def filmstrip(frames: list[np.ndarray], path: Path, count: int = 8) -> None:
 
 
 def policy_demo(policy_dir: Path, out: Path, duration: float, images: bool) -> bool:
-    """Stand, then squat in two steps, with a trained policy in MuJoCo C; print the tracking, save a filmstrip."""
+    """Stand, walk, stop and squat with a trained policy in MuJoCo C; print the tracking, save a filmstrip."""
     from lalo.eval.sim2sim import Sim2SimRunner
 
     runner = Sim2SimRunner(policy_dir, latency_ms=20.0, seed=0)
     every = max(1, int(round(0.25 / runner.spec.policy_dt)))
     try:
-        traj = runner.run(SQUAT_SCHEDULE, duration, render=images, render_every=every)
+        traj = runner.run(DEMO_SCHEDULE, duration, render=images, render_every=every)
     except Exception as e:  # rendering needs an OpenGL backend (MUJOCO_GL=egl|osmesa)
         if not images:
             raise
         print(f"rendering skipped ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa")
-        traj = runner.run(SQUAT_SCHEDULE, duration)
+        traj = runner.run(DEMO_SCHEDULE, duration)
     t, h, z = traj["time"], traj["base_height"][0], traj["command"][0, :, 3]
+    vx = traj["base_lin_vel"][0, :, 0]
     print(f"\ntrained policy {policy_dir.name} in the MuJoCo C deployment loop (policy 100 Hz, PD 500 Hz, 20 ms latency):")
-    print(f"{'segment':>22} {'z* [m]':>7} {'mean h [m]':>11} {'mean |err| [cm]':>16}")
-    bounds = [s for s, _ in SQUAT_SCHEDULE] + [duration]
-    for (start, cmd), end in zip(SQUAT_SCHEDULE, bounds[1:]):
+    print(f"{'segment':>22} {'vx* [m/s]':>10} {'mean vx':>8} {'z* [m]':>7} {'mean h [m]':>11} {'mean |err| [cm]':>16}")
+    bounds = [s for s, _ in DEMO_SCHEDULE] + [duration]
+    for (start, cmd), end in zip(DEMO_SCHEDULE, bounds[1:]):
         sel = (t >= start + 1.0) & (t < end) & np.isfinite(h)  # 1 s to settle after each change
         if sel.any():
-            print(f"{f'{start:.0f}-{end:.0f} s (last {end - start - 1:.0f} s)':>22} {cmd[3]:7.3f} {h[sel].mean():11.4f} "
-                  f"{100 * np.abs(h[sel] - z[sel]).mean():16.2f}")
+            print(f"{f'{start:.0f}-{end:.0f} s (last {end - start - 1:.0f} s)':>22} {cmd[0]:10.2f} {vx[sel].mean():8.2f} "
+                  f"{cmd[3]:7.3f} {h[sel].mean():11.4f} {100 * np.abs(h[sel] - z[sel]).mean():16.2f}")
     fell = bool(traj["fell"][0])
     print("fell at %.2f s" % traj["fall_time"][0] if fell else f"no fall in {duration:.0f} s")
     if traj.get("frames"):
-        img = out / "policy_squat.png"
-        filmstrip(traj["frames"], img)
+        img = out / "policy_demo.png"
+        filmstrip(traj["frames"], img, count=10)
         print(f"rendered {img}")
     return not fell
 
@@ -91,8 +92,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robot", default="tiangong2pro")
     p.add_argument("--out", default="outputs/showcase")
     p.add_argument("--heights", type=float, nargs="+", default=[0.95, 0.891, 0.80, 0.75])
-    p.add_argument("--policy", default=str(INTERIM_POLICY), help="exported policy for the squat demo ('' = none)")
-    p.add_argument("--policy-duration", type=float, default=6.0, help="seconds of the squat demo (default 6)")
+    p.add_argument("--policy", default=str(INTERIM_POLICY), help="exported policy for the demo ('' = none)")
+    p.add_argument("--policy-duration", type=float, default=10.0, help="seconds of the stand-walk-stop-squat demo (default 10)")
     p.add_argument("--no-render", action="store_true", help="skip the images")
     args = p.parse_args(argv)
     robot = lalo.load_robot(args.robot)
@@ -124,7 +125,7 @@ def main(argv: list[str] | None = None) -> int:
         if (policy / "policy.pt").is_file():
             ok &= policy_demo(policy, out, args.policy_duration, images=not args.no_render)
         else:
-            print(f"\nno exported policy at {policy}: squat demo skipped")
+            print(f"\nno exported policy at {policy}: policy demo skipped")
     return 0 if ok else 1
 
 
