@@ -181,3 +181,27 @@ def test_steps_need_air_time():
     step([100, 100])
     m = acc.results()[0]["metrics"]
     assert m["touchdowns"] == 2 and m["steps_per_s"] == pytest.approx(1 / (6 * 0.01))
+    # swings (>= min_swing_time, default 0.02 s = 4 substeps of 0.005 s): the 4-substep flight is one, the chatter not
+    assert m["swings_per_s"] == pytest.approx(1 / (6 * 0.01)) and m["swing_time_mean"] == pytest.approx(0.02)
+
+
+def test_swings_count_short_steps_and_their_air_time():
+    """A shuffling gait: touch-downs after 0.03 s in the air are swings (not foot-steps of >= 0.1 s)."""
+    acc = MetricAccumulator(1, _cfg(physics_dt=0.005, trace_env=None, num_actions=2))  # min_swing_time 0.02 s
+    Z = torch.zeros
+    one = dict(command=torch.tensor([[0.3, 0.0, 0.0, 0.8]]), lin_vel=Z(1, 3), yaw_rate=Z(1), height=torch.tensor([0.8]),
+               mode=torch.tensor([0]), standing=torch.tensor([False]), est=Z(1, 4), est_target=Z(1, 4), actions=Z(1, 2))
+
+    def step(fz_left):
+        f = Z(len(fz_left), 1, 2, 3)
+        f[:, 0, 0, 2] = torch.tensor(fz_left, dtype=torch.float32)
+        f[:, 0, 1, 2] = 100.0
+        acc.update(_step(1, done=[False], fell=[False], episode_step=[5], k=len(fz_left), force=f, vel=Z(len(fz_left), 1, 2, 3), **one))
+
+    step([100, 0, 0, 0, 0, 0, 0, 100])    # 6 substeps (0.03 s) in the air, lands
+    step([100, 0, 0, 0, 0, 0, 0, 0])
+    step([0, 0, 0, 0, 100, 100, 100, 100])  # 11 substeps (0.055 s) in the air, lands
+    m = acc.results()[0]["metrics"]
+    assert m["steps_per_s"] == 0.0
+    assert m["swings_per_s"] == pytest.approx(2 / (3 * 0.01))
+    assert m["swing_time_mean"] == pytest.approx((0.03 + 0.055) / 2)

@@ -66,6 +66,9 @@ METRICS: dict[str, tuple[str, str]] = {
     "steps_per_s": ("1/s", "foot-steps per world-second: touch-downs after >= min_air_time (0.1 s) without "
                            "contact; ~0 for a policy that stands (contact chatter is not a step), "
                            "2 / T_c (3.1 at T_c = 0.64 s) for one that walks with the reference gait"),
+    "swings_per_s": ("1/s", "swings per world-second: touch-downs after >= min_swing_time (0.02 s) without contact, "
+                            "so short shuffling steps count and contact chatter does not"),
+    "swing_time_mean": ("s", "mean time in the air of those swings; (1 - stance fraction) x T_c for the reference gait"),
     "impact_force_peak": ("N", "largest touch-down impact force (max F_z within the impact window after a touch-down)"),
     "impact_force_mean": ("N", "mean touch-down impact force"),
     "slip_speed_mean": ("m/s", "mean planar foot speed ||v_foot,xy|| over physics substeps in contact (F_z > 5 N)"),
@@ -103,6 +106,7 @@ class MetricConfig:
     stumble_ratio: float = 3.0         # ||F_xy|| > ratio * |F_z| is a stumble
     impact_window: int = 10            # physics substeps (20 ms) after a touch-down over which the peak F_z is taken
     min_air_time: float = 0.1          # s without contact before a touch-down counts as a foot-step (steps_per_s)
+    min_swing_time: float = 0.02       # s without contact before a touch-down counts as a swing (swings_per_s, swing_time_mean)
     settle_steps: int = 10             # policy steps after each reset that the contact metrics ignore (the drop-in)
     steady_steps: int = 200            # policy steps into an episode after which walking counts as steady (2 s)
     action_range: tuple[float, float] = (-3.0, 3.0)
@@ -190,6 +194,8 @@ class MetricAccumulator:
         self.air = torch.zeros(self.n, 2, dtype=torch.long, device=dev)  # physics substeps since the last contact
         self._min_air = max(1, round(cfg.min_air_time / cfg.physics_dt))
         self.steps_n = z(G)
+        self._min_swing = max(1, round(cfg.min_swing_time / cfg.physics_dt))
+        self.swing_n, self.swing_air = z(G), z(G)  # swings and their summed air time (substeps)
         self.impact_sum, self.impact_n, self.impact_max = z(G), z(G), z(G)
         self.slip_sum, self.slip_n, self.slip_max = z(G), z(G), z(G)
         self.stumble_steps, self.loaded_steps = z(G), z(G)
@@ -291,6 +297,9 @@ class MetricAccumulator:
             # foot-steps: touch-downs that end at least min_air_time in the air
             step = c & ~self.c_prev & (self.air >= self._min_air) & valid
             self._gadd(self.steps_n, step.sum(dim=1))
+            swing = c & ~self.c_prev & (self.air >= self._min_swing) & valid
+            self._gadd(self.swing_n, swing.sum(dim=1))
+            self._gadd(self.swing_air, (self.air * swing).sum(dim=1))
             self.air = torch.where(c, torch.zeros_like(self.air), self.air + 1)
             self.c_prev = c
         d = s.done[:, None]                                   # reset worlds start a new episode
@@ -361,6 +370,8 @@ class MetricAccumulator:
             m.update({
                 "touchdowns": float(c["impact_n"][g]),
                 "steps_per_s": ratio(c["steps_n"][g], n_track * self.cfg.policy_dt),
+                "swings_per_s": ratio(c["swing_n"][g], n_track * self.cfg.policy_dt),
+                "swing_time_mean": ratio(c["swing_air"][g] * self.cfg.physics_dt, c["swing_n"][g]),
                 "impact_force_peak": if_any(c["impact_max"][g], c["impact_n"][g]),
                 "impact_force_mean": ratio(c["impact_sum"][g], c["impact_n"][g]),
                 "slip_speed_mean": ratio(c["slip_sum"][g], c["slip_n"][g]),
