@@ -23,10 +23,25 @@ def test_the_reference_behaviour_moves_the_feet() -> None:
     assert b.per_second["action_smoothness"] < s.per_second["action_smoothness"] == 0.0
 
 
+def test_the_interim_policy_walks_for_more_than_standing_pays() -> None:
+    from lalo.cli.showcase import INTERIM_POLICY
+
+    cmd = [0.5, 0.0, 0.0, 0.85]
+    pol = reward_budget("policy", cmd, num_envs=2, duration=2.0, policy_dir=str(INTERIM_POLICY))
+    stand = reward_budget("stand", cmd, num_envs=2, duration=2.0, policy_dir=str(INTERIM_POLICY))
+    assert pol.survived == 1.0
+    assert pol.per_second["lin_vel_tracking"] > stand.per_second["lin_vel_tracking"] + 0.2
+    assert pol.total > stand.total
+
+
 def test_bad_input_is_named() -> None:
     with pytest.raises(ValueError, match="unknown behaviour 'walk'"):
         reward_budget("walk", [0.5, 0.0, 0.0, 0.891])
     with pytest.raises(ValueError, match="vx, vy, wz"):
         reward_budget("stand", [0.5, 0.0])
+    with pytest.raises(ValueError, match="needs policy_dir"):
+        reward_budget("policy", [0.5, 0.0, 0.0, 0.891])
     with pytest.raises(SystemExit):
         main(["--behaviours", "dance"])
+    with pytest.raises(SystemExit):
+        main(["--behaviours", "policy"])
