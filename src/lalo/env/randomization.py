@@ -40,8 +40,9 @@ Interpretations (also in ``docs/randomization.md``):
   (qvel[0:2] of the free joint); angular velocity of magnitude U[0, 0.6] about a uniformly
   random axis added to the body-frame angular velocity (qvel[3:6]).
 
-* Curriculum (``curriculum.enabled``, not in the paper): a level ℓ in [0, 1] blends the
-  per-episode and push rows from nominal to the table (:class:`LevelCurriculum`); ℓ = 1 when off.
+* Curriculum (``curriculum.enabled``, not in the paper): a per-world level ℓ_i in [0, 1] blends the
+  per-episode and push rows from nominal to the table, moved at each world's episode end
+  (:class:`LevelCurriculum`); ℓ = 1 when off.
 
 Nothing in ``reset``/``step``/``privileged``/``log_stats`` reads values back to the host.
 """
