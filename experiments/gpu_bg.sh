@@ -40,8 +40,12 @@ start)
       && GRAPH_UPDATE=true
   fi
   echo "env.sim.graph_step=$GRAPH agent.algorithm.graph_update=$GRAPH_UPDATE"
+  if [ "$RESUME" != "-" ]; then  # a checkpoint of the last run would go with its folder: keep a copy
+    [ -f "$RESUME" ] || { echo "no checkpoint at $RESUME"; exit 2; }
+    case "$(realpath "$RESUME")" in "$RUN"/*) cp "$RESUME" /root/resume.pt && RESUME=/root/resume.pt ;; esac
+  fi
   RES=(); [ "$RESUME" != "-" ] && RES=(resume="$RESUME")
-  rm -rf "$RUN"
+  [ -d "$RUN" ] && mv "$RUN" "$RUN.$(date +%s)"  # never delete a run's checkpoints
   setsid nohup python3 -m lalo.cli.train num_envs=4096 max_iterations=100000 save_interval=25 console=full \
     env.sim.graph_step=$GRAPH agent.algorithm.graph_update=$GRAPH_UPDATE hydra.run.dir=$RUN "${RES[@]}" "$@" \
     > "$LOG" 2>&1 < /dev/null &
