@@ -28,7 +28,7 @@ start)
   GRAPH_UPDATE=${GRAPH_UPDATE:-auto}
   if [ "${SKIP_TESTS:-0}" != 1 ]; then
     timeout 150 python3 -m pytest -q -p no:cacheprovider tests/env/test_step_graph.py tests/learning/test_graphed_update.py \
-      -k "graphed or cuda" -rfE --tb=short 2>&1 | grep -v "^Module" > "$OUT/cuda_tests.log"; grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/cuda_tests.log" | tail -8  # whole log in $OUT
+      -k "graphed or cuda" -rA --tb=short 2>&1 | grep -v "^Module" > "$OUT/cuda_tests.log"; grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/cuda_tests.log" | tail -8  # whole log in $OUT
     timeout 120 python3 -m lalo.cli.bench --num-envs 4096 --learning --repeats 3 --out "$OUT/learn_4096.json" 2>&1 \
       | grep -v "^Module" | tee "$OUT/bench.log" | grep "N=\|Error\|error"
   fi
@@ -36,8 +36,9 @@ start)
   grep -q "FAILED tests/env/test_step_graph" "$OUT/cuda_tests.log" 2>/dev/null && GRAPH=false && echo "graphed env step test failed: env steps eagerly"
   if [ "$GRAPH_UPDATE" = auto ]; then
     GRAPH_UPDATE=false
-    grep -q "passed" "$OUT/cuda_tests.log" 2>/dev/null && ! grep -q "FAILED tests/learning/test_graphed_update" "$OUT/cuda_tests.log" \
-      && GRAPH_UPDATE=true
+    # on only when its CUDA test ran and passed (skipped without a GPU)
+    grep -q "^PASSED tests/learning/test_graphed_update.py::test_cuda_graph_replay_equals_an_eager_step" "$OUT/cuda_tests.log" \
+      2>/dev/null && GRAPH_UPDATE=true
   fi
   echo "env.sim.graph_step=$GRAPH agent.algorithm.graph_update=$GRAPH_UPDATE"
   if [ "$RESUME" != "-" ]; then  # a checkpoint of the last run would go with its folder: keep a copy
