@@ -30,8 +30,8 @@ max_latency_ms: 50.0          # longest latency the env's delay buffers hold (25
 curriculum:
   enabled: true
   level_init: 0.0
-  level_step: 0.2
-  success_ratio: 0.8
+  level_step: 0.25
+  success_ratio: 0.7
 
 pushes:
   enabled: true

@@ -276,16 +276,16 @@ def test_critic_frame_of_a_fresh_reset_is_the_reset_pose():
 
 def test_randomization_levels_follow_each_worlds_episodes():
     """Full episodes that track the command raise a world's level; falls lower it (conf/randomization/lalo.yaml:
-    level_step 0.2). Standing still under a zero command tracks it."""
+    level_step 0.25). Standing still under a zero command tracks it."""
     env = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"}, seed=3, terminations={"episode_length_s": 0.2})
     steps = env.max_episode_length
     cmd = torch.tensor([[0.0, 0.0, 0.0, 0.891]]).repeat(4, 1)
     for _ in range(3 * steps):
         env.set_command(cmd)
         env.step(torch.zeros(4, 12))
-    assert torch.allclose(env.randomizer.level, torch.full((4,), 0.6))
+    assert torch.allclose(env.randomizer.level, torch.full((4,), 0.75))
     falling = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"}, seed=3,
                             terminations={"episode_length_s": 0.2, "min_base_height": 2.0})  # every step is a fall
     falling.randomizer.level.fill_(0.5)
     falling.step(torch.zeros(4, 12))
-    assert torch.allclose(falling.randomizer.level, torch.full((4,), 0.3))
+    assert torch.allclose(falling.randomizer.level, torch.full((4,), 0.25))

@@ -130,7 +130,7 @@ def test_yaml_is_table_iii():
     for name, (rng, op) in TABLE_III.items():
         row = getattr(cfg, name)
         assert row.range == rng and row.operator == op and row.enabled, name
-    assert cfg.curriculum == LevelCurriculum(enabled=True, level_init=0.0, level_step=0.2, success_ratio=0.8)
+    assert cfg.curriculum == LevelCurriculum(enabled=True, level_init=0.0, level_step=0.25, success_ratio=0.7)
     cfg.curriculum.enabled = False
     assert cfg == RandomizationConfig()  # the dataclass defaults are the table too (curriculum off)
     assert cfg.pushes.enabled and cfg.pushes.interval_s == (8.0, 12.0)
@@ -501,21 +501,21 @@ def test_each_world_draws_at_its_own_level(sim, robot):
 
 
 def test_level_moves_per_world_on_episode_outcomes(sim, robot):
-    rz = make(sim, robot, RandomizationConfig.from_yaml(LALO_YAML))  # level_step 0.2, success_ratio 0.8
+    rz = make(sim, robot, RandomizationConfig.from_yaml(LALO_YAML))  # level_step 0.25, success_ratio 0.7
     t, f = torch.ones(N, dtype=torch.bool), torch.zeros(N, dtype=torch.bool)
     world = torch.arange(N)
     with NoHostSync():
         # world 0: full episode, good tracking -> up; 1: full episode, standing-like tracking -> stays;
         # 2: fell -> down (clamped at 0); others: still running -> unchanged
         rz.update_level(torch.where(world == 1, 0.66, 0.9), (world <= 1), (world == 2))
-    assert rz.level[0] == pytest.approx(0.2) and float(rz.level[1:].abs().max()) == 0.0
+    assert rz.level[0] == pytest.approx(0.25) and float(rz.level[1:].abs().max()) == 0.0
     for _ in range(10):
         rz.update_level(torch.full((N,), 0.95), t, f)
     assert bool((rz.level == 1.0).all())  # capped
     rz.update_level(torch.zeros(N), f, world == 3)
-    assert rz.level[3] == pytest.approx(0.8) and bool((rz.level[world != 3] == 1.0).all())
+    assert rz.level[3] == pytest.approx(0.75) and bool((rz.level[world != 3] == 1.0).all())
     state = rz.state_dict()
-    assert state["level"] == pytest.approx(1.0 - 0.2 / N) and torch.equal(state["levels"], rz.level.cpu())
+    assert state["level"] == pytest.approx(1.0 - 0.25 / N) and torch.equal(state["levels"], rz.level.cpu())
     other = make(sim, robot, RandomizationConfig.from_yaml(LALO_YAML))
     other.load_state_dict(state)
     assert torch.equal(other.level, rz.level)

@@ -146,8 +146,8 @@ class LevelCurriculum:
 
     enabled: bool = False
     level_init: float = 0.0
-    level_step: float = 0.2
-    success_ratio: float = 0.8
+    level_step: float = 0.25
+    success_ratio: float = 0.7
 
 
 @dataclass(frozen=True)
