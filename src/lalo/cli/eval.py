@@ -184,11 +184,9 @@ def _curriculum_mode(upper_body: str) -> str:
 
 def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_body: str | None = None) -> dict:
     """The env config of ``source`` (its run config, else the defaults + the exported metadata) for evaluation."""
-    import yaml
     from omegaconf import OmegaConf
 
-    from lalo.env.env import CONF_DIR
-    from lalo.env.randomization import at_full_table
+    from lalo.env.randomization import NOMINAL_CONFIG_PATH, at_full_table, load_config
 
     if source.config is not None:
         cfg = source.config
@@ -216,7 +214,7 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
             rate = meta["command"].get("height_rate") if isinstance(meta.get("command"), dict) else None
             env_cfg["commands"] = {"height_rate": rate}
     if not opts.randomization:
-        env_cfg["randomization"] = yaml.safe_load((CONF_DIR / "randomization" / "none.yaml").read_text())
+        env_cfg["randomization"] = load_config(NOMINAL_CONFIG_PATH)
     # evaluation always meets the full Table III: a training-time randomization curriculum (level < 1) is off
     env_cfg["randomization"] = at_full_table(env_cfg.get("randomization") or None)
     env_cfg["sim"] = {**(env_cfg.get("sim") or {}), "num_worlds": int(opts.num_envs), "device": device}

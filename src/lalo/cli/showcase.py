@@ -2,8 +2,8 @@
 
 1. Load the robot, stand it under PD at q_off(z) for 5 s in MuJoCo at several heights, print a
    summary and render ``robot.png``.
-2. Run the interim trained policy (``policies/interim-2026-12-14-h100-iter950``: 16 min of training on
-   one H100; it walks, slower than commanded, and squats) in the MuJoCo C deployment loop: stand, walk
+2. Run the interim trained policy (``policies/interim-2026-12-14-h100-iter950``: about 10 min of training
+   on one H100; it walks, slower than commanded, and squats) in the MuJoCo C deployment loop: stand, walk
    at a commanded 0.8 m/s, stop, squat to 0.70 m; print its speed and height tracking per segment and
    save a filmstrip ``policy_demo.png``.
 """

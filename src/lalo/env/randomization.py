@@ -64,6 +64,7 @@ from torch import Tensor
 
 __all__ = [
     "DEFAULT_CONFIG_PATH",
+    "NOMINAL_CONFIG_PATH",
     "FactorRow",
     "PushConfig",
     "RandomizationConfig",
@@ -78,6 +79,8 @@ __all__ = [
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[3] / "conf" / "randomization" / "lalo.yaml"
 """Table III as YAML in this checkout (``conf/randomization/lalo.yaml``)."""
+NOMINAL_CONFIG_PATH = DEFAULT_CONFIG_PATH.with_name("none.yaml")
+"""The nominal model, every row off (``conf/randomization/none.yaml``)."""
 
 OPERATORS = ("absolute", "additive", "scaling")
 TIMINGS = ("startup", "reset", "interval")

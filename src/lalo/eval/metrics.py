@@ -294,10 +294,11 @@ class MetricAccumulator:
             self._gadd(self.impact_sum, (self.wmax * closed).sum(dim=1))
             self._gadd(self.impact_n, closed.sum(dim=1))
             self._gmax(self.impact_max, torch.where(closed, self.wmax, torch.zeros_like(self.wmax)).amax(dim=1))
-            # foot-steps: touch-downs that end at least min_air_time in the air
-            step = c & ~self.c_prev & (self.air >= self._min_air) & valid
+            # foot-steps: touch-downs that end at least min_air_time in the air; swings: at least min_swing_time
+            landing = c & ~self.c_prev & valid
+            step = landing & (self.air >= self._min_air)
             self._gadd(self.steps_n, step.sum(dim=1))
-            swing = c & ~self.c_prev & (self.air >= self._min_swing) & valid
+            swing = landing & (self.air >= self._min_swing)
             self._gadd(self.swing_n, swing.sum(dim=1))
             self._gadd(self.swing_air, (self.air * swing).sum(dim=1))
             self.air = torch.where(c, torch.zeros_like(self.air), self.air + 1)

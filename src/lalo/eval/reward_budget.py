@@ -42,14 +42,6 @@ class RewardBudget:
         return sum(self.per_second.values())
 
 
-def _no_randomization() -> dict:
-    import yaml
-
-    from lalo.env.env import CONF_DIR
-
-    return yaml.safe_load((CONF_DIR / "randomization" / "none.yaml").read_text())
-
-
 def _policy_env(policy_dir: str, num_envs: int, device: str):
     """The env an exported policy was trained for (lalo-eval's config), nominal, no noise; and the policy."""
     import lalo
@@ -70,6 +62,7 @@ def reward_budget(behaviour: str, command: list[float], num_envs: int = 8, durat
     """Run ``behaviour`` (one of :data:`BEHAVIOURS`) under a fixed ``command`` [vx, vy, wz, z_b*]. With
     ``policy_dir`` (required for ``policy``) the env is the one that policy runs in (as ``lalo-eval`` builds it)."""
     import lalo
+    from lalo.env.randomization import NOMINAL_CONFIG_PATH, load_config
 
     if behaviour not in BEHAVIOURS:
         raise ValueError(f"unknown behaviour {behaviour!r}; known: {list(BEHAVIOURS)}")
@@ -81,7 +74,7 @@ def reward_budget(behaviour: str, command: list[float], num_envs: int = 8, durat
     if policy_dir is not None:
         env, policy = _policy_env(policy_dir, num_envs, device)
     else:
-        overrides = {"randomization": _no_randomization(), "observations": {"noise": False}, **(env_overrides or {})}
+        overrides = {"randomization": load_config(NOMINAL_CONFIG_PATH), "observations": {"noise": False}, **(env_overrides or {})}
         env = lalo.make_env(sim={"num_worlds": num_envs, "device": device, "graph_step": False}, **overrides)
         env.reset()
     cmd = torch.tensor(command, dtype=torch.float32, device=env.device).repeat(num_envs, 1)
