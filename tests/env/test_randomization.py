@@ -389,6 +389,7 @@ def test_pushes_change_only_pushed_worlds(sim, robot):
         rz.step(ep + k)
     assert torch.equal(sim.qvel, qv) and float(rz.log_stats()["randomization/pushes"]) == 0.0
     assert not bool(rz.push_active.any()) and torch.allclose(rz.time_since_push[fired], torch.full((4,), 1.0))
+    assert torch.equal(rz.pushed_within(1.0), fired) and not bool(rz.pushed_within(0.5).any())
     # reset clears the push state of the reset worlds
     rz.reset(fired)
     assert float(rz.push_lin_vel[fired].abs().sum()) == 0.0 and bool((rz.next_push_step[fired] <= 1200).all())

@@ -205,3 +205,24 @@ def test_swings_count_short_steps_and_their_air_time():
     assert m["steps_per_s"] == 0.0
     assert m["swings_per_s"] == pytest.approx(2 / (3 * 0.01))
     assert m["swing_time_mean"] == pytest.approx((0.03 + 0.055) / 2)
+
+
+def test_falls_split_by_command_mode_and_recent_push():
+    acc = MetricAccumulator(3, _cfg())
+    # step 1: world 0 (walk) falls right after a push, world 1 (squat) falls unpushed
+    acc.update(_step(3, done=[True, True, False], fell=[True, True, False], episode_step=[0, 0, 0],
+                     recent_push=torch.tensor([True, False, True])))
+    # step 2: world 2 (stand) falls after a push; world 0 times out (not a fall)
+    acc.update(_step(3, done=[True, False, True], fell=[False, False, True], episode_step=[1, 1, 1],
+                     recent_push=torch.tensor([False, False, True])))
+    m = acc.results()[0]["metrics"]
+    assert m["falls"] == 3
+    assert (m["falls_walk"], m["falls_stand"], m["falls_squat"]) == (1, 1, 1)
+    assert m["falls_after_push"] == 2
+
+
+def test_falls_after_push_is_unknown_without_push_information():
+    acc = MetricAccumulator(3, _cfg())
+    _two_steps(acc)
+    m = acc.results()[0]["metrics"]
+    assert m["falls_after_push"] is None and m["falls_squat"] == 1 and m["falls_walk"] == 0

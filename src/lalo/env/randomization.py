@@ -766,6 +766,10 @@ class Randomizer:
         self._pushed.copy_(self._pushed & ~mask)
         self.push_active.copy_(self.push_active & ~mask)
 
+    def pushed_within(self, seconds: float) -> Tensor:
+        """[N] bool: world was pushed in this episode, at most ``seconds`` ago (eval's fall causes)."""
+        return self._pushed & (self.time_since_push <= seconds)
+
     def step(self, episode_step: Tensor) -> None:
         """Once per policy step: push the worlds whose timer fired (``episode_step >=
         next_push_step``; the next one U[interval_s] later) by adding a random velocity to the

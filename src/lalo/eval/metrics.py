@@ -56,6 +56,10 @@ METRICS: dict[str, tuple[str, str]] = {
     "survival_rate": ("-", "fraction of worlds with no fall termination during the evaluation (time-outs survive)"),
     "falls": ("-", "fall terminations (all episodes, a fallen world is reset and continues)"),
     "falls_per_env": ("-", "falls / worlds"),
+    "falls_walk": ("-", "falls while the command was in walk mode"),
+    "falls_stand": ("-", "falls while the command was in stand mode"),
+    "falls_squat": ("-", "falls while the command was in squat mode"),
+    "falls_after_push": ("-", "falls within push_window (2 s) after an external push (Table III push rows)"),
     "mean_episode_length": ("s", "mean length of each world's first episode, cut at the end of the evaluation"),
     "numerical_failures": ("-", "worlds reset for non-finite state or fatal overflow (counted in falls too)"),
     "est_mse_vx": ("(m/s)^2", "mean (v_hat_x - v_x)^2 of the policy's estimator on the history vs est_target"),
@@ -107,6 +111,7 @@ class MetricConfig:
     impact_window: int = 10            # physics substeps (20 ms) after a touch-down over which the peak F_z is taken
     min_air_time: float = 0.1          # s without contact before a touch-down counts as a foot-step (steps_per_s)
     min_swing_time: float = 0.02       # s without contact before a touch-down counts as a swing (swings_per_s, swing_time_mean)
+    push_window: float = 2.0          # s after a push within which a fall counts as falls_after_push
     settle_steps: int = 10             # policy steps after each reset that the contact metrics ignore (the drop-in)
     steady_steps: int = 200            # policy steps into an episode after which walking counts as steady (2 s)
     action_range: tuple[float, float] = (-3.0, 3.0)
@@ -151,6 +156,7 @@ class StepSample:
     fell: torch.Tensor          # [N]    bool: done and not a time-out
     foot_force: torch.Tensor    # [K, N, 2, 3] contact force on each foot (world frame, +z up)
     foot_vel: torch.Tensor      # [K, N, 2, 3] foot linear velocity (world frame)
+    recent_push: torch.Tensor | None = None  # [N] bool: pushed within push_window before the step (None: unknown)
 
 
 class MetricAccumulator:
@@ -184,6 +190,7 @@ class MetricAccumulator:
         self.fell_any = torch.zeros(self.n, dtype=torch.bool, device=dev)
         self.first_len = torch.zeros(self.n, dtype=torch.long, device=dev)
         self.falls = z(G)
+        self.mode_falls, self.push_falls = z(G, len(MODES)), z(G)
         # estimator
         self.est_se, self.est_n = z(G, 4), z(G)
         # contacts
@@ -255,6 +262,12 @@ class MetricAccumulator:
         self.fell_any |= s.fell
         self.in_first &= ~s.done
         self._gadd(self.falls, s.fell.double())
+        m = s.mode.long().clamp(0, len(MODES) - 1)
+        self.mode_falls.view(-1).index_add_(0, self.groups * len(MODES) + m, s.fell.double())
+        if s.recent_push is not None:
+            self._gadd(self.push_falls, (s.fell & s.recent_push).double())
+        else:
+            self.push_falls.fill_(float("nan"))  # unknown: reported as None
 
     def _estimator(self, s: StepSample) -> None:
         self._gadd(self.est_se, (s.est[:, :4] - s.est_target[:, :4]).double().square())
@@ -364,6 +377,8 @@ class MetricAccumulator:
                 "survival_rate": ratio(survived[g], nenv[g]),
                 "falls": float(c["falls"][g]),
                 "falls_per_env": ratio(c["falls"][g], nenv[g]),
+                **{f"falls_{mode}": float(c["mode_falls"][g, i]) for i, mode in enumerate(MODES)},
+                "falls_after_push": float(c["push_falls"][g]) if math.isfinite(float(c["push_falls"][g])) else None,
                 "mean_episode_length": ratio(first_len[g] * self.cfg.policy_dt, nenv[g]),
             })
             for i, k in enumerate(("vx", "vy", "vz", "height")):
@@ -445,7 +460,8 @@ def metric_config_for_env(env: Any, *, trace_steps: int = 0, trace_env: int | No
 
 def sample_from_env(env: Any, obs: Mapping[str, torch.Tensor], est: torch.Tensor, est_target: torch.Tensor,
                     actions: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor, mode: torch.Tensor,
-                    standing: torch.Tensor, episode_step: torch.Tensor) -> StepSample:
+                    standing: torch.Tensor, episode_step: torch.Tensor,
+                    recent_push: torch.Tensor | None = None) -> StepSample:
     """:class:`StepSample` of the step that returned ``obs``.
 
     ``est``, ``est_target`` (of the observation the action was computed from), ``mode``, ``standing`` and
@@ -464,7 +480,7 @@ def sample_from_env(env: Any, obs: Mapping[str, torch.Tensor], est: torch.Tensor
         command=succ[:, _COMMAND], lin_vel=succ[:, _LIN_VEL], yaw_rate=succ[:, _ANG_VEL_Z], height=succ[:, _HEIGHT],
         mode=mode, standing=standing, episode_step=episode_step, est=est[:, :4], est_target=est_target[:, :4],
         actions=actions.clamp(-env.cfg.actions.clip, env.cfg.actions.clip), done=dones, fell=dones & ~time_outs.bool(),  # conservative: numerical-failure resets count as falls
-        foot_force=force, foot_vel=vel,
+        foot_force=force, foot_vel=vel, recent_push=recent_push,
     )
 
 
@@ -494,10 +510,11 @@ def rollout(env: Any, policy: Callable[[torch.Tensor], torch.Tensor], duration_s
             mode = env.commands.mode.clone()
             standing = env.commands.standing.clone()
             episode_step = env.episode_length_buf.clone()
+            recent_push = env.randomizer.pushed_within(cfg.push_window)
             actions = policy(history)
             obs, _, dones, extras = env.step(actions)
             acc.update(sample_from_env(env, obs, est, est_target, actions, dones, extras["time_outs"], mode, standing,
-                                       episode_step))
+                                       episode_step, recent_push))
             if progress is not None and ((t + 1) % every == 0 or t + 1 == steps):
                 progress(t + 1, steps, time.time() - t0)
     res = acc.results()
