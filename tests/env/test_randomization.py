@@ -426,6 +426,24 @@ def test_privileged_and_log_stats(sim, robot):
     assert 0.1 <= float(stats["randomization/ground_friction"]) <= 3.0
 
 
+def test_fall_attribution_factors(sim, robot):
+    rz = make(sim, robot, seed=6)
+    spec = rz.factor_spec()
+    names = [f[0] for f in spec]
+    assert names[:2] == ["ground_friction", "restitution"] and "action_latency" in names
+    with NoHostSync():
+        f = rz.factors()
+    assert f.shape == (N, len(spec))
+    col = dict(zip(names, f.unbind(1)))
+    assert torch.allclose(col["ground_friction"], rz.ground_friction)
+    assert torch.allclose(col["hand_mass_offset"], rz.hand_mass_offset.sum(1))
+    assert torch.allclose(col["kp_factor"], rz.kp_factor.index_select(1, rz._leg_ids).mean(1))
+    assert torch.allclose(col["obs_latency"], rz.obs_delay.float() * 0.002)
+    for name, _, lo, hi in spec:  # every draw lies in its Table III range
+        assert in_range(col[name], lo, hi, tol=1e-5), name
+    assert dict((n, (lo, hi)) for n, _, lo, hi in spec)["ground_friction"] == pytest.approx((0.1, 3.0))
+
+
 def test_per_world_factor_option(sim, robot):
     rz = make(sim, robot, {"pd_factors": {"per_joint": False}, "torque_scaling": {"per_joint": False}})
     for f in (rz.kp_factor, rz.kd_factor, rz.torque_factor):

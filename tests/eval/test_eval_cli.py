@@ -85,6 +85,18 @@ def test_aggregation_over_two_inputs(cli_result):
         assert g["metrics"][k]["n"] == 2
 
 
+def test_fall_factors_cover_every_world_second(cli_result):
+    _, res = cli_result
+    for run in res["runs"]:
+        ff = {f["name"]: f for f in run["fall_factors"]}
+        assert {"command_speed", "command_height", "ground_friction", "kp_factor", "action_latency"} <= set(ff)
+        for f in ff.values():  # each factor splits the same 4 worlds x 1 s and the same falls
+            assert sum(f["world_s"]) == pytest.approx(4.0) and sum(f["falls"]) == run["metrics"]["falls"], f["name"]
+            assert len(f["edges"]) == len(f["world_s"]) + 1 == 5
+    g = res["groups"]["lalo"]["fall_factors"]
+    assert sum(next(f for f in g if f["name"] == "ground_friction")["world_s"]) == pytest.approx(8.0)  # 2 runs pooled
+
+
 def test_payload_grid_shape(cli_result):
     _, res = cli_result
     for run in res["runs"]:
@@ -103,11 +115,12 @@ def test_markdown_pngs_and_training_curves(cli_result, smoke_run):
     out, res = cli_result
     md = (out / "report.md").read_text()
     for section in ("## Summary", "## Base-height error by commanded height", "## Leg actions in steady walking",
-                    "## Payload sweep", "## Training curves", "![actions](actions.png)"):
+                    "## Payload sweep", "## Training curves", "![actions](actions.png)",
+                    "## Falls by command and randomization draw", "| `ground_friction` (-) |"):
         assert section in md
     figs = res["files"]["figures"]
-    pngs = [*figs["estimator"], figs["actions"], figs["training_curves"], figs["payload"]]
-    assert len(pngs) == 5
+    pngs = [*figs["estimator"], figs["actions"], figs["training_curves"], figs["payload"], figs["fall_factors"]]
+    assert len(pngs) == 6
     for p in pngs:
         assert Path(p).read_bytes()[:8] == PNG, p
     (curves,) = res["training_curves"]

@@ -226,3 +226,29 @@ def test_falls_after_push_is_unknown_without_push_information():
     _two_steps(acc)
     m = acc.results()[0]["metrics"]
     assert m["falls_after_push"] is None and m["falls_squat"] == 1 and m["falls_walk"] == 0
+
+
+def test_falls_and_exposure_per_factor_bin():
+    factors = (("command_speed", "m/s", 0.0, 1.0), ("command_yaw_rate", "rad/s", 0.0, 0.8),
+               ("command_height", "m", 0.6, 1.0), ("ground_friction", "-", 0.0, 2.0))
+    acc = MetricAccumulator(3, _cfg(factors=factors, factor_bins=2))
+    fr = torch.tensor([[0.3], [1.5], [5.0]])  # 5.0 lies above the range: the top bin
+    acc.update(_step(3, done=[False, True, False], fell=[False, True, False], episode_step=[0, 0, 0], factors=fr))
+    acc.update(_step(3, done=[False, False, False], fell=[False, False, False], episode_step=[1, 1, 1], factors=fr))
+    ff = {f["name"]: f for f in acc.results()[0]["fall_factors"]}
+    # speeds 0.5, 0, 0 -> bins [0, 0.5) [0.5, 1]: worlds 1, 2 | 0; world 1 fell once
+    assert ff["command_speed"]["world_s"] == pytest.approx([0.04, 0.02]) and ff["command_speed"]["falls"] == [1, 0]
+    assert ff["command_speed"]["falls_per_min"] == pytest.approx([1 / (0.04 / 60), 0.0])
+    # heights 0.85, 0.65, 0.891 -> [0.6, 0.8) [0.8, 1.0]: world 1 (fell) in the low bin
+    assert ff["command_height"]["falls"] == [1, 0] and ff["command_height"]["edges"] == pytest.approx([0.6, 0.8, 1.0])
+    assert ff["ground_friction"]["world_s"] == pytest.approx([0.02, 0.04]) and ff["ground_friction"]["falls"] == [0, 1]
+    with pytest.raises(ValueError, match="2 columns"):
+        acc.update(_step(3, done=[False] * 3, fell=[False] * 3, episode_step=[2, 2, 2], factors=torch.zeros(3, 2)))
+
+
+def test_factor_config_is_validated():
+    with pytest.raises(ValueError, match="range"):
+        _cfg(factors=(("command_speed", "m/s", 0.0, 1.0), ("command_yaw_rate", "rad/s", 0.0, 0.8),
+                      ("command_height", "m", 0.6, 1.0), ("kp_factor", "-", 1.0, 1.0))).validate()
+    with pytest.raises(ValueError, match="command"):
+        _cfg(factors=(("ground_friction", "-", 0.0, 2.0),)).validate()

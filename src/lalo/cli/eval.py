@@ -327,6 +327,7 @@ def evaluate_source(source: Source, opts: EvalOptions, seed: int, device: str) -
                 "episode_length_s": env.cfg.terminations.episode_length_s,
                 "commands": dataclasses.asdict(env.cfg.commands), "obs_noise": env.cfg.observations.noise},
         "metrics": g["metrics"], "height_bins": g["height_bins"], "actions": g["actions"], "trace": res["trace"],
+        "fall_factors": g["fall_factors"],
         "joint_names": list(env.robot.joint_names[:env.num_actions]),
     }
     if opts.payload:
@@ -359,6 +360,20 @@ def _commands_text(c: dict[str, Any]) -> str:
             f"resampled every {lo:g}-{hi:g} s)")
 
 
+def pool_fall_factors(per_run: Sequence[Sequence[dict[str, Any]]]) -> list[dict[str, Any]]:
+    """Falls and world-seconds per factor bin summed over runs (factors with the same bins in every run)."""
+    out = []
+    for f0 in per_run[0] if per_run else []:
+        same = [next((f for f in fs if f["name"] == f0["name"] and f["edges"] == f0["edges"]), None) for fs in per_run]
+        if any(f is None for f in same):
+            continue
+        world_s = [sum(f["world_s"][k] for f in same) for k in range(len(f0["world_s"]))]
+        falls = [sum(f["falls"][k] for f in same) for k in range(len(f0["falls"]))]
+        out.append({"name": f0["name"], "unit": f0["unit"], "edges": f0["edges"], "world_s": world_s, "falls": falls,
+                    "falls_per_min": [60.0 * n / t if t > 0 else None for n, t in zip(falls, world_s)]})
+    return out
+
+
 def aggregate_group(rs: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """Mean ± std over the runs ``rs`` of one group: metrics, height bins, payload grids; action histograms summed."""
     from lalo.eval.metrics import METRICS, aggregate, aggregate_grids
@@ -379,6 +394,7 @@ def aggregate_group(rs: Sequence[dict[str, Any]]) -> dict[str, Any]:
                      "counts": [[sum(r["actions"][key]["counts"][j][k] for r in rs) for k in range(len(c0[0]))]
                                 for j in range(len(c0))]}
     g["actions"] = acts
+    g["fall_factors"] = pool_fall_factors([r.get("fall_factors", []) for r in rs])
     if all("payload" in r for r in rs):
         p0 = rs[0]["payload"]
         g["payload"] = {"base": p0["base"], "box": p0["box"], "upper_body": p0["upper_body"],

@@ -907,6 +907,41 @@ class Randomizer:
             self.push_lin_vel * act, self.push_ang_vel * act, act,
         ], dim=1)
 
+    # fall attribution (lalo-eval): name -> privileged columns (mean, or sum for the two hands)
+    _FACTORS = (("ground_friction", "-", ("ground_friction",), "mean"), ("restitution", "-", ("restitution",), "mean"),
+                ("base_mass_offset", "kg", ("base_mass_offset",), "mean"),
+                ("base_com_offset_x", "m", ("base_com_offset_x",), "mean"),
+                ("hand_mass_offset", "kg", ("hand_mass_offset_left", "hand_mass_offset_right"), "sum"),
+                ("kp_factor", "-", ("kp_factor_",), "mean"), ("kd_factor", "-", ("kd_factor_",), "mean"),
+                ("torque_factor", "-", ("torque_factor_",), "mean"),
+                ("action_latency", "s", ("action_latency",), "mean"), ("obs_latency", "s", ("obs_latency",), "mean"))
+
+    def factor_spec(self) -> list[tuple[str, str, float, float]]:
+        """``(name, unit, lo, hi)`` of each :meth:`factors` column; [lo, hi] is Table III's range (leg
+        means of the per-joint PD/torque factors; both hands' mass offsets summed)."""
+        out = []
+        for name, unit, _, how in self._FACTORS:
+            cols = self._factor_cols(name)
+            c, h = float(self._p_center[cols[0]]), float(self._p_scale[cols[0]])
+            k = len(cols) if how == "sum" else 1
+            out.append((name, unit, k * (c - h), k * (c + h)))
+        return out
+
+    def _factor_cols(self, name: str) -> list[int]:
+        _, _, keys, _ = next(f for f in self._FACTORS if f[0] == name)
+        return [i for i, n in enumerate(self.privileged_names)
+                if any(n == k or (k.endswith("_") and n.startswith(k)) for k in keys)]
+
+    def factors(self) -> Tensor:
+        """[N, F] each world's current randomization draws condensed to :meth:`factor_spec`'s columns
+        (physical units), for attributing falls to table rows. No host sync."""
+        raw = self.privileged_raw()
+        if not hasattr(self, "_factor_index"):
+            self._factor_index = [(torch.tensor(self._factor_cols(f[0]), device=self.device), f[3])
+                                  for f in self._FACTORS]
+        return torch.stack([raw.index_select(1, i).sum(1) if how == "sum" else raw.index_select(1, i).mean(1)
+                            for i, how in self._factor_index], dim=1)
+
     def privileged(self) -> Tensor:
         """[N, privileged_dim] normalized randomization parameters for the critic:
         (v - c) / h with c, h the centre and half-width of the Table III range (fixed, not the

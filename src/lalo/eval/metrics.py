@@ -81,6 +81,10 @@ METRICS: dict[str, tuple[str, str]] = {
     "env_steps": ("-", "world-steps accumulated"),
 }
 
+# fall attribution by the command in effect: planar speed ||c_xy||, |yaw rate|, commanded height
+COMMAND_FACTORS: tuple[tuple[str, str, float, float], ...] = (
+    ("command_speed", "m/s", 0.0, 1.0), ("command_yaw_rate", "rad/s", 0.0, 0.8), ("command_height", "m", 0.6, 0.93))
+
 # critic / successor layout (docs/environment.md): policy frame (78) | lin vel (3) | height (1) | ...
 _COMMAND = slice(62, 66)
 _ANG_VEL_Z = 7
@@ -112,6 +116,10 @@ class MetricConfig:
     min_air_time: float = 0.1          # s without contact before a touch-down counts as a foot-step (steps_per_s)
     min_swing_time: float = 0.02       # s without contact before a touch-down counts as a swing (swings_per_s, swing_time_mean)
     push_window: float = 2.0          # s after a push within which a fall counts as falls_after_push
+    # fall attribution: (name, unit, lo, hi) per factor, cut into factor_bins equal bins (values outside go
+    # to the edge bins). The first three are the command's; the rest come as StepSample.factors.
+    factors: tuple[tuple[str, str, float, float], ...] = COMMAND_FACTORS
+    factor_bins: int = 4
     settle_steps: int = 10             # policy steps after each reset that the contact metrics ignore (the drop-in)
     steady_steps: int = 200            # policy steps into an episode after which walking counts as steady (2 s)
     action_range: tuple[float, float] = (-3.0, 3.0)
@@ -131,6 +139,13 @@ class MetricConfig:
             raise ValueError(f"impact_window must be >= 1 physics substep, got {self.impact_window}")
         if self.settle_steps < 0 or self.steady_steps < 0:
             raise ValueError("settle_steps and steady_steps must be >= 0")
+        if self.factor_bins < 1:
+            raise ValueError(f"factor_bins must be >= 1, got {self.factor_bins}")
+        if [f[0] for f in self.factors[:3]] != [f[0] for f in COMMAND_FACTORS]:
+            raise ValueError(f"the first three factors must be the command's {[f[0] for f in COMMAND_FACTORS]}")
+        for name, _, lo, hi in self.factors:
+            if not hi > lo:
+                raise ValueError(f"factor {name!r}: range [{lo}, {hi}] is empty")
 
 
 @dataclasses.dataclass
@@ -157,6 +172,7 @@ class StepSample:
     foot_force: torch.Tensor    # [K, N, 2, 3] contact force on each foot (world frame, +z up)
     foot_vel: torch.Tensor      # [K, N, 2, 3] foot linear velocity (world frame)
     recent_push: torch.Tensor | None = None  # [N] bool: pushed within push_window before the step (None: unknown)
+    factors: torch.Tensor | None = None      # [N, F] randomization draws of MetricConfig.factors[3:] (None: unknown)
 
 
 class MetricAccumulator:
@@ -191,6 +207,11 @@ class MetricAccumulator:
         self.first_len = torch.zeros(self.n, dtype=torch.long, device=dev)
         self.falls = z(G)
         self.mode_falls, self.push_falls = z(G, len(MODES)), z(G)
+        F, FB = len(cfg.factors), cfg.factor_bins
+        self._f_lo = torch.tensor([f[2] for f in cfg.factors], device=dev)
+        self._f_width = torch.tensor([(f[3] - f[2]) / FB for f in cfg.factors], device=dev)
+        self._f_col = torch.arange(F, device=dev)
+        self.factor_steps, self.factor_falls = z(G, F, FB), z(G, F, FB)  # world-steps and falls per factor bin
         # estimator
         self.est_se, self.est_n = z(G, 4), z(G)
         # contacts
@@ -268,6 +289,23 @@ class MetricAccumulator:
             self._gadd(self.push_falls, (s.fell & s.recent_push).double())
         else:
             self.push_falls.fill_(float("nan"))  # unknown: reported as None
+        self._factors(s)
+
+    def _factors(self, s: StepSample) -> None:
+        """World-steps and falls per bin of each factor (the value in effect when the step's action was taken)."""
+        c = s.command
+        vals = [c[:, :2].norm(dim=1), c[:, 2].abs(), c[:, 3]]
+        F = len(self.cfg.factors)
+        if s.factors is not None:
+            if s.factors.shape[1] != F - 3:
+                raise ValueError(f"StepSample.factors has {s.factors.shape[1]} columns, MetricConfig.factors names {F - 3}")
+            vals += list(s.factors.float().unbind(1))
+        v = torch.stack(vals, dim=1).float()  # [N, F'] (F' = 3 without randomization factors)
+        Fv, FB = v.shape[1], self.cfg.factor_bins
+        b = ((v - self._f_lo[:Fv]) / self._f_width[:Fv]).floor().clamp(0, FB - 1).long()
+        idx = ((self.groups[:, None] * F + self._f_col[None, :Fv]) * FB + b).reshape(-1)
+        self.factor_steps.view(-1).index_add_(0, idx, torch.ones(idx.shape, dtype=torch.float64, device=idx.device))
+        self.factor_falls.view(-1).index_add_(0, idx, s.fell.double()[:, None].expand(-1, Fv).reshape(-1))
 
     def _estimator(self, s: StepSample) -> None:
         self._gadd(self.est_se, (s.est[:, :4] - s.est_target[:, :4]).double().square())
@@ -406,7 +444,23 @@ class MetricAccumulator:
                                 "mean": mean.tolist() if mean is not None else None,
                                 "std": std.tolist() if std is not None else None,
                                 "quantiles": histogram_quantiles(a_edges, hist[key][g], (0.05, 0.25, 0.5, 0.75, 0.95))}
-            out.append({"metrics": m, "height_bins": bins, "actions": actions, "envs": int(nenv[g])})
+            out.append({"metrics": m, "height_bins": bins, "actions": actions, "envs": int(nenv[g]),
+                        "fall_factors": self._factor_results(c, g)})
+        return out
+
+    def _factor_results(self, c: Mapping[str, torch.Tensor], g: int) -> list[dict[str, Any]]:
+        """Per factor: bin edges, world-seconds and falls per bin, falls per world-minute (None: no sample)."""
+        out = []
+        FB, dt = self.cfg.factor_bins, self.cfg.policy_dt
+        for i, (name, unit, lo, hi) in enumerate(self.cfg.factors):
+            steps, falls = c["factor_steps"][g, i], c["factor_falls"][g, i]
+            if float(steps.sum()) == 0:
+                continue  # not recorded (no randomization factors in the samples)
+            out.append({"name": name, "unit": unit,
+                        "edges": [lo + k * (hi - lo) / FB for k in range(FB + 1)],
+                        "world_s": (steps * dt).tolist(), "falls": falls.tolist(),
+                        "falls_per_min": [float(f / (n * dt / 60.0)) if n > 0 else None
+                                          for f, n in zip(falls.tolist(), steps.tolist())]})
         return out
 
     def trace_dict(self) -> dict[str, list[float]]:
@@ -452,6 +506,12 @@ def metric_config_for_env(env: Any, *, trace_steps: int = 0, trace_env: int | No
     lo = min(c.walk_height[0], c.squat_height[0], c.stand_height)
     hi = max(c.walk_height[1], c.squat_height[1], c.stand_height)
     dt = float(env.dt)
+    vmax = max(math.hypot(max(abs(c.lin_vel_x[0]), abs(c.lin_vel_x[1])), max(abs(c.lin_vel_y[0]), abs(c.lin_vel_y[1]))), 1e-3)
+    wmax = max(abs(c.ang_vel_z[0]), abs(c.ang_vel_z[1]), 1e-3)
+    factors = (("command_speed", "m/s", 0.0, vmax), ("command_yaw_rate", "rad/s", 0.0, wmax),
+               ("command_height", "m", lo, hi if hi > lo else lo + 1e-3))
+    factors += tuple(env.randomizer.factor_spec())
+    overrides.setdefault("factors", factors)
     return MetricConfig(policy_dt=dt, physics_dt=float(env.sim.physics_dt),
                         height_edges=tuple(height_bin_edges(lo, hi, height_bin)),
                         settle_steps=int(round(settle_s / dt)), steady_steps=int(round(steady_after_s / dt)),
@@ -461,7 +521,7 @@ def metric_config_for_env(env: Any, *, trace_steps: int = 0, trace_env: int | No
 def sample_from_env(env: Any, obs: Mapping[str, torch.Tensor], est: torch.Tensor, est_target: torch.Tensor,
                     actions: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor, mode: torch.Tensor,
                     standing: torch.Tensor, episode_step: torch.Tensor,
-                    recent_push: torch.Tensor | None = None) -> StepSample:
+                    recent_push: torch.Tensor | None = None, factors: torch.Tensor | None = None) -> StepSample:
     """:class:`StepSample` of the step that returned ``obs``.
 
     ``est``, ``est_target`` (of the observation the action was computed from), ``mode``, ``standing`` and
@@ -480,7 +540,7 @@ def sample_from_env(env: Any, obs: Mapping[str, torch.Tensor], est: torch.Tensor
         command=succ[:, _COMMAND], lin_vel=succ[:, _LIN_VEL], yaw_rate=succ[:, _ANG_VEL_Z], height=succ[:, _HEIGHT],
         mode=mode, standing=standing, episode_step=episode_step, est=est[:, :4], est_target=est_target[:, :4],
         actions=actions.clamp(-env.cfg.actions.clip, env.cfg.actions.clip), done=dones, fell=dones & ~time_outs.bool(),  # conservative: numerical-failure resets count as falls
-        foot_force=force, foot_vel=vel, recent_push=recent_push,
+        foot_force=force, foot_vel=vel, recent_push=recent_push, factors=factors,
     )
 
 
@@ -511,10 +571,11 @@ def rollout(env: Any, policy: Callable[[torch.Tensor], torch.Tensor], duration_s
             standing = env.commands.standing.clone()
             episode_step = env.episode_length_buf.clone()
             recent_push = env.randomizer.pushed_within(cfg.push_window)
+            factors = env.randomizer.factors() if len(cfg.factors) > 3 else None
             actions = policy(history)
             obs, _, dones, extras = env.step(actions)
             acc.update(sample_from_env(env, obs, est, est_target, actions, dones, extras["time_outs"], mode, standing,
-                                       episode_step, recent_push))
+                                       episode_step, recent_push, factors))
             if progress is not None and ((t + 1) % every == 0 or t + 1 == steps):
                 progress(t + 1, steps, time.time() - t0)
     res = acc.results()

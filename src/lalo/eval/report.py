@@ -307,6 +307,58 @@ def plot_payload(groups: Mapping[str, Mapping[str, Any]], path: str | os.PathLik
     return str(path)
 
 
+def plot_fall_factors(groups: Mapping[str, Sequence[Mapping[str, Any]]], path: str | os.PathLike) -> str:
+    """Falls per world-minute in each bin of each factor (command and randomization draws), one bar colour per group."""
+    plt = _plt()
+    names = list(groups)
+    factors = [f["name"] for f in groups[names[0]]]
+    cols = 4
+    rows = max(1, math.ceil(len(factors) / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 2.6 * rows), squeeze=False)
+    width = 0.8 / max(len(names), 1)
+    for ax, fname in zip(axes.flat, factors):
+        for k, n in enumerate(names):
+            f = next((x for x in groups[n] if x["name"] == fname), None)
+            if f is None:
+                continue
+            e = f["edges"]
+            centres = [i + (k - (len(names) - 1) / 2) * width for i in range(len(e) - 1)]
+            ax.bar(centres, [v if v is not None else 0.0 for v in f["falls_per_min"]], width, label=n)
+            ax.set_xticks(range(len(e) - 1))
+            ax.set_xticklabels([f"{fmt(a)}–{fmt(b)}" for a, b in zip(e, e[1:])], fontsize=6)
+            ax.set_title(f"{fname} ({f['unit']})", fontsize=9)
+        ax.set_ylabel("falls / world-min", fontsize=7)
+        ax.tick_params(axis="y", labelsize=7)
+    for ax in list(axes.flat)[len(factors):]:
+        ax.axis("off")
+    if len(names) > 1:
+        axes.flat[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def fall_factor_lines(groups: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """Markdown: per group, falls per world-minute in each factor bin, and the worst / best bin ratio."""
+    L: list[str] = []
+    for n, g in groups.items():
+        ff = g.get("fall_factors") or []
+        if not ff:
+            continue
+        L += [f"**{n}**", "", "| factor | bin edges | falls / world-min per bin | world-s per bin | worst / best |",
+              "|---|---|---|---|---|"]
+        for f in ff:
+            rates = [r for r in f["falls_per_min"] if r is not None]
+            ratio = (max(rates) / min(rates) if rates and min(rates) > 0 else (None if not rates or max(rates) == 0
+                     else float("inf")))
+            L.append(f"| `{f['name']}` ({f['unit']}) | {', '.join(fmt(e) for e in f['edges'])} | "
+                     + " / ".join(fmt(r) for r in f["falls_per_min"]) + " | "
+                     + " / ".join(fmt(t) for t in f["world_s"]) + f" | {'∞' if ratio == float('inf') else fmt(ratio)} |")
+        L.append("")
+    return L
+
+
 # ---------------------------------------------------------------------------------------------- markdown
 def _metric_rows(results: Mapping[str, Any]) -> list[str]:
     info = results["metric_info"]
@@ -382,6 +434,14 @@ def write_markdown(results: Mapping[str, Any], path: str | os.PathLike, figures:
             L.append(f"| {name} | {fmt(a['mean'][j], a['std'][j])} | {fmt(q.get('q05', [None] * len(jn))[j])} | "
                      f"{fmt(q.get('q50', [None] * len(jn))[j])} | {fmt(q.get('q95', [None] * len(jn))[j])} |")
         L.append("")
+    # fall attribution
+    ff = fall_factor_lines(groups)
+    if ff:
+        L += ["## Falls by command and randomization draw", "",
+              "Falls per world-minute with each factor's value (when the falling step's action was taken) in each of "
+              "its bins; command factors: planar speed ‖c_xy‖, |ω_z*|, z_b*; the others are Table III draws "
+              "(PD/torque factors: mean over the legs; hand mass: both hands). A factor whose bins differ a lot "
+              "is where the policy's robustness ends.", "", *ff]
     # payload
     if any("payload" in g for g in groups.values()):
         L += ["## Payload sweep", ""]
@@ -485,6 +545,9 @@ def write_report(results: dict[str, Any], out_dir: str | os.PathLike, plots: boo
         figures["actions"] = plot_action_distributions(acts, results["runs"][0]["joint_names"], out / "actions.png")
         if results.get("training_curves"):
             figures["training_curves"] = plot_training_curves(results["training_curves"], out / "training_curves.png")
+        ff = {n: g["fall_factors"] for n, g in groups.items() if g.get("fall_factors")}
+        if ff:
+            figures["fall_factors"] = plot_fall_factors(ff, out / "fall_factors.png")
         pay = {n: g["payload"] for n, g in groups.items() if "payload" in g}
         if pay:
             figures["payload"] = plot_payload(pay, out / "payload.png")
