@@ -37,16 +37,19 @@ def _params(r: LaloRunner) -> torch.Tensor:
 @pytest.mark.parametrize("alg", [{}, {"normalize_advantage_per_mini_batch": True, "use_clipped_value_loss": False}])
 def test_matches_rsl_rl_update(alg):
     """Same seeds, same rollouts: after three iterations the networks, the adaptive learning rate and the logged
-    losses of both updates agree (float32 learning-rate arithmetic is the only difference)."""
+    losses of both updates agree (float32 learning-rate arithmetic is the only difference). The generator is
+    reseeded per iteration: rsl-rl's update draws action samples that it drops, the static-buffer one does not."""
     ref, new = _runner(False, **alg), _runner(True, **alg)
     for r in (ref, new):
-        torch.manual_seed(7)  # action noise and mini-batch order come from the global generator
-        r.learn(3)
+        for it in range(3):
+            torch.manual_seed(7 + it)  # action noise and mini-batch order come from the global generator
+            r.learn(1)
     assert isinstance(new.alg._graphed, GraphedMiniBatchUpdate) and ref.alg._graphed is None
     a, b = _params(ref), _params(new)
     other = _runner(False, **alg)
-    torch.manual_seed(8)
-    other.learn(3)
+    for it in range(3):
+        torch.manual_seed(8 + it)
+        other.learn(1)
     assert not torch.allclose(a, _params(other), rtol=1e-4, atol=1e-5)  # the comparison can tell runs apart
     assert torch.allclose(a, b, rtol=1e-5, atol=1e-6), float((a - b).abs().max())
     assert new.alg.learning_rate == pytest.approx(ref.alg.learning_rate, rel=1e-5)
@@ -105,11 +108,20 @@ def test_a_step_from_a_restored_snapshot_repeats_exactly():
     assert all(torch.equal(t, f) for (t, _), f in zip(state, first))
 
 
+def test_the_step_draws_no_random_numbers():
+    """A captured step may not sample: torch.normal with a tensor std checks std >= 0 with a host read, which
+    failed the capture on an H100 (2026-12-14: 'operation not permitted when stream is capturing')."""
+    r = _runner(True)
+    r.learn(1)
+    before = torch.get_rng_state()
+    r.alg._graphed._step()
+    assert torch.equal(torch.get_rng_state(), before)
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_graph_replay_equals_an_eager_step():
     """On CUDA the first update captures the mini-batch step (no fallback), and one replay from a given state
-    writes what one eager step from that state writes. (Whole runs are not compared: the captured step draws
-    from the CUDA generator in another order, so later rollouts differ.)"""
+    writes what one eager step from that state writes."""
     torch.manual_seed(0)
     env = ToyLaloEnv(num_envs=64, max_episode_length=30, seed=0, device="cuda")
     cfg = small_train_cfg(console="none")

@@ -128,7 +128,10 @@ class GraphedMiniBatchUpdate:
         if alg.normalize_advantage_per_mini_batch:
             with torch.no_grad():
                 advantages = (advantages - advantages.mean()) / (advantages.std() + 1e-8)
-        alg.actor(obs, stochastic_output=True)
+        # PPO.update calls actor(obs, stochastic_output=True) for the distribution update and drops the sample;
+        # the sample (torch.normal with a tensor std) checks std >= 0 with a host read, which a capture forbids
+        actor = alg.actor
+        actor.distribution.update(actor.mlp(actor.get_latent(obs)))
         log_prob = alg.actor.get_output_log_prob(self.actions)
         values = alg.critic(obs)
         params = alg.actor.output_distribution_params
