@@ -10,7 +10,7 @@ def test_showcase_runs_the_trained_policy(tmp_path, capsys):
     assert "no fall in 6 s" in out
     walk = next(line.split() for line in out.splitlines() if line.strip().startswith("2-6 s"))
     vx_cmd, vx = float(walk[5]), float(walk[6])  # "2-6 s (last 3 s)  0.80  <mean vx>  0.850 ..."
-    assert vx_cmd == 0.8 and vx > 0.2  # it walks forward (slower than commanded: see its README)
+    assert vx_cmd == 0.8 and vx > 0.4  # it walks forward (slower than commanded: see its README)
 
 
 def test_showcase_without_a_policy(tmp_path, capsys):

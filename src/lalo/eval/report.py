@@ -308,7 +308,8 @@ def plot_payload(groups: Mapping[str, Mapping[str, Any]], path: str | os.PathLik
 
 
 def plot_fall_factors(groups: Mapping[str, Sequence[Mapping[str, Any]]], path: str | os.PathLike) -> str:
-    """Falls per world-minute in each bin of each factor (command and randomization draws), one bar colour per group."""
+    """Falls per world-minute in each bin of each factor (command and randomization draws), one bar colour per
+    group, each bar labelled with its fall count."""
     plt = _plt()
     names = list(groups)
     factors = [f["name"] for f in groups[names[0]]]
@@ -323,7 +324,9 @@ def plot_fall_factors(groups: Mapping[str, Sequence[Mapping[str, Any]]], path: s
                 continue
             e = f["edges"]
             centres = [i + (k - (len(names) - 1) / 2) * width for i in range(len(e) - 1)]
-            ax.bar(centres, [v if v is not None else 0.0 for v in f["falls_per_min"]], width, label=n)
+            bars = ax.bar(centres, [v if v is not None else 0.0 for v in f["falls_per_min"]], width, label=n)
+            # the fall count on each bar: a high rate from one fall in a thinly visited bin reads as what it is
+            ax.bar_label(bars, labels=[f"{int(x)}" for x in f["falls"]], fontsize=6, padding=1)
             ax.set_xticks(range(len(e) - 1))
             ax.set_xticklabels([f"{fmt(a)}–{fmt(b)}" for a, b in zip(e, e[1:])], fontsize=6)
             ax.set_title(f"{fname} ({f['unit']})", fontsize=9)
