@@ -213,6 +213,7 @@ def test_missing_and_corrupt_inputs(smoke_run, tmp_path, capsys):
     (["--payload-grid", "base=0,1,2", "box=0,1"], "cells"),
     (["--payload-grid", "box=-1"], "box masses"),
     (["--rho", "2"], "--rho"),
+    (["--randomization-level", "1.5"], "--randomization-level"),
     (["--upper-body", "waving"], "invalid choice"),
 ])
 def test_bad_arguments(argv, message, capsys):
@@ -251,3 +252,24 @@ def test_height_commands_are_evaluated_as_trained(smoke_run, tmp_path):
     OmegaConf.save(cfg, old / "config.yaml")
     shutil.copy(smoke_run / "model_1.pt", old / "model_1.pt")
     assert env_config(resolve_source(old), opts, 0, "cpu")["commands"]["height_rate"] is None
+
+
+def test_randomization_level_holds_every_world(smoke_run):
+    """--randomization-level L: every world at level L of the per-world curriculum, frozen; default: full table."""
+    import lalo
+    from lalo.cli.eval import EvalOptions, env_config
+
+    run = resolve_source(smoke_run)
+    full = env_config(run, EvalOptions(num_envs=2, device="cpu"), 0, "cpu")["randomization"]["curriculum"]
+    assert full["enabled"] is False
+    cfg = env_config(run, EvalOptions(num_envs=3, device="cpu", randomization_level=0.4), 0, "cpu")
+    cur = cfg["randomization"]["curriculum"]
+    assert cur["enabled"] is True and cur["level_init"] == 0.4 and cur["level_step"] == 0.0
+    cfg["terminations"] = {**(cfg.get("terminations") or {}), "episode_length_s": 0.05}  # time-outs every 5 steps
+    env = lalo.make_env(cfg)
+    ended = 0
+    for _ in range(12):
+        _, _, dones, _ = env.step(torch.zeros(3, env.num_actions))
+        ended += int(dones.sum())
+    assert ended >= 3  # episodes ended, and no level moved
+    assert torch.allclose(env.randomizer.level, torch.full((3,), 0.4))

@@ -39,6 +39,7 @@ class EvalOptions:
     device: str = "auto"
     out: str | None = None
     randomization: bool = True
+    randomization_level: float = 1.0     # every world at this level of the per-world curriculum (1: full Table III)
     seeds: tuple[int, ...] = (0,)
     upper_body: str = "default"          # default pose | curriculum (frozen rho) | carry pose
     rho: float = 1.0                     # curriculum intensity when upper_body == "curriculum"
@@ -64,6 +65,8 @@ class EvalOptions:
         need(self.upper_body in UPPER_BODY, f"--upper-body must be one of {UPPER_BODY}, got {self.upper_body!r}")
         need(self.payload_upper_body in UPPER_BODY, f"--payload-upper-body must be one of {UPPER_BODY}")
         need(0.0 <= self.rho <= 1.0, f"--rho must lie in [0, 1], got {self.rho}")
+        need(math.isfinite(self.randomization_level) and 0.0 <= self.randomization_level <= 1.0,
+             f"--randomization-level must lie in [0, 1], got {self.randomization_level}")
         need(self.steady_after_s >= 0 and self.settle_s >= 0, "--steady-after and --settle must be >= 0")
         need(math.isfinite(self.height_bin) and self.height_bin > 0, f"--height-bin must be > 0, got {self.height_bin}")
         need(0 <= self.trace_env < self.num_envs, f"--trace-env must lie in [0, {self.num_envs}), got {self.trace_env}")
@@ -186,7 +189,7 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
     """The env config of ``source`` (its run config, else the defaults + the exported metadata) for evaluation."""
     from omegaconf import OmegaConf
 
-    from lalo.env.randomization import NOMINAL_CONFIG_PATH, at_full_table, load_config
+    from lalo.env.randomization import NOMINAL_CONFIG_PATH, at_level, load_config
 
     if source.config is not None:
         cfg = source.config
@@ -215,8 +218,8 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
             env_cfg["commands"] = {"height_rate": rate}
     if not opts.randomization:
         env_cfg["randomization"] = load_config(NOMINAL_CONFIG_PATH)
-    # evaluation always meets the full Table III: a training-time randomization curriculum (level < 1) is off
-    env_cfg["randomization"] = at_full_table(env_cfg.get("randomization") or None)
+    # evaluation meets the full Table III (a training-time curriculum's level < 1 is off), or a fixed level
+    env_cfg["randomization"] = at_level(env_cfg.get("randomization") or None, opts.randomization_level)
     env_cfg["sim"] = {**(env_cfg.get("sim") or {}), "num_worlds": int(opts.num_envs), "device": device}
     env_cfg["seed"] = int(seed)
     ub = upper_body or opts.upper_body
@@ -321,7 +324,8 @@ def evaluate_source(source: Source, opts: EvalOptions, seed: int, device: str) -
         "label": source.label if len(opts.seeds) == 1 else f"{source.label}@seed{seed}",
         "source": source.path, "kind": source.kind, "policy": source.policy_path, "run_dir": source.run_dir,
         "group": source.group, "seed": seed, "steps": res["steps"], "rollout_wall_s": res["wall_s"],
-        "env": {"offset": env.cfg.actions.offset, "randomization": opts.randomization, "upper_body": opts.upper_body,
+        "env": {"offset": env.cfg.actions.offset, "randomization": opts.randomization,
+                "randomization_level": float(env.randomizer.level.mean()), "upper_body": opts.upper_body,
                 "rho": float(env.upper_body.rho) if opts.upper_body == "curriculum" else None,
                 "num_envs": env.num_envs, "policy_dt": env.dt,
                 "episode_length_s": env.cfg.terminations.episode_length_s,
@@ -488,6 +492,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--device", default="auto", help="auto | cpu | cuda:N (default auto)")
     p.add_argument("--out", default=None, help="output directory (default outputs/eval/<date>_<time>)")
     p.add_argument("--no-randomization", action="store_true", help="nominal model (conf/randomization/none.yaml)")
+    p.add_argument("--randomization-level", type=float, default=1.0,
+                   help="hold every world at this level of the randomization curriculum (default 1: full Table III)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0], help="env seeds; each source runs once per seed")
     p.add_argument("--upper-body", choices=UPPER_BODY, default="default",
                    help="upper body: default pose, the training curriculum at a frozen --rho, or the carry pose")
@@ -513,7 +519,8 @@ def options_from_args(args: argparse.Namespace) -> EvalOptions:
     if args.payload_grid:
         base, box = parse_payload_grid(args.payload_grid)
     opts = EvalOptions(num_envs=args.num_envs, duration_s=args.duration, device=args.device, out=args.out,
-                       randomization=not args.no_randomization, seeds=tuple(args.seeds), upper_body=args.upper_body,
+                       randomization=not args.no_randomization, randomization_level=args.randomization_level,
+                       seeds=tuple(args.seeds), upper_body=args.upper_body,
                        rho=args.rho, payload_base=base, payload_box=box, payload_duration_s=args.payload_duration,
                        payload_upper_body=args.payload_upper_body, steady_after_s=args.steady_after,
                        settle_s=args.settle, height_bin=args.height_bin, trace_env=args.trace_env,

@@ -362,6 +362,18 @@ def at_full_table(d: Mapping[str, Any] | None = None) -> dict[str, Any]:
     return {**d, "curriculum": {**(d.get("curriculum") or {}), "enabled": False}}
 
 
+def at_level(d: Mapping[str, Any] | None, level: float) -> dict[str, Any]:
+    """The config with every world held at randomization level ``level`` (the per-world curriculum's blend
+    between nominal and the Table III draw, frozen: no level updates). ``level = 1`` is :func:`at_full_table`."""
+    if not (math.isfinite(level) and 0.0 <= level <= 1.0):
+        raise ValueError(f"randomization level must be in [0, 1], got {level}")
+    if level == 1.0:
+        return at_full_table(d)
+    d = load_config() if d is None else dict(_plain(d))
+    cur = {**(d.get("curriculum") or {}), "enabled": True, "level_init": float(level), "level_step": 0.0}
+    return {**d, "curriculum": cur}
+
+
 def _plain(d: Any) -> Any:
     try:  # OmegaConf DictConfig / ListConfig from Hydra
         from omegaconf import DictConfig, ListConfig, OmegaConf

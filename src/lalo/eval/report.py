@@ -386,7 +386,10 @@ def write_markdown(results: Mapping[str, Any], path: str | os.PathLike, figures:
     L: list[str] = ["# lalo-eval report", ""]
     L += [f"Protocol (paper §IV-B): **{pr['num_envs']} worlds × {fmt(pr['duration_s'])} s** "
           f"({pr['steps']} policy steps of {fmt(pr['policy_dt'])} s) per run on `{pr['device']}`, {pr['commands']}; "
-          f"domain randomization **{'on' if pr['randomization'] else 'off'}**; upper body: {pr['upper_body']}"
+          f"domain randomization **{'on' if pr['randomization'] else 'off'}**"
+          + (f" at level ℓ = {fmt(pr['randomization_level'])}" if pr.get("randomization_level", 1.0) != 1.0
+             and pr["randomization"] else "")
+          + f"; upper body: {pr['upper_body']}"
           + (f" (curriculum at ρ = {fmt(pr['rho'])})" if pr["upper_body"] == "curriculum" else "")
           + f"; seeds {list(pr['seeds'])}. Aggregates are mean ± sample std over the runs of a group "
           f"(grouped by {pr['group_by']}). Wall time {fmt(pr['wall_s'])} s. "
