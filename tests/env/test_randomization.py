@@ -552,3 +552,16 @@ def test_bad_curriculum_is_named(key, val):
         RandomizationConfig.from_dict({"curriculum": {key: val}})
     with pytest.raises(ValueError, match="randomization.curriculum"):
         RandomizationConfig.from_dict({"curriculum": {"levl_step": 0.1}})
+
+
+def test_set_levels_holds_worlds_unless_a_curriculum_is_live(sim, robot):
+    rz = make(sim, robot)  # the full table: curriculum off
+    rz.set_levels(torch.tensor([0.0, 1.0]).repeat(N // 2))
+    assert torch.equal(rz.level, torch.tensor([0.0, 1.0]).repeat(N // 2))
+    rz.set_levels(0.5)
+    assert bool((rz.level == 0.5).all())
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        rz.set_levels(1.5)
+    live = make(sim, robot, RandomizationConfig.from_yaml(LALO_YAML))  # level_step 0.25
+    with pytest.raises(ValueError, match="live"):
+        live.set_levels(0.5)

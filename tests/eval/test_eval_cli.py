@@ -37,7 +37,7 @@ def cli_result(smoke_run, tmp_path_factory):
     out = tmp_path_factory.mktemp("eval_out")
     main([str(smoke_run), str(smoke_run / "exported"), "--num-envs", "4", "--duration", "1", "--device", "cpu",
           "--out", str(out), "--steady-after", "0.3", "--payload-grid", "base=0,5", "box=0,2",
-          "--payload-duration", "0.3"])
+          "--payload-duration", "0.3", "--level-sweep", "0", "1", "--level-sweep-duration", "0.3"])
     return out, json.loads((out / "eval.json").read_text())
 
 
@@ -95,6 +95,19 @@ def test_fall_factors_cover_every_world_second(cli_result):
             assert len(f["edges"]) == len(f["world_s"]) + 1 == 5
     g = res["groups"]["lalo"]["fall_factors"]
     assert sum(next(f for f in g if f["name"] == "ground_friction")["world_s"]) == pytest.approx(8.0)  # 2 runs pooled
+
+
+def test_level_sweep_per_level(cli_result):
+    out, res = cli_result
+    for run in res["runs"]:
+        ls = run["level_sweep"]
+        assert ls["levels"] == [0.0, 1.0] and ls["envs_per_level"] == [2, 2] and len(ls["cells"]) == 2
+        assert all(0.0 <= v <= 1.0 for v in ls["survival_rate"])
+        assert all(v is not None and v >= 0 for v in ls["lin_vel_error"])
+    g = res["groups"]["lalo"]["level_sweep"]
+    assert g["levels"] == [0.0, 1.0] and len(g["survival_rate"]["mean"]) == 2 and g["survival_rate"]["n"] == [2, 2]
+    assert "## Robustness to the randomization level" in (out / "report.md").read_text()
+    assert Path(res["files"]["figures"]["level_sweep"]).read_bytes()[:8] == PNG
 
 
 def test_payload_grid_shape(cli_result):
@@ -214,6 +227,8 @@ def test_missing_and_corrupt_inputs(smoke_run, tmp_path, capsys):
     (["--payload-grid", "box=-1"], "box masses"),
     (["--rho", "2"], "--rho"),
     (["--randomization-level", "1.5"], "--randomization-level"),
+    (["--level-sweep", "0", "2"], "--level-sweep"),
+    (["--level-sweep", "0", "1", "--no-randomization"], "needs randomization"),
     (["--upper-body", "waving"], "invalid choice"),
 ])
 def test_bad_arguments(argv, message, capsys):
@@ -273,3 +288,26 @@ def test_randomization_level_holds_every_world(smoke_run):
         ended += int(dones.sum())
     assert ended >= 3  # episodes ended, and no level moved
     assert torch.allclose(env.randomizer.level, torch.full((3,), 0.4))
+
+
+def test_level_sweep_draws_each_world_at_its_level(smoke_run):
+    """Level-0 worlds get the nominal reset rows (PD factors 1, the shortest latency), level-1 worlds the table."""
+    import lalo
+    from lalo.cli.eval import env_config
+    from lalo.eval.metrics import level_sweep
+
+    class Still:
+        def __call__(self, history):
+            return torch.zeros(history.shape[0], env.num_actions)
+
+        def estimate(self, history):
+            return torch.zeros(history.shape[0], 4)
+
+    env = lalo.make_env(env_config(resolve_source(smoke_run), EvalOptions(num_envs=6, device="cpu"), 0, "cpu"))
+    res = level_sweep(env, Still(), [0.0, 1.0], 0.05)
+    rz = env.randomizer
+    lvl0, lvl1 = torch.arange(6) % 2 == 0, torch.arange(6) % 2 == 1
+    assert torch.equal(rz.level, lvl1.float())
+    assert bool((rz.kp_factor[lvl0] == 1.0).all()) and bool((rz.kp_factor[lvl1] != 1.0).any())
+    assert int(rz.action_delay[lvl0].max()) == int(rz.action_delay[lvl0].min()) < int(rz.action_delay[lvl1].max())
+    assert res["envs_per_level"] == [3, 3] and len(res["survival_rate"]) == 2

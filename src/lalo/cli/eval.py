@@ -47,6 +47,8 @@ class EvalOptions:
     payload_box: tuple[float, ...] | None = None    # carried box mass (kg) grid, split over both hands
     payload_duration_s: float | None = None         # default: duration_s
     payload_upper_body: str = "carry"
+    level_sweep: tuple[float, ...] | None = None    # randomization levels, worlds dealt round-robin
+    level_sweep_duration_s: float | None = None     # default: duration_s
     steady_after_s: float = 2.0
     settle_s: float = 0.1
     height_bin: float = 0.05
@@ -74,6 +76,15 @@ class EvalOptions:
         if self.payload_duration_s is not None:
             need(math.isfinite(self.payload_duration_s) and self.payload_duration_s > 0,
                  "--payload-duration must be > 0 s")
+        if self.level_sweep is not None:
+            need(self.randomization, "--level-sweep needs randomization (drop --no-randomization)")
+            need(len(self.level_sweep) >= 1 and all(math.isfinite(v) and 0.0 <= v <= 1.0 for v in self.level_sweep),
+                 f"--level-sweep levels must lie in [0, 1], got {list(self.level_sweep)}")
+            need(self.num_envs >= len(self.level_sweep),
+                 f"--level-sweep has {len(self.level_sweep)} levels but --num-envs is {self.num_envs}")
+        if self.level_sweep_duration_s is not None:
+            need(math.isfinite(self.level_sweep_duration_s) and self.level_sweep_duration_s > 0,
+                 "--level-sweep-duration must be > 0 s")
         if self.payload:
             cells = len(self.payload_base) * len(self.payload_box)  # type: ignore[arg-type]
             need(self.num_envs >= cells, f"--payload-grid has {cells} cells but --num-envs is {self.num_envs}")
@@ -307,7 +318,7 @@ def evaluate_source(source: Source, opts: EvalOptions, seed: int, device: str) -
     """Run the protocol (and the payload sweep, if any) for one source and one seed."""
     import torch
 
-    from lalo.eval.metrics import metric_config_for_env, payload_sweep, rollout
+    from lalo.eval.metrics import level_sweep, metric_config_for_env, payload_sweep, rollout
 
     t0 = time.time()
     torch.manual_seed(seed)
@@ -334,6 +345,11 @@ def evaluate_source(source: Source, opts: EvalOptions, seed: int, device: str) -
         "fall_factors": g["fall_factors"],
         "joint_names": list(env.robot.joint_names[:env.num_actions]),
     }
+    if opts.level_sweep:
+        lcfg = metric_config_for_env(env, trace_steps=0, trace_env=None, height_bin=opts.height_bin,
+                                     settle_s=opts.settle_s, steady_after_s=opts.steady_after_s)
+        run["level_sweep"] = level_sweep(env, policy, opts.level_sweep, opts.level_sweep_duration_s or opts.duration_s,
+                                         cfg=lcfg, progress=_progress(f"{source.label} s{seed} levels"))
     if opts.payload:
         base = list(opts.payload_base or (0.0,))
         box = list(opts.payload_box or (0.0,))
@@ -399,6 +415,13 @@ def aggregate_group(rs: Sequence[dict[str, Any]]) -> dict[str, Any]:
                                 for j in range(len(c0))]}
     g["actions"] = acts
     g["fall_factors"] = pool_fall_factors([r.get("fall_factors", []) for r in rs])
+    if all("level_sweep" in r for r in rs):
+        from lalo.eval.metrics import LEVEL_SWEEP_KEYS
+
+        l0 = rs[0]["level_sweep"]
+        g["level_sweep"] = {"levels": l0["levels"], **{
+            k: {stat: v[0] for stat, v in aggregate_grids([[r["level_sweep"][k]] for r in rs]).items()}
+            for k in LEVEL_SWEEP_KEYS}}
     if all("payload" in r for r in rs):
         p0 = rs[0]["payload"]
         g["payload"] = {"base": p0["base"], "box": p0["box"], "upper_body": p0["upper_body"],
@@ -502,6 +525,9 @@ def make_parser() -> argparse.ArgumentParser:
                    help="payload sweep: base=extra base masses (kg) box=carried box masses (kg, half on each hand)")
     p.add_argument("--payload-duration", type=float, default=None,
                    help="seconds per payload sweep (default --duration)")
+    p.add_argument("--level-sweep", type=float, nargs="+", metavar="L",
+                   help="robustness curve: worlds dealt round-robin to these randomization levels (0..1)")
+    p.add_argument("--level-sweep-duration", type=float, default=None, help="seconds per level sweep (default --duration)")
     p.add_argument("--payload-upper-body", choices=UPPER_BODY, default="carry", help="upper body in the payload sweep")
     p.add_argument("--steady-after", type=float, default=2.0, help="walking counts as steady this long into an episode")
     p.add_argument("--settle", type=float, default=0.1, help="seconds after a reset ignored by the contact metrics")
@@ -522,7 +548,9 @@ def options_from_args(args: argparse.Namespace) -> EvalOptions:
                        randomization=not args.no_randomization, randomization_level=args.randomization_level,
                        seeds=tuple(args.seeds), upper_body=args.upper_body,
                        rho=args.rho, payload_base=base, payload_box=box, payload_duration_s=args.payload_duration,
-                       payload_upper_body=args.payload_upper_body, steady_after_s=args.steady_after,
+                       payload_upper_body=args.payload_upper_body,
+                       level_sweep=tuple(args.level_sweep) if args.level_sweep else None,
+                       level_sweep_duration_s=args.level_sweep_duration, steady_after_s=args.steady_after,
                        settle_s=args.settle, height_bin=args.height_bin, trace_env=args.trace_env,
                        group_by=args.group_by, plots=not args.no_plots)
     opts.validate()

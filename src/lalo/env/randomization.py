@@ -825,6 +825,18 @@ class Randomizer:
         step = torch.where(up, cur.level_step, torch.where(fell, -cur.level_step, 0.0))
         self.level.copy_((self.level + step).clamp(0.0, 1.0))
 
+    def set_levels(self, levels: Tensor | float) -> None:
+        """Hold world i at level ``levels[i]`` (or all at one level) from the next reset draw on. Refused while a
+        live curriculum would move them (``curriculum.enabled`` with ``level_step > 0``)."""
+        cur = self.cfg.curriculum
+        if cur.enabled and cur.level_step > 0:
+            raise ValueError("set_levels: the randomization curriculum is live (level_step > 0) and would move the "
+                             "levels; build the env with randomization.at_level(cfg, L) or curriculum.enabled=false")
+        lv = torch.as_tensor(levels, dtype=self.level.dtype, device=self.device).expand(self.num_worlds)
+        if not bool(((lv >= 0) & (lv <= 1)).all()):  # setup-time check
+            raise ValueError("randomization levels must lie in [0, 1]")
+        self.level.copy_(lv)
+
     def state_dict(self) -> dict:
         return {"level": float(self.level.mean()), "levels": self.level.detach().cpu().clone()}
 

@@ -37,6 +37,7 @@ __all__ = [
     "StepSample",
     "aggregate",
     "height_bin_edges",
+    "level_sweep",
     "metric_config_for_env",
     "payload_sweep",
     "rollout",
@@ -633,6 +634,39 @@ def payload_sweep(env: Any, policy: Callable[[torch.Tensor], torch.Tensor], base
             "lin_vel_error": grid("lin_vel_error"), "falls": grid("falls"),
             "numerical_failures": res["numerical_failures"], "wall_s": res["wall_s"],
             "cells": [{"base": base[i // nx], "box": box[i % nx], **c["metrics"]} for i, c in enumerate(cells)]}
+
+
+LEVEL_SWEEP_KEYS = ("survival_rate", "falls_per_env", "lin_vel_error", "yaw_rate_error", "height_error",
+                    "est_mse_vx", "est_mse_vy", "falls_after_push")
+
+
+def level_sweep(env: Any, policy: Callable[[torch.Tensor], torch.Tensor], levels: Sequence[float],
+                duration_s: float, *, cfg: MetricConfig | None = None,
+                progress: Callable[[int, int, float], None] | None = None) -> dict[str, Any]:
+    """Robustness to the randomization strength in one rollout: the worlds are dealt round-robin to ``levels``
+    (ℓ of the per-world curriculum: 0 nominal reset and push rows, 1 the full Table III; the ``startup`` rows
+    are always full), held there (``Randomizer.set_levels``), and the env is reset.
+
+    Returns ``{"levels": [...], "envs_per_level": [...], <key>: [...] for LEVEL_SWEEP_KEYS,
+    "cells": [per-level metrics]}``.
+    """
+    lv = [float(v) for v in levels]
+    if not lv:
+        raise ValueError("level sweep needs at least one level")
+    if any(not (math.isfinite(v) and 0.0 <= v <= 1.0) for v in lv):
+        raise ValueError(f"randomization levels must lie in [0, 1], got {lv}")
+    G, N = len(lv), env.num_envs
+    if N < G:
+        raise ValueError(f"level sweep has {G} levels but only {N} worlds: use --num-envs >= {G}")
+    cell = torch.arange(N, device=env.device) % G
+    env.randomizer.set_levels(torch.tensor(lv, device=env.device)[cell])
+    env.reset()
+    res = rollout(env, policy, duration_s, cfg=cfg, groups=cell, num_groups=G, progress=progress)
+    cells = res["groups"]
+    return {"levels": lv, "duration_s": duration_s, "envs_per_level": [c["envs"] for c in cells],
+            **{k: [c["metrics"][k] for c in cells] for k in LEVEL_SWEEP_KEYS},
+            "numerical_failures": res["numerical_failures"], "wall_s": res["wall_s"],
+            "cells": [{"level": lv[i], **c["metrics"]} for i, c in enumerate(cells)]}
 
 
 def aggregate(runs: Iterable[Mapping[str, Any]], keys: Sequence[str] | None = None) -> dict[str, dict[str, Any]]:

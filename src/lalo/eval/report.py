@@ -342,6 +342,48 @@ def plot_fall_factors(groups: Mapping[str, Sequence[Mapping[str, Any]]], path: s
     return str(path)
 
 
+def plot_level_sweep(groups: Mapping[str, Mapping[str, Any]], path: str | os.PathLike) -> str:
+    """Survival, lin-vel error and estimator MSE v_x against the randomization level ℓ, one line per group
+    (mean ± std over its runs)."""
+    plt = _plt()
+    panels = (("survival_rate", "survival rate"), ("lin_vel_error", "lin-vel error (m/s)"),
+              ("est_mse_vx", "estimator MSE v_x ((m/s)²)"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.4), squeeze=False)
+    for ax, (key, label) in zip(axes[0], panels):
+        for n, g in groups.items():
+            x, d = g["levels"], g[key]
+            m = [float("nan") if v is None else v for v in d["mean"]]
+            e = [0.0 if v is None else v for v in d["std"]]
+            ax.errorbar(x, m, yerr=e, marker="o", capsize=3, label=n)
+        ax.set_xlabel("randomization level ℓ (1 = full Table III)")
+        ax.set_title(label, fontsize=10)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylim(0.0, 1.02)
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return str(path)
+
+
+def level_sweep_lines(groups: Mapping[str, Mapping[str, Any]]) -> list[str]:
+    """Markdown: per group, one row per level with survival, lin-vel error and estimator MSE (mean ± std)."""
+    L: list[str] = []
+    for n, g in groups.items():
+        ls = g.get("level_sweep")
+        if not ls:
+            continue
+        runs = len(g["runs"])
+        L += [f"**{n}**", "", "| ℓ | survival | falls / world | lin-vel error (m/s) | height error (m) | "
+              "est. MSE v_x | est. MSE v_y |", "|---|---|---|---|---|---|---|"]
+        for i, lv in enumerate(ls["levels"]):
+            cell = lambda k: fmt_agg({s: ls[k][s][i] for s in ("mean", "std", "n")}, runs)  # noqa: E731
+            L.append(f"| {fmt(lv)} | {cell('survival_rate')} | {cell('falls_per_env')} | {cell('lin_vel_error')} | "
+                     f"{cell('height_error')} | {cell('est_mse_vx')} | {cell('est_mse_vy')} |")
+        L.append("")
+    return L
+
+
 def fall_factor_lines(groups: Mapping[str, Mapping[str, Any]]) -> list[str]:
     """Markdown: per group, falls per world-minute in each factor bin, and the worst / best bin ratio."""
     L: list[str] = []
@@ -440,6 +482,15 @@ def write_markdown(results: Mapping[str, Any], path: str | os.PathLike, figures:
             L.append(f"| {name} | {fmt(a['mean'][j], a['std'][j])} | {fmt(q.get('q05', [None] * len(jn))[j])} | "
                      f"{fmt(q.get('q50', [None] * len(jn))[j])} | {fmt(q.get('q95', [None] * len(jn))[j])} |")
         L.append("")
+    # robustness to the randomization level
+    lsl = level_sweep_lines(groups)
+    if lsl:
+        r0 = next(r for r in runs if "level_sweep" in r)
+        L += ["## Robustness to the randomization level", "",
+              f"The worlds dealt round-robin to the levels ({fmt(r0['level_sweep']['duration_s'])} s per run, "
+              f"{min(r0['level_sweep']['envs_per_level'])}+ worlds per level). ℓ blends the reset and push rows of "
+              "Table III from nominal (0) to the full table (1); the startup rows (friction, masses) are always full.",
+              "", *lsl]
     # fall attribution
     ff = fall_factor_lines(groups)
     if ff:
@@ -551,6 +602,9 @@ def write_report(results: dict[str, Any], out_dir: str | os.PathLike, plots: boo
         figures["actions"] = plot_action_distributions(acts, results["runs"][0]["joint_names"], out / "actions.png")
         if results.get("training_curves"):
             figures["training_curves"] = plot_training_curves(results["training_curves"], out / "training_curves.png")
+        lsg = {n: g["level_sweep"] for n, g in groups.items() if g.get("level_sweep")}
+        if lsg:
+            figures["level_sweep"] = plot_level_sweep(lsg, out / "level_sweep.png")
         ff = {n: g["fall_factors"] for n, g in groups.items() if g.get("fall_factors")}
         if ff:
             figures["fall_factors"] = plot_fall_factors(ff, out / "fall_factors.png")
