@@ -519,7 +519,7 @@ def test_each_world_draws_at_its_own_level(sim, robot):
     assert bool((rz.push_lin_vel[nominal] == 0.0).all()) and bool((rz.push_lin_vel[full].abs() > 0).any())
 
 
-def test_level_moves_per_world_on_episode_outcomes(sim, robot):
+def test_level_moves_per_world_on_episode_outcomes(sim, robot, caplog):
     rz = make(sim, robot, RandomizationConfig.from_yaml(LALO_YAML))  # level_step 0.25, success_ratio 0.7
     t, f = torch.ones(N, dtype=torch.bool), torch.zeros(N, dtype=torch.bool)
     world = torch.arange(N)
@@ -539,7 +539,9 @@ def test_level_moves_per_world_on_episode_outcomes(sim, robot):
     other.load_state_dict(state)
     assert torch.equal(other.level, rz.level)
     other.load_state_dict({"level": 0.35})  # a checkpoint from before the per-world levels
-    assert bool((other.level == 0.35).all())
+    assert bool((other.level == 0.35).all()) and "one global level" in caplog.text
+    other.load_state_dict({"level": 0.5, "levels": torch.full((N + 1,), 0.5)})  # another world count
+    assert bool((other.level == 0.5).all()) and f"{N + 1} worlds' levels, this env has {N}" in caplog.text
     fixed = make(sim, robot)  # curriculum off: always the full table, nothing moves it
     fixed.update_level(torch.zeros(N), f, t)
     fixed.load_state_dict({"level": 0.2})

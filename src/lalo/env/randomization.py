@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
+import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -61,6 +62,8 @@ import mujoco
 import numpy as np
 import torch
 from torch import Tensor
+
+log = logging.getLogger(__name__)
 
 __all__ = [
     "DEFAULT_CONFIG_PATH",
@@ -849,6 +852,10 @@ class Randomizer:
         if torch.is_tensor(levels) and levels.shape == self.level.shape:
             self.level.copy_(levels.to(self.level))
         else:
+            why = (f"it holds {levels.shape[0]} worlds' levels, this env has {self.num_worlds}" if torch.is_tensor(levels)
+                   else "it holds one global level")
+            log.warning("randomization curriculum: %s, so every world starts at the saved mean level %.3f",
+                        why, float(state["level"]))
             self.level.fill_(float(state["level"]))
 
     _PARAM_GROUPS = {
