@@ -107,6 +107,8 @@ def test_level_sweep_per_level(cli_result):
     g = res["groups"]["lalo"]["level_sweep"]
     assert g["levels"] == [0.0, 1.0] and len(g["survival_rate"]["mean"]) == 2 and g["survival_rate"]["n"] == [2, 2]
     assert "## Robustness to the randomization level" in (out / "report.md").read_text()
+    # the payload sweep after it runs at the protocol's level again, not at the sweep's
+    assert all(run["payload"]["randomization_level"] == 1.0 for run in res["runs"])
     assert Path(res["files"]["figures"]["level_sweep"]).read_bytes()[:8] == PNG
 
 

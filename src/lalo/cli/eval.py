@@ -345,11 +345,14 @@ def evaluate_source(source: Source, opts: EvalOptions, seed: int, device: str) -
         "fall_factors": g["fall_factors"],
         "joint_names": list(env.robot.joint_names[:env.num_actions]),
     }
-    if opts.level_sweep:
-        lcfg = metric_config_for_env(env, trace_steps=0, trace_env=None, height_bin=opts.height_bin,
+    def sweep_cfg(env: Any) -> Any:  # the sweeps' metrics: no trace
+        return metric_config_for_env(env, trace_steps=0, trace_env=None, height_bin=opts.height_bin,
                                      settle_s=opts.settle_s, steady_after_s=opts.steady_after_s)
+
+    if opts.level_sweep:
         run["level_sweep"] = level_sweep(env, policy, opts.level_sweep, opts.level_sweep_duration_s or opts.duration_s,
-                                         cfg=lcfg, progress=_progress(f"{source.label} s{seed} levels"))
+                                         cfg=sweep_cfg(env), progress=_progress(f"{source.label} s{seed} levels"))
+        env.randomizer.set_levels(opts.randomization_level)  # the payload sweep below runs at the protocol's level
     if opts.payload:
         base = list(opts.payload_base or (0.0,))
         box = list(opts.payload_box or (0.0,))
@@ -359,11 +362,10 @@ def evaluate_source(source: Source, opts: EvalOptions, seed: int, device: str) -
         else:
             set_upper_body(env, opts.payload_upper_body)
         dur = opts.payload_duration_s or opts.duration_s
-        pcfg = metric_config_for_env(env, trace_steps=0, trace_env=None, height_bin=opts.height_bin,
-                                     settle_s=opts.settle_s, steady_after_s=opts.steady_after_s)
-        run["payload"] = payload_sweep(env, policy, base, box, dur, cfg=pcfg,
+        run["payload"] = payload_sweep(env, policy, base, box, dur, cfg=sweep_cfg(env),
                                        progress=_progress(f"{source.label} s{seed} payload"))
         run["payload"]["upper_body"] = opts.payload_upper_body
+        run["payload"]["randomization_level"] = float(env.randomizer.level.mean())
     run["wall_s"] = time.time() - t0
     del env, policy
     if device.startswith("cuda"):

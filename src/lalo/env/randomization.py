@@ -919,6 +919,7 @@ class Randomizer:
         """Names of the :meth:`privileged` columns."""
         self._p_center = torch.tensor([i[1] for i in items], device=self.device)
         self._p_scale = torch.tensor([i[2] for i in items], device=self.device)
+        self._factor_index = [(torch.tensor(self._factor_cols(f[0]), device=self.device), f[3]) for f in self._FACTORS]
 
     @property
     def privileged_dim(self) -> int:
@@ -967,9 +968,6 @@ class Randomizer:
         """[N, F] each world's current randomization draws condensed to :meth:`factor_spec`'s columns
         (physical units), for attributing falls to table rows. No host sync."""
         raw = self.privileged_raw()
-        if not hasattr(self, "_factor_index"):
-            self._factor_index = [(torch.tensor(self._factor_cols(f[0]), device=self.device), f[3])
-                                  for f in self._FACTORS]
         return torch.stack([raw.index_select(1, i).sum(1) if how == "sum" else raw.index_select(1, i).mean(1)
                             for i, how in self._factor_index], dim=1)
 

@@ -298,8 +298,9 @@ class MetricAccumulator:
         vals = [c[:, :2].norm(dim=1), c[:, 2].abs(), c[:, 3]]
         F = len(self.cfg.factors)
         if s.factors is not None:
-            if s.factors.shape[1] != F - 3:
-                raise ValueError(f"StepSample.factors has {s.factors.shape[1]} columns, MetricConfig.factors names {F - 3}")
+            nc = len(COMMAND_FACTORS)
+            if s.factors.shape[1] != F - nc:
+                raise ValueError(f"StepSample.factors has {s.factors.shape[1]} columns, MetricConfig.factors names {F - nc}")
             vals += list(s.factors.float().unbind(1))
         v = torch.stack(vals, dim=1).float()  # [N, F'] (F' = 3 without randomization factors)
         Fv, FB = v.shape[1], self.cfg.factor_bins
@@ -572,7 +573,7 @@ def rollout(env: Any, policy: Callable[[torch.Tensor], torch.Tensor], duration_s
             standing = env.commands.standing.clone()
             episode_step = env.episode_length_buf.clone()
             recent_push = env.randomizer.pushed_within(cfg.push_window)
-            factors = env.randomizer.factors() if len(cfg.factors) > 3 else None
+            factors = env.randomizer.factors() if len(cfg.factors) > len(COMMAND_FACTORS) else None
             actions = policy(history)
             obs, _, dones, extras = env.step(actions)
             acc.update(sample_from_env(env, obs, est, est_target, actions, dones, extras["time_outs"], mode, standing,
@@ -653,13 +654,11 @@ def level_sweep(env: Any, policy: Callable[[torch.Tensor], torch.Tensor], levels
     lv = [float(v) for v in levels]
     if not lv:
         raise ValueError("level sweep needs at least one level")
-    if any(not (math.isfinite(v) and 0.0 <= v <= 1.0) for v in lv):
-        raise ValueError(f"randomization levels must lie in [0, 1], got {lv}")
     G, N = len(lv), env.num_envs
     if N < G:
         raise ValueError(f"level sweep has {G} levels but only {N} worlds: use --num-envs >= {G}")
     cell = torch.arange(N, device=env.device) % G
-    env.randomizer.set_levels(torch.tensor(lv, device=env.device)[cell])
+    env.randomizer.set_levels(torch.tensor(lv, device=env.device)[cell])  # checks the range
     env.reset()
     res = rollout(env, policy, duration_s, cfg=cfg, groups=cell, num_groups=G, progress=progress)
     cells = res["groups"]
