@@ -61,6 +61,8 @@ def test_tracking_survival_estimator_actions_by_hand():
     assert m["height_error_squat"] == pytest.approx(0.05)
     assert m["height_error_stand"] == pytest.approx(0.0, abs=1e-7)
     assert m["lin_vel_error"] == pytest.approx((math.sqrt(0.02) + 0.0 + 0.5) / 3)
+    assert m["lin_vel_error_x"] == pytest.approx((0.1 + 0.0 + 0.3) / 3)
+    assert m["lin_vel_error_y"] == pytest.approx((0.1 + 0.0 + 0.4) / 3)
     assert m["yaw_rate_error"] == pytest.approx((0.2 + 0.1 + 0.1) / 3)
     # env 1 fell at its first step (then reset, continues); env 2's time-out is survival
     assert m["survival_rate"] == pytest.approx(2 / 3)

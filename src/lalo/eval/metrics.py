@@ -53,6 +53,8 @@ METRICS: dict[str, tuple[str, str]] = {
     "height_error_stand": ("m", "height_error over the world-steps in stand mode"),
     "height_error_squat": ("m", "height_error over the world-steps in squat mode"),
     "lin_vel_error": ("m/s", "mean ||v_xy - c_xy|| (base-frame planar velocity vs command) over all world-steps"),
+    "lin_vel_error_x": ("m/s", "mean |v_x - c_vx|: the forward part of lin_vel_error"),
+    "lin_vel_error_y": ("m/s", "mean |v_y - c_vy|: the lateral part (a policy that never side-steps scores ~E|c_vy|)"),
     "yaw_rate_error": ("rad/s", "mean |w_z - c_wz| (base-frame yaw rate vs command) over all world-steps"),
     "survival_rate": ("-", "fraction of worlds with no fall termination during the evaluation (time-outs survive)"),
     "falls": ("-", "fall terminations (all episodes, a fallen world is reset and continues)"),
@@ -200,6 +202,7 @@ class MetricAccumulator:
         self._B = B
         # tracking
         self.n_track, self.h_err, self.v_err, self.w_err = z(G), z(G), z(G), z(G)
+        self.vxy_err = z(G, 2)  # per-axis |v - c| (x, y)
         self.mode_err, self.mode_n = z(G, len(MODES)), z(G, len(MODES))
         self.bin_err, self.bin_n = z(G, B), z(G, B)
         # survival
@@ -254,23 +257,24 @@ class MetricAccumulator:
     # ------------------------------------------------------------------ update
     def update(self, s: StepSample) -> None:
         """Accumulate one policy step (no host sync)."""
-        self._tracking(s)
-        self._survival(s)
+        mode = s.mode.long().clamp(0, len(MODES) - 1)
+        self._tracking(s, mode)
+        self._survival(s, mode)
         self._estimator(s)
         self._contacts(s)
         self._actions(s)
         self._trace(s)
         self.steps += 1
 
-    def _tracking(self, s: StepSample) -> None:
+    def _tracking(self, s: StepSample, m: torch.Tensor) -> None:
         herr = (s.height - s.command[:, 3]).abs()
-        verr = (s.lin_vel[:, :2] - s.command[:, :2]).norm(dim=1)
+        vxy = s.lin_vel[:, :2] - s.command[:, :2]
         werr = (s.yaw_rate - s.command[:, 2]).abs()
         self._gadd(self.n_track, torch.ones_like(herr))
         self._gadd(self.h_err, herr)
-        self._gadd(self.v_err, verr)
+        self._gadd(self.v_err, vxy.norm(dim=1))
+        self._gadd(self.vxy_err, vxy.abs())
         self._gadd(self.w_err, werr)
-        m = s.mode.long().clamp(0, len(MODES) - 1)
         idx = self.groups * len(MODES) + m
         self.mode_err.view(-1).index_add_(0, idx, herr.double())
         self.mode_n.view(-1).index_add_(0, idx, torch.ones_like(herr, dtype=torch.float64))
@@ -279,12 +283,11 @@ class MetricAccumulator:
         self.bin_err.view(-1).index_add_(0, idx, herr.double())
         self.bin_n.view(-1).index_add_(0, idx, torch.ones_like(herr, dtype=torch.float64))
 
-    def _survival(self, s: StepSample) -> None:
+    def _survival(self, s: StepSample, m: torch.Tensor) -> None:
         self.first_len += self.in_first.long()
         self.fell_any |= s.fell
         self.in_first &= ~s.done
         self._gadd(self.falls, s.fell.double())
-        m = s.mode.long().clamp(0, len(MODES) - 1)
         self.mode_falls.view(-1).index_add_(0, self.groups * len(MODES) + m, s.fell.double())
         if s.recent_push is not None:
             self._gadd(self.push_falls, (s.fell & s.recent_push).double())
@@ -413,6 +416,8 @@ class MetricAccumulator:
                 m[f"height_error_{mode}"] = ratio(c["mode_err"][g, i], c["mode_n"][g, i])
             m.update({
                 "lin_vel_error": ratio(c["v_err"][g], n_track),
+                "lin_vel_error_x": ratio(c["vxy_err"][g, 0], n_track),
+                "lin_vel_error_y": ratio(c["vxy_err"][g, 1], n_track),
                 "yaw_rate_error": ratio(c["w_err"][g], n_track),
                 "survival_rate": ratio(survived[g], nenv[g]),
                 "falls": float(c["falls"][g]),
