@@ -7,6 +7,7 @@
 #       (SKIP_TESTS=1: neither; SKIP_BENCH=1: tests only; GRAPH_UPDATE=true|false|auto)
 #   bash experiments/gpu_bg.sh poll <seconds>       wait, then copy the newest checkpoint, log tail and events to $OUT
 #   bash experiments/gpu_bg.sh finish <eval_s>      stop training, export, lalo-eval (2000 envs x 20 s) -> $OUT
+#       (EVAL_ARGS="--level-sweep 0 0.5 1 --payload-grid base=0,10 box=0,5": more lalo-eval options)
 # The next poll must come within the machine's idle release (30 s) of the last one.
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -64,7 +65,7 @@ finish)
   [ -n "$last" ] && timeout 120 python3 -m lalo.cli.export "$last" 2>&1 | grep -E "^(torchscript|metadata|lalo-export)"
   (cd "$RUN" && tar czf "$OUT/run.tgz" config.yaml launch.json events.out.tfevents.* exported_model_* profile.txt 2>/dev/null) || true
   if [ "$EVAL_S" -gt 0 ]; then
-    timeout "$EVAL_S" python3 -m lalo.cli.eval "$RUN" --num-envs 2000 --duration 20 --device cuda:0 --out /root/eval 2>&1 \
+    timeout "$EVAL_S" python3 -m lalo.cli.eval "$RUN" --num-envs 2000 --duration 20 --device cuda:0 --out /root/eval ${EVAL_ARGS:-} 2>&1 \
       | grep -v "^Module" | tail -30
     tar czf "$OUT/eval.tgz" -C /root eval
   fi ;;
