@@ -139,7 +139,11 @@ def test_cuda_graph_replay_equals_an_eager_step():
         t.copy_(saved)
     g.graph.replay()
     torch.cuda.synchronize()
+    # Not bitwise: cuBLAS may pick other kernels inside the graph, and Adam turns a float32 rounding difference
+    # in a near-zero gradient into up to a few % of one step of size lr (H100, 2026-12-14: 1.2e-5 at lr 1e-3).
+    atol = max(1e-6, 0.05 * float(r.alg.learning_rate))
     for (t, saved), e in zip(state, eager):
-        assert torch.allclose(t, e, rtol=1e-4, atol=1e-6), float((t - e).abs().max())
+        assert torch.allclose(t, e, rtol=1e-4, atol=atol), float((t - e).abs().max())
+        assert float((t - e).abs().mean()) <= 0.01 * atol, "differs beyond rounding on average"
     r.learn(2)  # replays keep training finite
     assert all(bool(torch.isfinite(p).all()) for p in r.alg.actor.parameters())
