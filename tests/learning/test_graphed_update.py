@@ -139,11 +139,14 @@ def test_cuda_graph_replay_equals_an_eager_step():
         t.copy_(saved)
     g.graph.replay()
     torch.cuda.synchronize()
-    # Not bitwise: cuBLAS may pick other kernels inside the graph, and Adam turns a float32 rounding difference
-    # in a near-zero gradient into up to a few % of one step of size lr (H100, 2026-12-14: 1.2e-5 at lr 1e-3).
-    atol = max(1e-6, 0.05 * float(r.alg.learning_rate))
-    for (t, saved), e in zip(state, eager):
-        assert torch.allclose(t, e, rtol=1e-4, atol=atol), float((t - e).abs().max())
-        assert float((t - e).abs().mean()) <= 0.01 * atol, "differs beyond rounding on average"
+    # Not bitwise: cuBLAS may pick other kernels inside the graph and GPU reductions are unordered. So each
+    # tensor's replay must match the eager result to 2 % of what the eager step changed, plus float32 rounding
+    # (H100, 2026-12-14: 1.2e-5 at most in a weight after lr 1e-3; ~15 ulp in the std of a near-1 parameter).
+    # A wrong step (a stale mini-batch, a missed buffer) moves the Adam moments by about the step itself.
+    eps = torch.finfo(torch.float32).eps
+    for i, ((t, saved), e) in enumerate(zip(state, eager)):
+        diff, step = float((t - e).double().norm()), float((e - saved).double().norm())
+        tol = 0.02 * step + 16 * eps * float(saved.double().norm()) + 1e-7
+        assert diff <= tol, f"tensor {i} {tuple(t.shape)}: replay - eager {diff:.3g} > {tol:.3g} (eager step {step:.3g})"
     r.learn(2)  # replays keep training finite
     assert all(bool(torch.isfinite(p).all()) for p in r.alg.actor.parameters())
