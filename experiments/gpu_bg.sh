@@ -14,12 +14,12 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 RUN=/root/run_lalo; LOG=/root/train.log
 cmd=${1:?start|poll|finish}; shift
 newest() { ls -v "$RUN"/model_*.pt 2>/dev/null | tail -1; }
-progress() { grep -E "Learning iteration|Mean reward|Mean episode length|lin_vel_error|Curriculum/|Iteration time|Total timesteps|Error|error" "$LOG" 2>/dev/null | tail -${1:-8}; }
+progress() { grep -E "collapse_guard|Learning iteration|Mean reward|Mean episode length|lin_vel_error|Curriculum/|Iteration time|Total timesteps|Error|error" "$LOG" 2>/dev/null | tail -${1:-8}; }
 bring_back() {
   local last; last=$(newest)
   [ -n "$last" ] && cp "$last" "$OUT/"
   tail -c 20000 "$LOG" | grep -v "^Module" > "$OUT/train_tail.log"
-  (cd "$RUN" 2>/dev/null && tar czf "$OUT/run.tgz" config.yaml launch.json events.out.tfevents.* profile.txt 2>/dev/null) || true
+  (cd "$RUN" 2>/dev/null && tar czf "$OUT/run.tgz" config.yaml launch.json events.out.tfevents.* profile.txt rollbacks.jsonl 2>/dev/null) || true
   nvidia-smi --query-gpu=memory.used,utilization.gpu --format=csv,noheader
   echo "newest checkpoint: ${last:-none}"
 }
@@ -63,7 +63,7 @@ finish)
   progress 4; bring_back
   last=$(newest)
   [ -n "$last" ] && timeout 120 python3 -m lalo.cli.export "$last" 2>&1 | grep -E "^(torchscript|metadata|lalo-export)"
-  (cd "$RUN" && tar czf "$OUT/run.tgz" config.yaml launch.json events.out.tfevents.* exported_model_* profile.txt 2>/dev/null) || true
+  (cd "$RUN" && tar czf "$OUT/run.tgz" config.yaml launch.json events.out.tfevents.* exported_model_* profile.txt rollbacks.jsonl 2>/dev/null) || true
   if [ "$EVAL_S" -gt 0 ]; then
     timeout "$EVAL_S" python3 -m lalo.cli.eval "$RUN" --num-envs 2000 --duration 20 --device cuda:0 --out /root/eval ${EVAL_ARGS:-} 2>&1 \
       | grep -v "^Module" | tail -30

@@ -16,6 +16,16 @@ algorithm:
   max_grad_norm: 1.0
   graph_update: false        # ours: the learning phase as static-buffer mini-batch steps replayed as one CUDA graph
                              # (same arithmetic as rsl-rl's PPO.update, tested; CPU: eager). Not yet timed on a GPU.
+collapse_guard:              # ours (lalo.learning.collapse_guard): when the mean episode length stays below
+  enabled: true              # drop_ratio x its peak over `window` iterations for `patience` iterations, reload the
+  drop_ratio: 0.5            # newest checkpoint written before the drop at >= healthy_ratio x the peak, scale the
+  patience: 3                # learning rate by lr_factor and go on (rollbacks.jsonl, Train/rollbacks); stop with an
+  window: 200                # error after max_rollbacks. Armed once the peak reaches arm_fraction of the max episode
+  warmup: 50                 # length, and `warmup` iterations after a start, resume or rollback.
+  arm_fraction: 0.25
+  healthy_ratio: 0.8
+  max_rollbacks: 3
+  lr_factor: 0.5
 actor:
   hidden_dims: [512, 256, 256]   # Table IV
   activation: elu

@@ -7,7 +7,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[2]
-POLICY = ROOT / "policies" / "interim-2026-12-14-h100-iter1750"
+POLICY = ROOT / "policies" / "interim-2026-12-14-h100-iter2125"
 
 
 def _gap_module():

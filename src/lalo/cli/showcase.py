@@ -2,7 +2,7 @@
 
 1. Load the robot, stand it under PD at q_off(z) for 5 s in MuJoCo at several heights, print a
    summary and render ``robot.png``.
-2. Run the interim trained policy (``policies/interim-2026-12-14-h100-iter1750``: about 19 min of training
+2. Run the interim trained policy (``policies/interim-2026-12-14-h100-iter2125``: about 23 min of training
    on one H100; it walks, a little slower than commanded, and squats) in the MuJoCo C deployment loop: stand, walk
    at a commanded 0.8 m/s, stop, squat to 0.70 m; print its speed and height tracking per segment and
    save a filmstrip ``policy_demo.png``.
@@ -16,7 +16,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-INTERIM_POLICY = Path(__file__).resolve().parents[3] / "policies" / "interim-2026-12-14-h100-iter1750"
+INTERIM_POLICY = Path(__file__).resolve().parents[3] / "policies" / "interim-2026-12-14-h100-iter2125"
 # stand, walk forward, stop, squat (segments: start time [s], command [vx, vy, wz, z_b*])
 DEMO_SCHEDULE = [(0.0, [0.0, 0.0, 0.0, 0.891]), (2.0, [0.8, 0.0, 0.0, 0.85]), (6.0, [0.0, 0.0, 0.0, 0.85]),
                  (8.0, [0.0, 0.0, 0.0, 0.70])]

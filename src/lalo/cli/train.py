@@ -69,14 +69,15 @@ def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
     from lalo.learning.runner import default_train_cfg
 
     agent = OmegaConf.to_container(cfg.agent, resolve=True)
-    known = {"num_steps_per_env", "num_mini_batches", "init_std", "algorithm", "actor", "critic", "estimator"}
+    known = {"num_steps_per_env", "num_mini_batches", "init_std", "algorithm", "actor", "critic", "estimator",
+             "collapse_guard"}
     unknown = set(agent) - known
     if unknown:
         raise ValueError(f"unknown agent config key(s) {sorted(unknown)}; known: {sorted(known)}")
     train = default_train_cfg(num_steps_per_env=agent["num_steps_per_env"], num_mini_batches=agent["num_mini_batches"],
                               max_iterations=cfg.max_iterations, save_interval=cfg.save_interval, init_std=agent["init_std"],
                               estimator=agent["estimator"], experiment_name="lalo", run_name=cfg.run_name, seed=cfg.seed,
-                              console=str(cfg.get("console", "line")))
+                              console=str(cfg.get("console", "line")), collapse_guard=agent.get("collapse_guard"))
     for group in ("algorithm", "actor", "critic"):
         for k, v in (agent.get(group) or {}).items():
             if k not in train[group]:

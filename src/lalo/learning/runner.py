@@ -24,7 +24,10 @@ What is added to :class:`rsl_rl.runners.OnPolicyRunner` / :class:`rsl_rl.algorit
 from __future__ import annotations
 
 import copy
+import json
 import os
+import statistics
+import time
 import warnings
 from collections.abc import Callable, Generator, Mapping
 from typing import Any
@@ -40,6 +43,7 @@ from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import reduce_gradients_in_buckets, resolve_class, resolve_obs_groups
 from tensordict import TensorDict
 
+from lalo.learning.collapse_guard import CollapseGuard, CollapseGuardConfig, SavedCheckpoint, TrainingCollapsedError
 from lalo.learning.distributed import dist_info_from_env, init_distributed
 from lalo.learning.estimator import EST_TARGET_DIM, EstimatorConfig, HistoryEstimator
 from lalo.learning.progress import ProgressLine
@@ -88,6 +92,7 @@ def default_train_cfg(
     logger: str | dict = "tensorboard",
     seed: int = 1,
     console: str = "line",
+    collapse_guard: CollapseGuardConfig | Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """rsl-rl 5.5.1 ``train_cfg`` for :class:`LaloRunner` with the PPO settings of paper Table IV.
 
@@ -95,6 +100,7 @@ def default_train_cfg(
     ``console``: ``line`` (one line per iteration, :mod:`lalo.learning.progress`), ``full`` (rsl-rl's block) or ``none``.
     """
     est_cfg = EstimatorConfig.from_dict(estimator)
+    guard = collapse_guard if isinstance(collapse_guard, CollapseGuardConfig) else CollapseGuardConfig.from_dict(collapse_guard)
     return {
         "num_steps_per_env": num_steps_per_env,
         "max_iterations": max_iterations,
@@ -105,6 +111,7 @@ def default_train_cfg(
         "seed": seed,
         "console": console,
         "check_for_nan": True,
+        "collapse_guard": guard.to_dict(),  # ours: lalo.learning.collapse_guard
         "obs_groups": {"actor": [POLICY_GROUP, ESTIMATE_GROUP], "critic": [CRITIC_GROUP]},
         "actor": {
             "class_name": "MLPModel",
@@ -459,6 +466,7 @@ class LaloRunner(OnPolicyRunner):
         # True once ``current_learning_iteration`` is the index of a completed (or loaded) iteration.
         self._iteration_completed = False
         self._last_save: tuple[str, int, str] | None = None  # (requested path, iteration, written path)
+        self.collapse_guard = self._make_collapse_guard(train_cfg.get("collapse_guard"))
 
     def _average_curriculum(self) -> None:
         """Multi-GPU: every rank's env raises its curriculum (ρ) from its own episodes; once per iteration the
@@ -470,6 +478,79 @@ class LaloRunner(OnPolicyRunner):
     @property
     def estimator(self) -> HistoryEstimator:
         return self.alg.estimator
+
+    # ------------------------------------------------------------------ collapse guard
+    def _make_collapse_guard(self, cfg: Mapping[str, Any] | None) -> CollapseGuard | None:
+        gcfg = CollapseGuardConfig.from_dict(cfg)
+        if not gcfg.enabled or self.logger.log_dir is None:
+            return None
+        if self.is_distributed:
+            warnings.warn("collapse_guard is off in multi-GPU training (every rank would have to roll back together)")
+            return None
+        guard = CollapseGuard(gcfg, max_episode_length=float(getattr(self.env, "max_episode_length", 0)),
+                              steps_per_iteration=int(self.cfg["num_steps_per_env"]))
+        log = self.logger.log
+
+        def log_then_guard(*args: Any, **kwargs: Any) -> None:
+            log(*args, **kwargs)
+            self._guard_iteration(int(kwargs["it"]) if "it" in kwargs else int(args[0]))
+
+        self.logger.log = log_then_guard
+        return guard
+
+    def _mean_episode_length(self) -> float | None:
+        """Mean length (steps) of the logger's last finished episodes (rsl-rl's 100-episode ``lenbuffer``)."""
+        lengths = getattr(self.logger, "lenbuffer", None)
+        return float(statistics.mean(lengths)) if lengths else None
+
+    def _guard_iteration(self, it: int) -> None:
+        guard = self.collapse_guard
+        if guard is None or self.logger.writer is None:
+            return
+        warned = guard.no_target_warnings
+        target = guard.observe(it, self._mean_episode_length())
+        if target is None:
+            if guard.no_target_warnings > warned:
+                warnings.warn(f"collapse_guard: the episode length collapsed at iteration {it} but no healthy "
+                              "checkpoint was written before it; training goes on")
+            return
+        if guard.rollbacks >= guard.cfg.max_rollbacks:
+            raise TrainingCollapsedError(
+                f"training collapsed at iteration {it} after {guard.rollbacks} rollback(s) "
+                f"(collapse_guard.max_rollbacks = {guard.cfg.max_rollbacks}); the last healthy checkpoint is "
+                f"{target.path} (iteration {target.iteration}); every checkpoint is kept in {self.logger.log_dir}")
+        self.roll_back(target, it)
+
+    def roll_back(self, target: SavedCheckpoint, it: int) -> None:
+        """Load ``target`` (weights, optimisers, normalisers, env curriculum state) in the middle of a run, keeping
+        the run's iteration and env-step counts; scale the learning rate by ``collapse_guard.lr_factor``."""
+        guard = self.collapse_guard
+        assert guard is not None
+        now_len, peak = self._mean_episode_length(), guard.peak()
+        steps = self.logger.tot_timesteps
+        self.load(target.path)
+        self.current_learning_iteration = it
+        self.logger.tot_timesteps = steps
+        self.alg.learning_rate = float(self.alg.learning_rate) * guard.cfg.lr_factor
+        for group in self.alg.optimizer.param_groups:
+            group["lr"] = self.alg.learning_rate
+        self.alg._graphed = None  # graph_update: re-captured on the loaded optimiser state at the next update
+        self.logger.rewbuffer.clear()
+        self.logger.lenbuffer.clear()
+        guard.rollbacks += 1
+        guard.restart(seed=(it, target.mean_episode_length))
+        event = {"iteration": it, "restored": target.path, "restored_iteration": target.iteration,
+                 "restored_mean_episode_length": target.mean_episode_length, "mean_episode_length": now_len,
+                 "peak_mean_episode_length": peak[1] if peak else None, "peak_iteration": peak[0] if peak else None,
+                 "learning_rate": self.alg.learning_rate, "rollback": guard.rollbacks, "time": time.time()}
+        with open(os.path.join(self.logger.log_dir, "rollbacks.jsonl"), "a") as f:
+            f.write(json.dumps(event) + "\n")
+        self.logger.writer.add_scalar("Train/rollbacks", guard.rollbacks, it)
+        msg = (f"collapse_guard: mean episode length {now_len:.0f} steps at iteration {it} against a peak of "
+               f"{event['peak_mean_episode_length']:.0f}; rolled back to {target.path} (iteration {target.iteration}), "
+               f"learning rate {self.alg.learning_rate:.3g} (rollback {guard.rollbacks}/{guard.cfg.max_rollbacks})")
+        warnings.warn(msg)
+        print(msg, flush=True)
 
     def learn(self, num_learning_iterations: int, init_at_random_ep_len: bool = False) -> None:
         """Run ``num_learning_iterations`` iterations, continuing after the last completed/loaded one."""
@@ -543,6 +624,8 @@ class LaloRunner(OnPolicyRunner):
         _atomic_torch_save(saved, target)
         self._last_save = (path, it, target)
         self.logger.save_model(target, it)
+        if self.collapse_guard is not None:
+            self.collapse_guard.record_save(it, target, self._mean_episode_length())
         return target
 
     def load(

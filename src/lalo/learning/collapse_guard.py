@@ -1,0 +1,148 @@
+"""Collapse guard: roll a PPO run back to its last healthy checkpoint when its episodes collapse (ours).
+
+A long run can collapse in a few iterations: on 2026-12-14 (H100, iterations 2420-2440 of a resumed run) the
+mean episode length fell from ~1800 to 41 steps, the adaptive learning rate dropped to ~0, the per-world
+randomization levels fell to 0, and 175 iterations later the policy was still far worse than its own
+checkpoint of 300 iterations before. rsl-rl keeps going; here :class:`CollapseGuard` watches the mean episode
+length of the logger's last 100 finished episodes (no extra host read) and, when it stays below
+``drop_ratio`` x its peak over the last ``window`` iterations for ``patience`` iterations, names the newest
+checkpoint written before the drop began whose own episode length was healthy. :class:`LaloRunner` then
+loads it (weights, optimisers, normalisers, env curriculum state), keeps counting iterations and env steps
+from where the run is, scales the learning rate by ``lr_factor``, writes the event to ``rollbacks.jsonl`` and
+``Train/rollbacks``, and goes on. After ``max_rollbacks`` it stops with :class:`TrainingCollapsedError`.
+No checkpoint is ever deleted or overwritten.
+
+The guard needs finished episodes and checkpoints, so it is active only in a run that logs (rank 0 of a
+single-process run; multi-GPU runs skip it with a warning, as their ranks would have to roll back together).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+__all__ = ["CollapseGuard", "CollapseGuardConfig", "TrainingCollapsedError"]
+
+
+class TrainingCollapsedError(RuntimeError):
+    """The run collapsed more often than ``collapse_guard.max_rollbacks`` allows."""
+
+
+@dataclass
+class CollapseGuardConfig:
+    """``agent.collapse_guard`` (conf/agent/ppo.yaml)."""
+
+    enabled: bool = True
+    drop_ratio: float = 0.5
+    """A collapse: the mean episode length below this fraction of its recent peak ..."""
+    patience: int = 3
+    """... for this many iterations in a row."""
+    window: int = 200
+    """Iterations over which the peak is taken (a slow decline as the curriculum hardens is not a collapse)."""
+    warmup: int = 50
+    """Iterations after the start, a resume or a rollback before the guard watches (the first episodes are short);
+    at least the iterations one full episode takes, as the finished episodes lag the policy by up to that."""
+    arm_fraction: float = 0.25
+    """The guard arms once the peak reaches this fraction of the env's max episode length."""
+    healthy_ratio: float = 0.8
+    """A checkpoint to return to: written before the length fell below this fraction of the peak, at a length
+    of at least this fraction of the peak."""
+    max_rollbacks: int = 3
+    lr_factor: float = 0.5
+    """Learning rate after a rollback = this x the checkpoint's (the adaptive schedule adjusts it from there)."""
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any] | None) -> CollapseGuardConfig:
+        """Build and validate; raises ``ValueError`` naming an unknown key or an out-of-range value."""
+        cfg = cls()
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        for key, val in (d or {}).items():
+            if key not in known:
+                raise ValueError(f"agent.collapse_guard: unknown key {key!r}; known: {sorted(known)}")
+            if known[key].type in ("bool",):
+                if not isinstance(val, bool):
+                    raise ValueError(f"agent.collapse_guard.{key} must be true or false, got {val!r}")
+            elif known[key].type == "int":
+                if isinstance(val, bool) or not isinstance(val, int):
+                    raise ValueError(f"agent.collapse_guard.{key} must be an integer, got {val!r}")
+            elif isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
+                raise ValueError(f"agent.collapse_guard.{key} must be a finite number, got {val!r}")
+            setattr(cfg, key, val)
+        for key in ("drop_ratio", "arm_fraction", "healthy_ratio", "lr_factor"):
+            v = getattr(cfg, key)
+            if not 0.0 < v <= 1.0:
+                raise ValueError(f"agent.collapse_guard.{key} must be in (0, 1], got {v}")
+        if cfg.drop_ratio > cfg.healthy_ratio:
+            raise ValueError(f"agent.collapse_guard: drop_ratio ({cfg.drop_ratio}) above healthy_ratio "
+                             f"({cfg.healthy_ratio}) would call a healthy run collapsed")
+        for key, lo in (("patience", 1), ("window", 2), ("warmup", 0), ("max_rollbacks", 0)):
+            if getattr(cfg, key) < lo:
+                raise ValueError(f"agent.collapse_guard.{key} must be >= {lo}, got {getattr(cfg, key)}")
+        return cfg
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+@dataclass(frozen=True)
+class SavedCheckpoint:
+    iteration: int
+    path: str
+    mean_episode_length: float | None
+
+
+class CollapseGuard:
+    """Decides when to roll back, and to which checkpoint; :class:`LaloRunner` does the loading."""
+
+    def __init__(self, cfg: CollapseGuardConfig, max_episode_length: float, steps_per_iteration: int = 1) -> None:
+        self.cfg = cfg
+        self.arm_length = cfg.arm_fraction * float(max_episode_length)
+        self.warmup = max(cfg.warmup, math.ceil(float(max_episode_length) / max(1, int(steps_per_iteration))))
+        self.history: deque[tuple[int, float]] = deque(maxlen=cfg.window)
+        self.saved: list[SavedCheckpoint] = []
+        self.rollbacks = 0
+        self.no_target_warnings = 0
+        self._watched = 0
+        self._below = 0
+
+    def record_save(self, iteration: int, path: str, mean_episode_length: float | None) -> None:
+        """A checkpoint was written at ``iteration`` while the mean episode length was ``mean_episode_length``."""
+        self.saved.append(SavedCheckpoint(int(iteration), str(path), mean_episode_length))
+
+    def restart(self, seed: tuple[int, float] | None = None) -> None:
+        """After a rollback: forget the lengths seen so far and wait ``warmup`` iterations. ``seed`` (iteration,
+        length): the restored checkpoint's length, kept as the peak so that a run that collapses again is seen."""
+        self.history.clear()
+        if seed is not None and seed[1] is not None:
+            self.history.append((int(seed[0]), float(seed[1])))
+        self._watched = 0
+        self._below = 0
+
+    def peak(self) -> tuple[int, float] | None:
+        return max(self.history, key=lambda x: x[1]) if self.history else None
+
+    def observe(self, iteration: int, mean_episode_length: float | None) -> SavedCheckpoint | None:
+        """One iteration's mean episode length (``None``: no episode finished yet). Returns the checkpoint to roll
+        back to when the run has collapsed, else ``None``."""
+        self._watched += 1
+        if mean_episode_length is None or not math.isfinite(mean_episode_length):
+            return None
+        self.history.append((int(iteration), float(mean_episode_length)))
+        if self._watched <= self.warmup:
+            return None
+        peak_it, peak = self.peak()  # type: ignore[misc]
+        if peak < self.arm_length:
+            return None
+        self._below = self._below + 1 if mean_episode_length < self.cfg.drop_ratio * peak else 0
+        if self._below < self.cfg.patience:
+            return None
+        healthy = self.cfg.healthy_ratio * peak
+        onset = next((it for it, n in self.history if it > peak_it and n < healthy), iteration)
+        for ck in reversed(self.saved):
+            if ck.iteration < onset and ck.mean_episode_length is not None and ck.mean_episode_length >= healthy:
+                return ck
+        self.no_target_warnings += 1
+        self._below = 0  # checked again after another `patience` iterations
+        return None
