@@ -33,6 +33,16 @@ curriculum:
   level_step: 0.25
   success_ratio: 0.7
 
+# Carried box (ours, not in Table III, whose hand mass offset is only [-0.1, 0.3] kg): in `fraction`
+# of the worlds (drawn at startup, like the mass rows) a box of U[mass] kg hangs between the hands,
+# half on each paddle, on top of the Hand Mass Offset row; the critic sees the total extra hand mass.
+# Off here, as in the paper; `randomization.carried_box.enabled=true` trains for §IV-D's 5 kg boxes.
+# lalo-eval turns it off (its payload sweep sets the box per world).
+carried_box:
+  enabled: false
+  fraction: 0.5
+  mass: [0.0, 6.0]
+
 pushes:
   enabled: true
   interval_s: [8.0, 12.0]     # per world: next push U[8, 12] s after the last one (or the episode start)

@@ -567,3 +567,40 @@ def test_set_levels_holds_worlds_unless_a_curriculum_is_live(sim, robot):
     live = make(sim, robot, RandomizationConfig.from_yaml(LALO_YAML))  # level_step 0.25
     with pytest.raises(ValueError, match="live"):
         live.set_levels(0.5)
+
+
+# ------------------------------------------------------------------------------------------
+# carried box (ours)
+# ------------------------------------------------------------------------------------------
+def test_carried_box_hangs_half_on_each_hand_in_a_fraction_of_the_worlds(sim, robot):
+    d = {**yaml.safe_load(LALO_YAML.read_text()), "carried_box": {"enabled": True, "fraction": 0.5, "mass": [2.0, 6.0]}}
+    rz = make(sim, robot, d, seed=3)
+    box = rz.box_mass
+    carries = box > 0
+    assert 0 < int(carries.sum()) < N, "seed 3 deals boxes to some of the 8 worlds"
+    assert in_range(box[carries], 2.0, 6.0)
+    _, hands, _, _ = ids(sim.mjm, robot)
+    nominal = torch.tensor(sim.mjm.body_mass[hands], dtype=torch.float32)
+    mass = sim.model_field("body_mass")[:, hands]
+    assert torch.allclose(mass, nominal + rz.hand_mass_offset + 0.5 * box[:, None], atol=1e-5)
+    # the critic sees the total extra mass on each hand; the fall attribution sums both hands
+    raw = rz.privileged_raw()
+    cols = [rz.privileged_names.index(f"hand_mass_offset_{s}") for s in ("left", "right")]
+    assert torch.allclose(raw[:, cols], rz.hand_mass_offset + 0.5 * box[:, None])
+    assert rz.privileged_dim == 52
+    # the box stays over resets (a startup draw) and evaluation's full-table config turns it off
+    rz.reset()
+    assert torch.equal(rz.box_mass, box)
+    from lalo.env.randomization import at_full_table, at_level
+    assert at_full_table(d)["carried_box"]["enabled"] is False and at_level(d, 0.5)["carried_box"]["enabled"] is False
+    # set_param overrides it per world, as the payload sweep does
+    rz.set_param("box_mass", torch.full((N,), 5.0))
+    assert torch.allclose(sim.model_field("body_mass")[:, hands], nominal + rz.hand_mass_offset + 2.5, atol=1e-5)
+
+
+@pytest.mark.parametrize("bad, match", [({"mass": [-1.0, 2.0]}, "carried_box.mass"),
+                                        ({"fraction": 1.5}, "carried_box.fraction"),
+                                        ({"mas": [0.0, 1.0]}, "did you mean 'mass'")])
+def test_carried_box_config_errors_name_the_key(bad, match):
+    with pytest.raises(ValueError, match=match):
+        RandomizationConfig.from_dict({"carried_box": bad})

@@ -164,8 +164,9 @@ def test_payload_sweep_writes_the_masses():
     base_expected = torch.tensor([0.0, 0.0, 3.0, 3.0])[cell]
     box_expected = torch.tensor([0.0, 1.0, 0.0, 1.0])[cell]
     assert torch.allclose(mass[:, rnd._base] - float(nominal[rnd._base]), base_expected, atol=1e-5)
-    for h in rnd._hands:
-        assert torch.allclose(mass[:, h] - float(nominal[h]), box_expected / 2, atol=1e-5)
+    for k, h in enumerate(rnd._hands):  # half the box on each hand, on top of the Hand Mass Offset row's draw
+        assert torch.allclose(mass[:, h] - float(nominal[h]) - rnd.hand_mass_offset[:, k], box_expected / 2, atol=1e-5)
+    assert torch.equal(rnd.box_mass, box_expected)
     assert res["envs_per_cell"] == [[1, 1], [1, 1]] and len(res["survival_rate"]) == 2
     with pytest.raises(ValueError, match="cells but only 4 worlds"):
         payload_sweep(env, Zero(), [0.0, 1.0, 2.0], [0.0, 1.0], 0.02)

@@ -68,6 +68,7 @@ log = logging.getLogger(__name__)
 __all__ = [
     "DEFAULT_CONFIG_PATH",
     "NOMINAL_CONFIG_PATH",
+    "CarriedBox",
     "FactorRow",
     "PushConfig",
     "RandomizationConfig",
@@ -156,6 +157,19 @@ class LevelCurriculum:
     success_ratio: float = 0.7
 
 
+@dataclass
+class CarriedBox:
+    """Carried box (ours, not in Table III, whose hand mass offset is [-0.1, 0.3] kg): in a ``fraction`` of the
+    worlds, drawn at startup like the mass rows, a box of U[``mass``] kg hangs between the hands, half on each
+    paddle, on top of the Hand Mass Offset row. The paper's robot carries 5 kg boxes (§IV-D) with a policy
+    trained on the table alone; this row trains on them. Evaluation turns it off (:func:`at_full_table`): the
+    payload sweep sets the box per world instead."""
+
+    enabled: bool = False
+    fraction: float = 0.5
+    mass: tuple[float, float] = (0.0, 6.0)
+
+
 @dataclass(frozen=True)
 class _Spec:
     title: str  # row name in Table III
@@ -192,7 +206,7 @@ _SPECS: dict[str, _Spec] = {
 ROW_NAMES: tuple[str, ...] = tuple(_SPECS)
 """Config rows in Table III order."""
 
-_TOP_KEYS = ("enabled", "max_latency_ms", "curriculum", "pushes", *ROW_NAMES)
+_TOP_KEYS = ("enabled", "max_latency_ms", "curriculum", "pushes", "carried_box", *ROW_NAMES)
 
 
 def _default_row(name: str) -> Row:
@@ -216,6 +230,7 @@ class RandomizationConfig:
     max_latency_ms: float = 50.0
     curriculum: LevelCurriculum = field(default_factory=LevelCurriculum)
     pushes: PushConfig = field(default_factory=PushConfig)
+    carried_box: CarriedBox = field(default_factory=CarriedBox)
     ground_friction: Row = _row_field("ground_friction")
     restitution: RestitutionRow = _row_field("restitution")
     push_lin_vel_xy: Row = _row_field("push_lin_vel_xy")
@@ -260,6 +275,8 @@ class RandomizationConfig:
                 cfg.pushes = _parse_dataclass(PushConfig(), val, "randomization.pushes")
             elif key == "curriculum":
                 cfg.curriculum = _parse_dataclass(LevelCurriculum(), val, "randomization.curriculum")
+            elif key == "carried_box":
+                cfg.carried_box = _parse_dataclass(CarriedBox(), val, "randomization.carried_box")
             else:
                 setattr(cfg, key, _parse_dataclass(_default_row(key), val, f"randomization.{key}"))
         cfg.validate()
@@ -290,6 +307,8 @@ class RandomizationConfig:
             return False
         if name == "pushes":
             return self.pushes.enabled
+        if name == "carried_box":
+            return self.carried_box.enabled
         return getattr(self, name).enabled
 
     # -- validation -------------------------------------------------------------------------
@@ -315,6 +334,13 @@ class RandomizationConfig:
             v = getattr(cur, k)
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"randomization.curriculum.{k} must be in [0, 1], got {v}")
+        box = self.carried_box
+        lo, hi = _range(box.mass, "randomization.carried_box.mass")
+        box.mass = (lo, hi)
+        if lo < 0:
+            raise ValueError(f"randomization.carried_box.mass: range {[lo, hi]} must be >= 0 kg")
+        if not (math.isfinite(box.fraction) and 0.0 <= box.fraction <= 1.0):
+            raise ValueError(f"randomization.carried_box.fraction must be in [0, 1], got {box.fraction}")
         p = self.pushes
         lo, hi = _range(p.interval_s, "randomization.pushes.interval_s")
         p.interval_s = (lo, hi)
@@ -362,7 +388,8 @@ def at_full_table(d: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """A randomization config (default ``conf/randomization/lalo.yaml``) with its training curriculum off, so
     that every row is drawn from its full range (ℓ = 1): what evaluation and benchmarks run under."""
     d = load_config() if d is None else dict(_plain(d))
-    return {**d, "curriculum": {**(d.get("curriculum") or {}), "enabled": False}}
+    return {**d, "curriculum": {**(d.get("curriculum") or {}), "enabled": False},
+            "carried_box": {**(d.get("carried_box") or {}), "enabled": False}}
 
 
 def at_level(d: Mapping[str, Any] | None, level: float) -> dict[str, Any]:
@@ -374,7 +401,7 @@ def at_level(d: Mapping[str, Any] | None, level: float) -> dict[str, Any]:
         return at_full_table(d)
     d = load_config() if d is None else dict(_plain(d))
     cur = {**(d.get("curriculum") or {}), "enabled": True, "level_init": float(level), "level_step": 0.0}
-    return {**d, "curriculum": cur}
+    return {**d, "curriculum": cur, "carried_box": {**(d.get("carried_box") or {}), "enabled": False}}
 
 
 def _plain(d: Any) -> Any:
@@ -594,7 +621,7 @@ class Randomizer:
         }
         self._fields: dict[str, Tensor | None] = {}
         for group, names in self._writes.items():
-            on = any(c.is_on(r) for r in self._rows_of[group])
+            on = any(c.is_on(r) for r in self._rows_of[group]) or (group == "inertia" and c.is_on("carried_box"))
             for f in names:
                 t = sim.model_field(f)
                 if t.shape[0] != n or t.dim() != self._nom[f].dim() + 1:
@@ -605,7 +632,7 @@ class Randomizer:
                     t = None
                 self._fields[f] = t
         for f in ("body_subtreemass", "body_invweight0", "dof_invweight0"):
-            if any(c.is_on(r) for r in (*self._rows_of["inertia"], "joint_armature")):
+            if any(c.is_on(r) for r in (*self._rows_of["inertia"], "joint_armature", "carried_box")):
                 if sim.model_field(f).shape[0] != n:
                     raise ValueError(
                         f"randomization: set_const output {f!r} must be batched (SimConfig.batched_fields)")
@@ -629,6 +656,8 @@ class Randomizer:
         self.contact_damping_ratio = torch.full((n,), zeta_nom, device=dev)
         self.restitution = restitution_from_damping_ratio(self.contact_damping_ratio)
         self.base_mass_offset, self.hand_mass_offset, self.base_com_offset = z(n), z(n, 2), z(n, 3)
+        self.box_mass = z(n)
+        """[N] kg of the carried box (:class:`CarriedBox`), half on each hand; 0 = no box."""
         self.link_mass_scale = o(n, len(self._links))
         self.joint_friction = self._nom["dof_frictionloss"][self._dofs].expand(n, nj).clone()
         self.joint_armature = self._nom["dof_armature"][self._dofs].expand(n, nj).clone()
@@ -716,7 +745,7 @@ class Randomizer:
             scale[:, self._links_t] = self.link_mass_scale
             scale[:, self._base] = (self._m_base + self.base_mass_offset) / self._m_base
             m_hand = nom["body_mass"][self._hands_t]
-            scale[:, self._hands_t] = (m_hand + self.hand_mass_offset) / m_hand
+            scale[:, self._hands_t] = (m_hand + self.hand_mass_offset + 0.5 * self.box_mass[:, None]) / m_hand
             ipos = nom["body_ipos"].expand(n, -1, -1).clone()
             ipos[:, self._base] += self.base_com_offset
             F["body_mass"].copy_(nom["body_mass"] * scale)
@@ -755,6 +784,10 @@ class Randomizer:
         for name in ROW_NAMES:
             if self.cfg.is_on(name) and getattr(self.cfg, name).sampled == "startup":
                 self._assign(self._sample(name))
+        if self.cfg.is_on("carried_box"):
+            box = self.cfg.carried_box
+            carries = torch.rand(self.num_worlds, generator=self.gen, device=self.device) < box.fraction
+            self.box_mass.copy_(torch.where(carries, self._u(*box.mass, self.num_worlds), 0.0))
         for group in self._writes:
             self._write(group)
         self.sim.set_const()
@@ -861,6 +894,7 @@ class Randomizer:
     _PARAM_GROUPS = {
         "ground_friction": ("contact", "ground_friction"), "restitution": ("contact", "restitution"),
         "base_mass_offset": ("inertia", "base_mass_offset"), "hand_mass_offset": ("inertia", "hand_mass_offset"),
+        "box_mass": ("inertia", None),
         "base_com_offset": ("inertia", "base_com_offset"), "link_mass_scale": ("inertia", "link_mass_scaling"),
         "joint_friction": ("frictionloss", "joint_friction"), "joint_armature": ("armature", "joint_armature"),
         "kp_factor": ("actuator", "pd_factors"), "kd_factor": ("actuator", "pd_factors"),
@@ -890,8 +924,9 @@ class Randomizer:
         else:
             cur.copy_(v)
         if group is not None and any(self._fields[f] is None for f in self._writes[group]):
-            raise ValueError(f"randomization.{row}: model fields {self._writes[group]} are not batched per world")
-        self._active[row] = True
+            raise ValueError(f"randomization.{row or name}: model fields {self._writes[group]} are not batched per world")
+        if row is not None:
+            self._active[row] = True
         if group is not None:
             self._write(group)
             if group in ("inertia", "armature"):
@@ -932,7 +967,7 @@ class Randomizer:
         act = self.push_active[:, None].to(torch.float32)
         return torch.cat([
             self.ground_friction[:, None], self.restitution[:, None], self.base_mass_offset[:, None],
-            self.base_com_offset, self.hand_mass_offset,
+            self.base_com_offset, self.hand_mass_offset + 0.5 * self.box_mass[:, None],  # extra mass on each hand
             self.kp_factor.index_select(1, L), self.kd_factor.index_select(1, L), self.torque_factor.index_select(1, L),
             (self.action_delay.to(torch.float32) * self.physics_dt)[:, None],
             (self.obs_delay.to(torch.float32) * self.physics_dt)[:, None],
@@ -985,6 +1020,7 @@ class Randomizer:
             "randomization/restitution": self.restitution.mean(),
             "randomization/base_mass_offset_kg": self.base_mass_offset.mean(),
             "randomization/hand_mass_offset_kg": self.hand_mass_offset.mean(),
+            "randomization/box_mass_kg": self.box_mass.mean(),
             "randomization/kp_factor": self.kp_factor.mean(),
             "randomization/kd_factor": self.kd_factor.mean(),
             "randomization/torque_factor": self.torque_factor.mean(),

@@ -599,9 +599,9 @@ def payload_sweep(env: Any, policy: Callable[[torch.Tensor], torch.Tensor], base
     """Extra base mass x carried box mass grid in one rollout: the worlds are dealt round-robin to the cells.
 
     The extra base mass is written with ``randomizer.set_param("base_mass_offset", ...)`` (added to the
-    pelvis), the box mass as a hand mass offset of ``box / 2`` on each paddle
-    (``set_param("hand_mass_offset", ...)``); both replace the randomized values of those two rows, every
-    other randomization stays as configured. The env is reset afterwards.
+    pelvis, replacing that row's draw), the box as ``set_param("box_mass", ...)``: ``box / 2`` on each paddle,
+    on top of the Hand Mass Offset row's draw (the carried box of ``randomization.carried_box``). Every other
+    randomization stays as configured. The env is reset afterwards.
 
     Returns ``{"base": [...], "box": [...], "envs_per_cell": [[...]], "survival_rate": [[...]],
     "height_error": [[...]], "lin_vel_error": [[...]], "falls": [[...]], "cells": [per-cell results]}``
@@ -626,7 +626,7 @@ def payload_sweep(env: Any, policy: Callable[[torch.Tensor], torch.Tensor], base
     base_t = torch.tensor(base, device=dev)[cell // nx]
     box_t = torch.tensor(box, device=dev)[cell % nx]
     rnd.set_param("base_mass_offset", base_t)
-    rnd.set_param("hand_mass_offset", (box_t / 2)[:, None].expand(N, 2))
+    rnd.set_param("box_mass", box_t)
     env.reset()
     res = rollout(env, policy, duration_s, cfg=cfg, groups=cell, num_groups=G, progress=progress)
     cells = res["groups"]
