@@ -84,20 +84,23 @@ def make(make_env, tmp_path):
                 self.episode_length_buf.zero_()
             return obs, rewards, dones, extras
 
-    def _make(**guard):
+    def _make(graph_update=False, **guard):
         torch.manual_seed(0)
         env = CollapsingToyEnv(num_envs=16, max_episode_length=30, seed=0)
         cfg = default_train_cfg(num_steps_per_env=8, save_interval=1, console="none", collapse_guard={**GUARD, **guard})
+        cfg["algorithm"]["graph_update"] = graph_update
         return LaloRunner(env, cfg, log_dir=str(tmp_path), device="cpu"), env
 
     return _make
 
 
-def test_a_collapsed_run_is_rolled_back_and_goes_on(make, tmp_path):
-    r, env = make()
+@pytest.mark.parametrize("graph_update", [False, True], ids=["rsl_rl_update", "graph_update"])
+def test_a_collapsed_run_is_rolled_back_and_goes_on(make, tmp_path, graph_update):
+    r, env = make(graph_update=graph_update)
     r.learn(12)  # healthy: episodes of ~30 steps (the toy's time-out)
     healthy = r._mean_episode_length()
     assert healthy is not None and healthy > 20
+    graphed_before = r.alg._graphed
     env.collapsed = lambda: r.collapse_guard.rollbacks == 0  # until the guard acts, every episode lasts one step
     r.learn(8)  # rolled back after `patience` iterations; the restored policy's episodes last again
     events = [json.loads(line) for line in open(tmp_path / "rollbacks.jsonl")]
@@ -111,6 +114,9 @@ def test_a_collapsed_run_is_rolled_back_and_goes_on(make, tmp_path):
     assert r.logger.tot_timesteps == 20 * 16 * 8
     ck = load_checkpoint(str(tmp_path / "model_19.pt"))
     assert ck["progress"]["env_steps"] == 20 * 16 * 8
+    assert all(bool(torch.isfinite(p).all()) for p in r.alg.actor.parameters())
+    if graph_update:  # rebuilt on the loaded optimiser state, and stepping it
+        assert graphed_before is not None and r.alg._graphed is not None and r.alg._graphed is not graphed_before
 
 
 def test_roll_back_restores_weights_and_lowers_the_learning_rate(make):
