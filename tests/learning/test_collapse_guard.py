@@ -123,16 +123,17 @@ def test_roll_back_restores_weights_and_lowers_the_learning_rate(make):
     r, env = make()
     r.learn(6)
     target = r.collapse_guard.saved[2]
-    lr = float(r.alg.learning_rate)
+    lr = load_checkpoint(target.path)["optimizer_state_dict"]["param_groups"][0]["lr"]
     with torch.no_grad():
         for p in r.alg.actor.parameters():
             p.add_(1.0)
+    r.alg.learning_rate = 1e-9  # what the adaptive schedule does during a collapse
     r.roll_back(target, it=5)
     saved = load_checkpoint(target.path)["actor_state_dict"]
     for k, v in r.alg.actor.state_dict().items():
         assert torch.equal(v, saved[k]), k
     assert r.current_learning_iteration == 5
-    assert float(r.alg.learning_rate) == pytest.approx(0.5 * lr)
+    assert float(r.alg.learning_rate) == pytest.approx(0.5 * lr)  # half the checkpoint's, not the collapsed run's
     assert all(g["lr"] == r.alg.learning_rate for g in r.alg.optimizer.param_groups)
 
 

@@ -531,7 +531,9 @@ class LaloRunner(OnPolicyRunner):
         self.load(target.path)
         self.current_learning_iteration = it
         self.logger.tot_timesteps = steps
-        self.alg.learning_rate = float(self.alg.learning_rate) * guard.cfg.lr_factor
+        # the checkpoint's learning rate (its optimiser's), not the collapsed run's: the adaptive schedule has
+        # usually driven that to ~0 by the time the collapse is seen
+        self.alg.learning_rate = float(self.alg.optimizer.param_groups[0]["lr"]) * guard.cfg.lr_factor
         for group in self.alg.optimizer.param_groups:
             group["lr"] = self.alg.learning_rate
         self.alg._graphed = None  # graph_update: re-captured on the loaded optimiser state at the next update
@@ -546,8 +548,11 @@ class LaloRunner(OnPolicyRunner):
         with open(os.path.join(self.logger.log_dir, "rollbacks.jsonl"), "a") as f:
             f.write(json.dumps(event) + "\n")
         self.logger.writer.add_scalar("Train/rollbacks", guard.rollbacks, it)
-        msg = (f"collapse_guard: mean episode length {now_len:.0f} steps at iteration {it} against a peak of "
-               f"{event['peak_mean_episode_length']:.0f}; rolled back to {target.path} (iteration {target.iteration}), "
+        def steps_of(n: float | None) -> str:
+            return "n/a" if n is None else f"{n:.0f}"
+
+        msg = (f"collapse_guard: mean episode length {steps_of(now_len)} steps at iteration {it} against a peak of "
+               f"{steps_of(event['peak_mean_episode_length'])}; rolled back to {target.path} (iteration {target.iteration}), "
                f"learning rate {self.alg.learning_rate:.3g} (rollback {guard.rollbacks}/{guard.cfg.max_rollbacks})")
         warnings.warn(msg)
         print(msg, flush=True)
