@@ -9,8 +9,7 @@ length of the logger's last 100 finished episodes (no extra host read) and, when
 checkpoint written before the drop began whose own episode length was healthy. :class:`LaloRunner` then
 loads it (weights, optimisers, normalisers, env curriculum state), keeps counting iterations and env steps
 from where the run is, sets the learning rate to ``lr_factor`` x the checkpoint's, writes the event to
-``rollbacks.jsonl`` and
-``Train/rollbacks``, and goes on. After ``max_rollbacks`` it stops with :class:`TrainingCollapsedError`.
+``rollbacks.jsonl`` and ``Train/rollbacks``, and goes on. After ``max_rollbacks`` it stops with :class:`TrainingCollapsedError`.
 No checkpoint is ever deleted or overwritten.
 
 The guard needs finished episodes and checkpoints, so it is active only in a run that logs (rank 0 of a
