@@ -162,7 +162,7 @@ def test_learn_logs_estimator_and_env_scalars(make_runner, tmp_path: Path) -> No
     acc = EventAccumulator(str(tmp_path))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
-    for key in ("vel", "height", "swap", "vx_mse", "vy_mse", "height_mse"):
+    for key in ("vel", "height", "swap", "vx_mse", "vy_mse", "height_mse", "shift_vel", "shift_latent"):
         assert f"Estimator/{key}" in tags
     assert "/toy/rho" in tags and "Episode/toy_reward" in tags  # env extras["log"] (rsl-rl Logger)
     assert "Loss/surrogate" in tags
@@ -306,3 +306,18 @@ def test_fused_adam_keeps_parameters_and_settings():
     net(torch.randn(3, 4)).sum().backward()
     opt.step()
     assert _fused_adam(opt) is opt  # never drops existing optimiser state
+
+
+def test_estimator_shift_measures_how_far_an_update_moves_the_policy_input(make_runner) -> None:
+    runner: LaloRunner = make_runner()
+    runner.learn(1)
+    alg = runner.alg
+    probe = alg._estimator_probe()
+    assert probe[0].shape[0] <= alg.SHIFT_PROBE
+    assert alg._estimator_shift(probe) == {"shift_vel": 0.0, "shift_latent": 0.0}  # nothing changed
+    with torch.no_grad():
+        alg.estimator.source.mlp[-1].bias.add_(0.1)  # every output moves by 0.1
+    shift = alg._estimator_shift(probe)
+    assert shift["shift_vel"] == pytest.approx(0.1 * 3**0.5, rel=1e-4) and shift["shift_latent"] > 0
+    stats = alg.estimator_stats
+    assert stats["shift_vel"] > 0 and 0 <= stats["shift_latent"] <= 2  # the last update's, logged as Estimator/*

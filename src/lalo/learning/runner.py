@@ -34,6 +34,7 @@ from typing import Any
 
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 from rsl_rl.algorithms import PPO
 from rsl_rl.env import VecEnv
 from rsl_rl.extensions import resolve_rnd_config, resolve_symmetry_config
@@ -270,8 +271,31 @@ class LaloPPO(PPO):
         means = (torch.stack([self._est_sums[k] for k in keys]) / expected).tolist() if keys else []
         return dict(zip(keys, means))
 
+    SHIFT_PROBE = 2048
+    """Rollout samples on which :meth:`update` measures how far one update moves the estimator's output."""
+
+    def _estimator_probe(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """(history, estimate) of up to ``SHIFT_PROBE`` samples spread over the rollout, before the update."""
+        hist = self.storage.observations[HISTORY_GROUP].flatten(0, 1)
+        hist = hist[:: max(1, hist.shape[0] // self.SHIFT_PROBE)][: self.SHIFT_PROBE].clone()
+        with torch.no_grad():
+            return hist, self.estimator.estimate(hist)
+
+    def _estimator_shift(self, probe: tuple[torch.Tensor, torch.Tensor]) -> dict[str, float]:
+        """``shift_vel``: RMS change of v̂ (m/s) and ``shift_latent``: 1 - mean cosine of the latents, between
+        before and after this update, on the same samples (one host read). The policy reads both: a jump here
+        changes its input without any change in the world (the 2026-12-14 collapse began with one)."""
+        hist, before = probe
+        with torch.no_grad():
+            after = self.estimator.estimate(hist)
+            dv = (after[:, :3] - before[:, :3]).square().sum(-1).mean().sqrt()
+            dz = 1.0 - F.cosine_similarity(after[:, 4:], before[:, 4:], dim=-1).mean()
+        v, z = torch.stack([dv, dz]).tolist()
+        return {"shift_vel": v, "shift_latent": z}
+
     def update(self) -> dict[str, float]:
         """PPO update (rsl-rl) with one estimator step per mini-batch; estimator stats go to ``estimator_stats``."""
+        probe = self._estimator_probe()
         self._est_sums, self._est_steps = {}, 0
         with torch.profiler.record_function("lalo/ppo_update"):  # a marked range for lalo-train profile_iterations=N
             if self.graph_update:
@@ -286,6 +310,7 @@ class LaloPPO(PPO):
         # Normaliser statistics are refreshed after the epochs, as rsl-rl does for the actor and critic.
         obs = self.storage.observations.flatten(0, 1)
         self.estimator.update_normalization(obs[HISTORY_GROUP], obs[SUCCESSOR_GROUP])
+        self.estimator_stats = {**self.estimator_stats, **self._estimator_shift(probe)}
         if self.estimator_log_hook is not None:
             self.estimator_log_hook(self.estimator_stats)
         if self.post_update_hook is not None:
