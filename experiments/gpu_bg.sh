@@ -5,7 +5,8 @@
 # usage (kit installed, from the repo root, `source /root/site/env.sh` first):
 #   bash experiments/gpu_bg.sh start [resume_checkpoint|-] [lalo-train overrides]   CUDA tests + learning bench, then train
 #       (SKIP_TESTS=1: neither; SKIP_BENCH=1: tests only; GRAPH_UPDATE=true|false|auto)
-#   bash experiments/gpu_bg.sh poll <seconds>       wait, then copy the newest checkpoint, log tail and events to $OUT
+#   bash experiments/gpu_bg.sh poll <seconds>       wait, then copy the newest checkpoint (and the newest one 100+
+#       iterations older), the log tail and the events to $OUT
 #   bash experiments/gpu_bg.sh finish <eval_s>      stop training, export, lalo-eval (2000 envs x 20 s) -> $OUT
 #       (EVAL_ARGS="--level-sweep 0 0.5 1 --payload-grid base=0,10 box=0,5": more lalo-eval options)
 # The next poll must come within the machine's idle release (30 s) of the last one.
@@ -14,10 +15,19 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 RUN=/root/run_lalo; LOG=/root/train.log
 cmd=${1:?start|poll|finish}; shift
 newest() { ls -v "$RUN"/model_*.pt 2>/dev/null | tail -1; }
+iter_of() { local b; b=$(basename "$1" .pt); echo "${b#model_}"; }
+# the newest checkpoint at least KEEP_BACK (100) iterations older than $1: a safety net, should $1 be from a
+# run that has just begun to collapse (the collapse guard acts a few iterations after the drop)
+older_than() {
+  local n o="" f; n=$(iter_of "$1")
+  for f in $(ls -v "$RUN"/model_*.pt 2>/dev/null); do [ "$(iter_of "$f")" -le $((n - ${KEEP_BACK:-100})) ] && o=$f; done
+  echo "$o"
+}
 progress() { grep -E "collapse_guard|Learning iteration|Mean reward|Mean episode length|lin_vel_error|Curriculum/|Iteration time|Total timesteps|Error|error" "$LOG" 2>/dev/null | tail -${1:-8}; }
 bring_back() {
-  local last; last=$(newest)
+  local last back; last=$(newest)
   [ -n "$last" ] && cp "$last" "$OUT/"
+  [ -n "$last" ] && back=$(older_than "$last") && [ -n "$back" ] && cp "$back" "$OUT/"
   tail -c 20000 "$LOG" | grep -v "^Module" > "$OUT/train_tail.log"
   (cd "$RUN" 2>/dev/null && tar czf "$OUT/run.tgz" config.yaml launch.json events.out.tfevents.* profile.txt rollbacks.jsonl 2>/dev/null) || true
   nvidia-smi --query-gpu=memory.used,utilization.gpu --format=csv,noheader
