@@ -21,7 +21,7 @@ collapse_guard:              # ours (lalo.learning.collapse_guard): when the mea
   drop_ratio: 0.5            # newest checkpoint written before the drop at >= healthy_ratio x the peak, scale the
   patience: 3                # learning rate by lr_factor and go on (rollbacks.jsonl, Train/rollbacks); stop with an
   window: 200                # error after max_rollbacks. Armed once the peak reaches arm_fraction of the max episode
-  warmup: 50                 # length, and `warmup` iterations after a start, resume or rollback.
+  warmup: 50                 # length, and `warmup` iterations (at least one full episode) after a start/resume/rollback.
   arm_fraction: 0.25
   healthy_ratio: 0.8
   max_rollbacks: 3

@@ -397,11 +397,10 @@ def at_level(d: Mapping[str, Any] | None, level: float) -> dict[str, Any]:
     between nominal and the Table III draw, frozen: no level updates). ``level = 1`` is :func:`at_full_table`."""
     if not (math.isfinite(level) and 0.0 <= level <= 1.0):
         raise ValueError(f"randomization level must be in [0, 1], got {level}")
+    d = at_full_table(d)
     if level == 1.0:
-        return at_full_table(d)
-    d = load_config() if d is None else dict(_plain(d))
-    cur = {**(d.get("curriculum") or {}), "enabled": True, "level_init": float(level), "level_step": 0.0}
-    return {**d, "curriculum": cur, "carried_box": {**(d.get("carried_box") or {}), "enabled": False}}
+        return d
+    return {**d, "curriculum": {**d["curriculum"], "enabled": True, "level_init": float(level), "level_step": 0.0}}
 
 
 def _plain(d: Any) -> Any:
@@ -615,13 +614,13 @@ class Randomizer:
         }
         self._rows_of = {
             "contact": ("ground_friction", "restitution"),
-            "inertia": ("base_mass_offset", "hand_mass_offset", "base_com_offset", "link_mass_scaling"),
+            "inertia": ("base_mass_offset", "hand_mass_offset", "base_com_offset", "link_mass_scaling", "carried_box"),
             "frictionloss": ("joint_friction",), "armature": ("joint_armature",),
             "actuator": ("pd_factors", "torque_scaling"),
         }
         self._fields: dict[str, Tensor | None] = {}
         for group, names in self._writes.items():
-            on = any(c.is_on(r) for r in self._rows_of[group]) or (group == "inertia" and c.is_on("carried_box"))
+            on = any(c.is_on(r) for r in self._rows_of[group])
             for f in names:
                 t = sim.model_field(f)
                 if t.shape[0] != n or t.dim() != self._nom[f].dim() + 1:
@@ -632,7 +631,7 @@ class Randomizer:
                     t = None
                 self._fields[f] = t
         for f in ("body_subtreemass", "body_invweight0", "dof_invweight0"):
-            if any(c.is_on(r) for r in (*self._rows_of["inertia"], "joint_armature", "carried_box")):
+            if any(c.is_on(r) for r in (*self._rows_of["inertia"], "joint_armature")):
                 if sim.model_field(f).shape[0] != n:
                     raise ValueError(
                         f"randomization: set_const output {f!r} must be batched (SimConfig.batched_fields)")
@@ -894,7 +893,7 @@ class Randomizer:
     _PARAM_GROUPS = {
         "ground_friction": ("contact", "ground_friction"), "restitution": ("contact", "restitution"),
         "base_mass_offset": ("inertia", "base_mass_offset"), "hand_mass_offset": ("inertia", "hand_mass_offset"),
-        "box_mass": ("inertia", None),
+        "box_mass": ("inertia", "carried_box"),
         "base_com_offset": ("inertia", "base_com_offset"), "link_mass_scale": ("inertia", "link_mass_scaling"),
         "joint_friction": ("frictionloss", "joint_friction"), "joint_armature": ("armature", "joint_armature"),
         "kp_factor": ("actuator", "pd_factors"), "kd_factor": ("actuator", "pd_factors"),
@@ -924,9 +923,8 @@ class Randomizer:
         else:
             cur.copy_(v)
         if group is not None and any(self._fields[f] is None for f in self._writes[group]):
-            raise ValueError(f"randomization.{row or name}: model fields {self._writes[group]} are not batched per world")
-        if row is not None:
-            self._active[row] = True
+            raise ValueError(f"randomization.{row}: model fields {self._writes[group]} are not batched per world")
+        self._active[row] = True
         if group is not None:
             self._write(group)
             if group in ("inertia", "armature"):

@@ -54,7 +54,7 @@ METRICS: dict[str, tuple[str, str]] = {
     "height_error_squat": ("m", "height_error over the world-steps in squat mode"),
     "lin_vel_error": ("m/s", "mean ||v_xy - c_xy|| (base-frame planar velocity vs command) over all world-steps"),
     "lin_vel_error_x": ("m/s", "mean |v_x - c_vx|: the forward part of lin_vel_error"),
-    "lin_vel_error_y": ("m/s", "mean |v_y - c_vy|: the lateral part (a policy that never side-steps scores ~E|c_vy|)"),
+    "lin_vel_error_y": ("m/s", "mean |v_y - c_vy|: the lateral part (a policy that ignores c_vy scores ~E|c_vy|)"),
     "yaw_rate_error": ("rad/s", "mean |w_z - c_wz| (base-frame yaw rate vs command) over all world-steps"),
     "survival_rate": ("-", "fraction of worlds with no fall termination during the evaluation (time-outs survive)"),
     "falls": ("-", "fall terminations (all episodes, a fallen world is reset and continues)"),

@@ -54,14 +54,16 @@ class CollapseGuardConfig:
     """Learning rate after a rollback = this x the checkpoint's (the adaptive schedule adjusts it from there)."""
 
     @classmethod
-    def from_dict(cls, d: Mapping[str, Any] | None) -> CollapseGuardConfig:
+    def from_dict(cls, d: Mapping[str, Any] | CollapseGuardConfig | None) -> CollapseGuardConfig:
         """Build and validate; raises ``ValueError`` naming an unknown key or an out-of-range value."""
+        if isinstance(d, CollapseGuardConfig):
+            d = d.to_dict()
         cfg = cls()
         known = {f.name: f for f in dataclasses.fields(cls)}
         for key, val in (d or {}).items():
             if key not in known:
                 raise ValueError(f"agent.collapse_guard: unknown key {key!r}; known: {sorted(known)}")
-            if known[key].type in ("bool",):
+            if known[key].type == "bool":
                 if not isinstance(val, bool):
                     raise ValueError(f"agent.collapse_guard.{key} must be true or false, got {val!r}")
             elif known[key].type == "int":

@@ -101,7 +101,6 @@ def default_train_cfg(
     ``console``: ``line`` (one line per iteration, :mod:`lalo.learning.progress`), ``full`` (rsl-rl's block) or ``none``.
     """
     est_cfg = EstimatorConfig.from_dict(estimator)
-    guard = collapse_guard if isinstance(collapse_guard, CollapseGuardConfig) else CollapseGuardConfig.from_dict(collapse_guard)
     return {
         "num_steps_per_env": num_steps_per_env,
         "max_iterations": max_iterations,
@@ -112,7 +111,7 @@ def default_train_cfg(
         "seed": seed,
         "console": console,
         "check_for_nan": True,
-        "collapse_guard": guard.to_dict(),  # ours: lalo.learning.collapse_guard
+        "collapse_guard": CollapseGuardConfig.from_dict(collapse_guard).to_dict(),  # ours: lalo.learning.collapse_guard
         "obs_groups": {"actor": [POLICY_GROUP, ESTIMATE_GROUP], "critic": [CRITIC_GROUP]},
         "actor": {
             "class_name": "MLPModel",
