@@ -4,7 +4,8 @@
 # (A process started with setsid outlives the command that started it, until the machine goes back.)
 # usage (kit installed, from the repo root, `source /root/site/env.sh` first):
 #   bash experiments/gpu_bg.sh start [resume_checkpoint|-] [lalo-train overrides]   CUDA tests + learning bench, then train
-#       (SKIP_TESTS=1: neither; SKIP_BENCH=1: tests only; GRAPH_UPDATE=true|false|auto)
+#       (SKIP_TESTS=1: neither; SKIP_BENCH=1: tests only; GRAPH_UPDATE=true|false|auto;
+#        CUDA_TESTS_K: pytest -k of the CUDA tests, default "graphed or cuda")
 #   bash experiments/gpu_bg.sh poll <seconds>       wait, then copy the newest checkpoint (and the newest one 100+
 #       iterations older), the log tail and the events to $OUT
 #   bash experiments/gpu_bg.sh finish <eval_s>      stop training, export, lalo-eval (2000 envs x 20 s) -> $OUT
@@ -40,7 +41,7 @@ start)
   GRAPH_UPDATE=${GRAPH_UPDATE:-auto}
   if [ "${SKIP_TESTS:-0}" != 1 ]; then
     timeout 150 python3 -m pytest -q -p no:cacheprovider tests/env/test_step_graph.py tests/learning/test_graphed_update.py \
-      -k "graphed or cuda" -rA --tb=short 2>&1 | grep -v "^Module" > "$OUT/cuda_tests.log"; grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/cuda_tests.log" | tail -8  # whole log in $OUT
+      -k "${CUDA_TESTS_K:-graphed or cuda}" -rA --tb=short 2>&1 | grep -v "^Module" > "$OUT/cuda_tests.log"; grep -E "^(FAILED|ERROR)|passed|failed" "$OUT/cuda_tests.log" | tail -8  # whole log in $OUT
     [ "${SKIP_BENCH:-0}" = 1 ] || timeout 120 python3 -m lalo.cli.bench --num-envs 4096 --learning --repeats 3 --out "$OUT/learn_4096.json" 2>&1 \
       | grep -v "^Module" | tee "$OUT/bench.log" | grep "N=\|Error\|error"
   fi
