@@ -118,10 +118,16 @@ def test_the_step_draws_no_random_numbers():
     assert torch.equal(torch.get_rng_state(), before)
 
 
+def _grads(r: LaloRunner) -> list[torch.Tensor]:
+    mods = (r.alg.actor, r.alg.critic, r.alg.estimator)
+    return [torch.zeros_like(p) if p.grad is None else p.grad.detach().clone() for m in mods for p in m.parameters()]
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
 def test_cuda_graph_replay_equals_an_eager_step():
     """On CUDA the first update captures the mini-batch step (no fallback), and one replay from a given state
-    writes what one eager step from that state writes."""
+    computes what one eager step from that state computes: the same losses, the same gradients, and the same
+    parameter update wherever the gradient is above float32 noise."""
     torch.manual_seed(0)
     env = ToyLaloEnv(num_envs=64, max_episode_length=30, seed=0, device="cuda")
     cfg = small_train_cfg(console="none")
@@ -132,21 +138,33 @@ def test_cuda_graph_replay_equals_an_eager_step():
     assert g.fallback is None, f"capture failed: {g.fallback}"
     assert g.graph is not None
     state = _snapshot(r)
-    g._step()  # eager, from the state after the first update, on the same static buffers
-    torch.cuda.synchronize()
-    eager = [t.detach().clone() for t, _ in state]
-    for t, saved in state:
-        t.copy_(saved)
-    g.graph.replay()
-    torch.cuda.synchronize()
-    # Not bitwise: cuBLAS may pick other kernels inside the graph and GPU reductions are unordered. So each
-    # tensor's replay must match the eager result to 2 % of what the eager step changed, plus float32 rounding
-    # (H100, 2026-12-14: 1.2e-5 at most in a weight after lr 1e-3; ~15 ulp in the std of a near-1 parameter).
-    # A wrong step (a stale mini-batch, a missed buffer) moves the Adam moments by about the step itself.
+    n_params = sum(1 for m in (r.alg.actor, r.alg.critic, r.alg.estimator) for _ in m.parameters())
+    results = {}
+    for mode in ("replay", "eager"):  # replay first: the eager step rebinds .grad to new tensors
+        for t, saved in state:
+            t.copy_(saved)
+        g.graph.replay() if mode == "replay" else g._step()
+        torch.cuda.synchronize()
+        results[mode] = ([t.detach().clone() for t, _ in state], _grads(r))
+    (rep, rep_g), (eag, eag_g) = results["replay"], results["eager"]
+    # Not bitwise: cuBLAS may pick other kernels inside the graph and GPU reductions are unordered. An input column
+    # that is (nearly) constant gets a gradient of pure rounding noise, which Adam turns into a step of about lr in a
+    # random direction (H100, 2026-12-14: the actor's first layer differed by half its step). So the losses and
+    # gradients must agree to float32 accuracy, and the parameters where the gradient is above its noise.
     eps = torch.finfo(torch.float32).eps
-    for i, ((t, saved), e) in enumerate(zip(state, eager)):
-        diff, step = float((t - e).double().norm()), float((e - saved).double().norm())
-        tol = 0.02 * step + 16 * eps * float(saved.double().norm()) + 1e-7
-        assert diff <= tol, f"tensor {i} {tuple(t.shape)}: replay - eager {diff:.3g} > {tol:.3g} (eager step {step:.3g})"
+    k = next(i for i, (t, _) in enumerate(state) if t is g.loss_sums)
+    loss_r, loss_e = rep[k] - state[k][1], eag[k] - state[k][1]  # this step's value, surrogate and entropy
+    assert torch.allclose(loss_r, loss_e, rtol=1e-4, atol=1e-6), f"loss sums: replay {loss_r.tolist()} eager {loss_e.tolist()}"
+    for i, (a, b) in enumerate(zip(rep_g, eag_g)):
+        diff, scale = float((a - b).double().norm()), float(b.double().norm())
+        assert diff <= 1e-3 * scale + 1e-9, f"grad {i} {tuple(a.shape)}: replay - eager {diff:.3g} (|grad| {scale:.3g})"
+    for i, ((t, saved), a, b, gr) in enumerate(zip(state[:n_params], rep[:n_params], eag[:n_params], eag_g)):
+        live = gr.abs() > 1e-3 * float(gr.abs().max()) + 1e-12  # elements whose gradient is above its noise
+        if not bool(live.any()):
+            continue
+        diff = float((a - b)[live].double().norm())
+        step = float((b - saved)[live].double().norm())
+        tol = 0.02 * step + 16 * eps * float(saved[live].double().norm()) + 1e-7
+        assert diff <= tol, f"param {i} {tuple(a.shape)}: replay - eager {diff:.3g} > {tol:.3g} (eager step {step:.3g})"
     r.learn(2)  # replays keep training finite
     assert all(bool(torch.isfinite(p).all()) for p in r.alg.actor.parameters())
