@@ -44,6 +44,24 @@ def test_step_rewards_and_logs(env):
     assert torch.allclose(obs["policy"][:, :2].norm(dim=1), torch.ones(N), atol=1e-5)
 
 
+def test_direction_ratios_log_a_standing_robot_as_zero():
+    """Metrics/speed_ratio_*: zero actions hold the stand pose, so under forward, backward and sideways commands
+    the robot goes ~0 of the commanded velocity; a direction no world has keeps its last value."""
+    env = lalo.make_env(sim={"num_worlds": N, "device": "cpu"}, seed=5)  # its commands stay held: not the shared env
+    cmd = torch.tensor([[0.6, 0.0, 0.0, 0.85], [-0.5, 0.0, 0.0, 0.85], [0.0, 0.4, 0.0, 0.85], [0.0, 0.0, 0.0, 0.85]])
+    for _ in range(env.LOG_INTERVAL_STEPS):
+        env.set_command(cmd)
+        _, _, _, extras = env.step(torch.zeros(N, 12))
+        log = extras["log"] or {}
+    for d in ("forward", "backward", "sideways"):
+        assert abs(float(log[f"Metrics/speed_ratio_{d}"])) < 0.2, d
+    assert float(log["Metrics/yaw_ratio_turn"]) == 0.0  # no world turned in place yet: the initial value held
+    held = env._dir_held.clone()
+    env.set_command(torch.tensor([0.0, 0.0, 0.0, 0.85]).repeat(N, 1))
+    env.step(torch.zeros(N, 12))
+    assert torch.equal(env._dir_held, held)  # every world still: nothing to update
+
+
 def test_ik_offset_is_the_pd_target_for_zero_action(env):
     env.step(torch.zeros(N, 12))
     q_off = env.offsets(env.commands.command[:, 3])

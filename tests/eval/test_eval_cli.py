@@ -19,8 +19,11 @@ PNG = b"\x89PNG\r\n\x1a\n"
 # may be None when their sample is empty (no touch-down, no loaded foot, a command mode not drawn)
 OPTIONAL = {"impact_force_peak": "touchdowns", "impact_force_mean": "touchdowns", "slip_speed_mean": None,
             "slip_speed_max": None, "stumble_rate": None, "height_error_walk": None, "height_error_stand": None,
-            "height_error_squat": None}
-NONNEG = [k for k in METRICS if k not in ("survival_rate",)]
+            "height_error_squat": None,
+            # by command direction: 4 worlds x 1 s need not draw every direction
+            **{k: None for k in METRICS if k.startswith(("lin_vel_error_", "speed_ratio_", "yaw_rate_error_", "yaw_ratio_"))
+               and k not in ("lin_vel_error_x", "lin_vel_error_y")}}
+NONNEG = [k for k in METRICS if k not in ("survival_rate",) and not k.startswith(("speed_ratio_", "yaw_ratio_"))]
 
 
 @pytest.fixture(scope="module", autouse=True)

@@ -254,3 +254,33 @@ def test_factor_config_is_validated():
                       ("command_height", "m", 0.6, 1.0), ("kp_factor", "-", 1.0, 1.0))).validate()
     with pytest.raises(ValueError, match="command"):
         _cfg(factors=(("ground_friction", "-", 0.0, 2.0),)).validate()
+
+
+def test_tracking_by_command_direction_tells_a_walker_from_a_stander():
+    """Forward / backward / sideways / turn-in-place commands: a world that stands scores speed ratio 0 and the
+    full command as its error; one that goes as told scores 1 and no error; the still world counts in none."""
+    t = torch.tensor
+    cmd = t([[0.5, 0.2, 0.0, 0.85], [-0.4, 0.0, 0.0, 0.85], [0.05, 0.3, 0.0, 0.85], [0.0, 0.0, 0.6, 0.85],
+             [0.0, 0.0, 0.0, 0.85]])
+    vel = t([[0.5, 0.2, 0.0], [0.0, 0.0, 0.0], [0.05, 0.15, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    n = 5
+    acc = MetricAccumulator(n, _cfg(trace_steps=0))
+    acc.update(_step(n, done=[False] * n, fell=[False] * n, episode_step=[5] * n, command=cmd, lin_vel=vel,
+                     yaw_rate=t([0.0, 0.0, 0.0, 0.3, 0.0]), height=torch.full((n,), 0.85),
+                     mode=torch.zeros(n, dtype=torch.long), standing=t([False] * 4 + [True]),
+                     est=torch.zeros(n, 4), est_target=torch.zeros(n, 4), actions=torch.zeros(n, 2)))
+    m = acc.results()[0]["metrics"]
+    assert m["lin_vel_error_forward"] == pytest.approx(0.0, abs=1e-7)
+    assert m["speed_ratio_forward"] == pytest.approx(1.0)
+    assert m["lin_vel_error_backward"] == pytest.approx(0.4) and m["speed_ratio_backward"] == pytest.approx(0.0)
+    assert m["lin_vel_error_sideways"] == pytest.approx(0.15)
+    assert m["speed_ratio_sideways"] == pytest.approx((0.05 ** 2 + 0.3 * 0.15) / (0.05 ** 2 + 0.3 ** 2))
+    assert m["yaw_rate_error_turn"] == pytest.approx(0.3) and m["yaw_ratio_turn"] == pytest.approx(0.5)
+    # a class without world-steps is undefined, not zero
+    acc = MetricAccumulator(n, _cfg(trace_steps=0))
+    acc.update(_step(n, done=[False] * n, fell=[False] * n, episode_step=[5] * n, command=torch.zeros(n, 4),
+                     lin_vel=vel, yaw_rate=torch.zeros(n), height=torch.zeros(n), mode=torch.zeros(n, dtype=torch.long),
+                     standing=torch.ones(n, dtype=torch.bool), est=torch.zeros(n, 4), est_target=torch.zeros(n, 4),
+                     actions=torch.zeros(n, 2)))
+    m = acc.results()[0]["metrics"]
+    assert m["speed_ratio_backward"] is None and m["yaw_ratio_turn"] is None and m["lin_vel_error_forward"] is None

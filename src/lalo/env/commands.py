@@ -7,6 +7,19 @@ import torch
 from lalo.env.config import CommandConfig
 
 MODES = ("walk", "stand", "squat")
+DIRECTIONS = ("forward", "backward", "sideways", "turn", "still")
+"""Command directions, for tracking by direction (lalo-eval, ``Metrics/speed_ratio_*``): forward c_vx >= t;
+backward c_vx <= -t; sideways |c_vx| < t and |c_vy| >= t; turn |c_xy| < t and |c_wz| >= t; still: none of them."""
+DIRECTION_THRESHOLD = 0.1
+"""t (m/s, rad/s): the default ``commands.zero_threshold``, below which the sampler zeroes a command."""
+
+
+def command_direction(command: torch.Tensor, threshold: float = DIRECTION_THRESHOLD) -> torch.Tensor:
+    """[N] long index into :data:`DIRECTIONS` of commands ``[N, >=3]`` = [vx*, vy*, wz*, ...]."""
+    vx, vy, wz = command[:, 0], command[:, 1], command[:, 2]
+    t = threshold
+    turn = torch.where((vy.abs() < t) & (wz.abs() >= t), 3, 4)
+    return torch.where(vx >= t, 0, torch.where(vx <= -t, 1, torch.where(vy.abs() >= t, 2, turn)))
 
 
 def _uniform(lo: float, hi: float, n: int, device, gen) -> torch.Tensor:

@@ -21,7 +21,7 @@ import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from lalo.env.commands import CommandSampler
+from lalo.env.commands import DIRECTIONS, CommandSampler, command_direction
 from lalo.env.config import EnvConfig, env_config_from_dict
 from lalo.env.curriculum import UpperBodyTargets, tracking_success_ratio
 from lalo.env.observations import POLICY_DIM, ActionDelay, ProprioceptionDelay, projected_gravity, quat_rotate_inverse
@@ -121,6 +121,7 @@ class LaloEnv(VecEnv):
         self.termination_reason = torch.zeros(n, dtype=torch.long, device=dev)  # of the last step, see RUNNING..
         self.extras: dict[str, Any] = {"log": {}}
         self._ep_held = torch.zeros(len(self.rewards.weights), **f32)  # latest finished-episode means per term (per second)
+        self._dir_held = torch.zeros(4, **f32)  # latest speed ratios forward/backward/sideways, yaw ratio turn
         self._step_count = 0
         self._steps_since_rho = 0
         self._action_in = z(n, 12, **f32)          # step()'s input, a fixed address for the graphs
@@ -459,9 +460,25 @@ class LaloEnv(VecEnv):
         out["Sim/overflow_resets_total"] = self.overflow_count.float()
         out["Metrics/base_height_error"] = (state.base_height - state.command[:, 3]).abs().mean()
         out["Metrics/lin_vel_error"] = (state.base_lin_vel[:, :2] - state.command[:, :2]).norm(dim=1).mean()
+        out.update(self._direction_ratios(state))
         for k, v in self.randomizer.log_stats().items():
             out[k if "/" in k else f"Randomization/{k}"] = v
         return out
+
+    def _direction_ratios(self, state: RewardState) -> dict[str, torch.Tensor]:
+        """Achieved / commanded velocity by command direction (lalo.env.commands.DIRECTIONS), as lalo-eval's
+        speed_ratio_* and yaw_ratio_turn: 1 goes as told, 0 stands. A direction no world has this step keeps
+        its last value."""
+        c = state.command
+        onehot = torch.nn.functional.one_hot(command_direction(c), len(DIRECTIONS))[:, :4].to(c.dtype)
+        vc, cc = (state.base_lin_vel[:, :2] * c[:, :2]).sum(1), c[:, :2].square().sum(1)
+        wc, ww = state.base_ang_vel[:, 2] * c[:, 2], c[:, 2].square()
+        num = (torch.stack([vc, vc, vc, wc], 1) * onehot).sum(0)
+        den = (torch.stack([cc, cc, cc, ww], 1) * onehot).sum(0)
+        self._dir_held.copy_(torch.where(den > 0, num / den.clamp(min=1e-9), self._dir_held))
+        held = self._dir_held.clone()
+        names = [f"Metrics/speed_ratio_{d}" for d in DIRECTIONS[:3]] + ["Metrics/yaw_ratio_turn"]
+        return dict(zip(names, held.unbind(0)))
 
     # ------------------------------------------------------------------ extra API --------
     def set_upper_body_targets(self, q: torch.Tensor, envs: torch.Tensor | None = None) -> None:

@@ -29,8 +29,11 @@ from typing import Any
 
 import torch
 
+from lalo.env.commands import DIRECTIONS, command_direction
+
 __all__ = [
     "METRICS",
+    "DIRECTIONS",
     "MODES",
     "MetricConfig",
     "MetricAccumulator",
@@ -56,6 +59,16 @@ METRICS: dict[str, tuple[str, str]] = {
     "lin_vel_error_x": ("m/s", "mean |v_x - c_vx|: the forward part of lin_vel_error"),
     "lin_vel_error_y": ("m/s", "mean |v_y - c_vy|: the lateral part (a policy that ignores c_vy scores ~E|c_vy|)"),
     "yaw_rate_error": ("rad/s", "mean |w_z - c_wz| (base-frame yaw rate vs command) over all world-steps"),
+    # by command direction (DIRECTIONS): does the policy go where it is told, or stand?
+    "lin_vel_error_forward": ("m/s", "lin_vel_error over the world-steps with c_vx >= 0.1 m/s"),
+    "lin_vel_error_backward": ("m/s", "lin_vel_error over the world-steps with c_vx <= -0.1 m/s"),
+    "lin_vel_error_sideways": ("m/s", "lin_vel_error over the world-steps with |c_vx| < 0.1 and |c_vy| >= 0.1 m/s"),
+    "yaw_rate_error_turn": ("rad/s", "yaw_rate_error over the world-steps that only turn (|c_xy| < 0.1, |c_wz| >= 0.1)"),
+    "speed_ratio_forward": ("-", "sum(v_xy . c_xy) / sum(|c_xy|^2) over the forward world-steps: "
+                                 "1 = goes at the commanded velocity, 0 = stands"),
+    "speed_ratio_backward": ("-", "the same over the backward world-steps"),
+    "speed_ratio_sideways": ("-", "the same over the sideways world-steps"),
+    "yaw_ratio_turn": ("-", "sum(w_z c_wz) / sum(c_wz^2) over the turn-in-place world-steps (1 turns as told, 0 does not)"),
     "survival_rate": ("-", "fraction of worlds with no fall termination during the evaluation (time-outs survive)"),
     "falls": ("-", "fall terminations (all episodes, a fallen world is reset and continues)"),
     "falls_per_env": ("-", "falls / worlds"),
@@ -204,6 +217,9 @@ class MetricAccumulator:
         self.n_track, self.h_err, self.v_err, self.w_err = z(G), z(G), z(G), z(G)
         self.vxy_err = z(G, 2)  # per-axis |v - c| (x, y)
         self.mode_err, self.mode_n = z(G, len(MODES)), z(G, len(MODES))
+        D = len(DIRECTIONS)  # per command direction: n, ||v - c||, |w - c_w|, v . c, |c|^2, w c_w, c_w^2
+        self.dir_n, self.dir_v_err, self.dir_w_err = z(G, D), z(G, D), z(G, D)
+        self.dir_vc, self.dir_cc, self.dir_wc, self.dir_ww = z(G, D), z(G, D), z(G, D), z(G, D)
         self.bin_err, self.bin_n = z(G, B), z(G, B)
         # survival
         self.in_first = torch.ones(self.n, dtype=torch.bool, device=dev)
@@ -278,10 +294,21 @@ class MetricAccumulator:
         idx = self.groups * len(MODES) + m
         self.mode_err.view(-1).index_add_(0, idx, herr.double())
         self.mode_n.view(-1).index_add_(0, idx, torch.ones_like(herr, dtype=torch.float64))
+        self._directions(s, vxy.norm(dim=1), werr)
         b = torch.bucketize(s.command[:, 3].float().contiguous(), self._h_edges, right=True)  # clamped to the edge bins
         idx = self.groups * self._B + b
         self.bin_err.view(-1).index_add_(0, idx, herr.double())
         self.bin_n.view(-1).index_add_(0, idx, torch.ones_like(herr, dtype=torch.float64))
+
+    def _directions(self, s: StepSample, verr: torch.Tensor, werr: torch.Tensor) -> None:
+        """Tracking error and achieved / commanded velocity per command direction (:data:`DIRECTIONS`)."""
+        c = s.command
+        idx = self.groups * len(DIRECTIONS) + command_direction(c)
+        cxy, wz = c[:, :2], c[:, 2]
+        for target, v in ((self.dir_n, torch.ones_like(verr)), (self.dir_v_err, verr), (self.dir_w_err, werr),
+                          (self.dir_vc, (s.lin_vel[:, :2] * cxy).sum(1)), (self.dir_cc, cxy.square().sum(1)),
+                          (self.dir_wc, s.yaw_rate * wz), (self.dir_ww, wz.square())):
+            target.view(-1).index_add_(0, idx, v.double())
 
     def _survival(self, s: StepSample, m: torch.Tensor) -> None:
         self.first_len += self.in_first.long()
@@ -419,6 +446,11 @@ class MetricAccumulator:
                 "lin_vel_error_x": ratio(c["vxy_err"][g, 0], n_track),
                 "lin_vel_error_y": ratio(c["vxy_err"][g, 1], n_track),
                 "yaw_rate_error": ratio(c["w_err"][g], n_track),
+                **{f"lin_vel_error_{d}": ratio(c["dir_v_err"][g, i], c["dir_n"][g, i])
+                   for i, d in enumerate(DIRECTIONS[:3])},
+                "yaw_rate_error_turn": ratio(c["dir_w_err"][g, 3], c["dir_n"][g, 3]),
+                **{f"speed_ratio_{d}": ratio(c["dir_vc"][g, i], c["dir_cc"][g, i]) for i, d in enumerate(DIRECTIONS[:3])},
+                "yaw_ratio_turn": ratio(c["dir_wc"][g, 3], c["dir_ww"][g, 3]),
                 "survival_rate": ratio(survived[g], nenv[g]),
                 "falls": float(c["falls"][g]),
                 "falls_per_env": ratio(c["falls"][g], nenv[g]),
