@@ -162,7 +162,8 @@ def test_learn_logs_estimator_and_env_scalars(make_runner, tmp_path: Path) -> No
     acc = EventAccumulator(str(tmp_path))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
-    for key in ("vel", "height", "swap", "vx_mse", "vy_mse", "height_mse", "shift_vel", "shift_latent"):
+    for key in ("vel", "height", "swap", "vx_mse", "vy_mse", "height_mse", "shift_vel", "shift_latent",
+                "rollout_vx_mse", "rollout_vy_mse", "rollout_height_mse"):
         assert f"Estimator/{key}" in tags
     assert "/toy/rho" in tags and "Episode/toy_reward" in tags  # env extras["log"] (rsl-rl Logger)
     assert "Loss/surrogate" in tags
@@ -313,11 +314,17 @@ def test_estimator_shift_measures_how_far_an_update_moves_the_policy_input(make_
     runner.learn(1)
     alg = runner.alg
     probe = alg._estimator_probe()
-    assert probe[0].shape[0] <= alg.SHIFT_PROBE
-    assert alg._estimator_shift(probe) == {"shift_vel": 0.0, "shift_latent": 0.0}  # nothing changed
+    hist, target, before = probe
+    assert hist.shape[0] <= alg.SHIFT_PROBE and target.shape == (hist.shape[0], 4)
+    shift = alg._estimator_shift(probe)
+    assert shift["shift_vel"] == 0.0 and shift["shift_latent"] == 0.0  # nothing changed
+    # the rollout MSE is the pre-update estimate's error on the probe samples, per component
+    for i, k in ((0, "vx"), (1, "vy"), (3, "height")):
+        assert shift[f"rollout_{k}_mse"] == pytest.approx(float((before[:, i] - target[:, i]).square().mean()), rel=1e-5)
     with torch.no_grad():
         alg.estimator.source.mlp[-1].bias.add_(0.1)  # every output moves by 0.1
     shift = alg._estimator_shift(probe)
     assert shift["shift_vel"] == pytest.approx(0.1 * 3**0.5, rel=1e-4) and shift["shift_latent"] > 0
+    assert shift["rollout_vx_mse"] == pytest.approx(float((before[:, 0] - target[:, 0]).square().mean()), rel=1e-5)
     stats = alg.estimator_stats
     assert stats["shift_vel"] > 0 and 0 <= stats["shift_latent"] <= 2  # the last update's, logged as Estimator/*

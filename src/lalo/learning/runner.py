@@ -273,24 +273,29 @@ class LaloPPO(PPO):
     SHIFT_PROBE = 2048
     """Rollout samples on which :meth:`update` measures how far one update moves the estimator's output."""
 
-    def _estimator_probe(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(history, estimate) of up to ``SHIFT_PROBE`` samples spread over the rollout, before the update."""
-        hist = self.storage.observations[HISTORY_GROUP].flatten(0, 1)
-        hist = hist[:: max(1, hist.shape[0] // self.SHIFT_PROBE)][: self.SHIFT_PROBE].clone()
+    def _estimator_probe(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(history, est_target, estimate) of up to ``SHIFT_PROBE`` samples spread over the rollout, before the update."""
+        obs = self.storage.observations
+        stride = max(1, obs[HISTORY_GROUP].flatten(0, 1).shape[0] // self.SHIFT_PROBE)
+        hist = obs[HISTORY_GROUP].flatten(0, 1)[::stride][: self.SHIFT_PROBE].clone()
+        target = obs[EST_TARGET_GROUP].flatten(0, 1)[::stride][: self.SHIFT_PROBE].clone()
         with torch.no_grad():
-            return hist, self.estimator.estimate(hist)
+            return hist, target, self.estimator.estimate(hist)
 
-    def _estimator_shift(self, probe: tuple[torch.Tensor, torch.Tensor]) -> dict[str, float]:
+    def _estimator_shift(self, probe: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> dict[str, float]:
         """``shift_vel``: RMS change of v̂ (m/s) and ``shift_latent``: 1 - mean cosine of the latents, between
-        before and after this update, on the same samples (one host read). The policy reads both: a jump here
-        changes its input without any change in the world (the 2026-12-14 collapse began with one)."""
-        hist, before = probe
+        before and after this update, on the same samples. The policy reads both: a jump here changes its input
+        without any change in the world (the 2026-12-14 collapse began with one). ``rollout_vx_mse``, ``_vy_``,
+        ``_height_``: the estimator's error on these samples before it trained on them -- what lalo-eval measures,
+        where ``vx_mse`` ... are means over the update's 5 epochs on the same batch. One host read."""
+        hist, target, before = probe
         with torch.no_grad():
             after = self.estimator.estimate(hist)
             dv = (after[:, :3] - before[:, :3]).square().sum(-1).mean().sqrt()
             dz = 1.0 - F.cosine_similarity(after[:, 4:], before[:, 4:], dim=-1).mean()
-        v, z = torch.stack([dv, dz]).tolist()
-        return {"shift_vel": v, "shift_latent": z}
+            mse = (before[:, :4] - target[:, :4]).square().mean(0)
+        v, z, mx, my, _, mh = torch.cat([torch.stack([dv, dz]), mse]).tolist()
+        return {"shift_vel": v, "shift_latent": z, "rollout_vx_mse": mx, "rollout_vy_mse": my, "rollout_height_mse": mh}
 
     def update(self) -> dict[str, float]:
         """PPO update (rsl-rl) with one estimator step per mini-batch; estimator stats go to ``estimator_stats``."""
