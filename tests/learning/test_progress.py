@@ -58,3 +58,7 @@ def test_line_shows_both_curricula(make_runner):
               "Curriculum/randomization_level": 0.45, "Estimator/vx_mse": None}
     text = line.format(kw, extras)
     assert "rho 0.10" in text and "dr 0.45" in text and "v-err 0.30 m/s" in text
+    assert "go " not in text  # no direction ratios logged
+    extras.update({"Metrics/speed_ratio_forward": 0.78, "Metrics/speed_ratio_backward": -0.01,
+                   "Metrics/speed_ratio_sideways": 0.05, "Metrics/yaw_ratio_turn": 0.36})
+    assert "go 0.78/-0.01/0.05/0.36" in line.format(kw, extras)

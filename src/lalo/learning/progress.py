@@ -29,6 +29,11 @@ def _rate(r: float) -> str:
     return f"{r / 1e3:.0f}k" if r >= 1e4 else f"{r:.0f}"
 
 
+DIRECTION_KEYS = ("Metrics/speed_ratio_forward", "Metrics/speed_ratio_backward", "Metrics/speed_ratio_sideways",
+                  "Metrics/yaw_ratio_turn")
+"""Shown as ``go f/b/s/t``: achieved / commanded velocity per command direction (1 goes as told, 0 stands)."""
+
+
 class ProgressLine:
     """Replaces the printing of an rsl-rl ``Logger`` (TensorBoard logging is untouched)."""
 
@@ -49,7 +54,7 @@ class ProgressLine:
             return self._log(**kw)
         extras = {k: _mean_extra(lg.ep_extras, k) for k in
                   ("Metrics/base_height_error", "Metrics/lin_vel_error", "Curriculum/rho",
-                   "Curriculum/randomization_level", "Estimator/vx_mse")}
+                   "Curriculum/randomization_level", "Estimator/vx_mse", *DIRECTION_KEYS)}
         with contextlib.redirect_stdout(io.StringIO()):
             self._log(**kw)
         if self.mode == "none":
@@ -72,6 +77,9 @@ class ProgressLine:
             parts.append(f"h-err {100 * extras['Metrics/base_height_error']:.2f} cm")
         if extras["Metrics/lin_vel_error"] is not None:
             parts.append(f"v-err {extras['Metrics/lin_vel_error']:.2f} m/s")
+        ratios = [extras.get(k) for k in DIRECTION_KEYS]
+        if all(r is not None for r in ratios):  # achieved / commanded: forward, backward, sideways, turn
+            parts.append("go " + "/".join(f"{r:.2f}" for r in ratios))
         if extras["Curriculum/rho"] is not None:
             parts.append(f"rho {extras['Curriculum/rho']:.2f}")
         if extras.get("Curriculum/randomization_level") is not None:
