@@ -122,6 +122,7 @@ class LaloEnv(VecEnv):
         self.extras: dict[str, Any] = {"log": {}}
         self._ep_held = torch.zeros(len(self.rewards.weights), **f32)  # latest finished-episode means per term (per second)
         self._dir_held = torch.zeros(4, **f32)  # latest speed ratios forward/backward/sideways, yaw ratio turn
+        self._dir_index = torch.arange(4, device=dev)  # DIRECTIONS[:4]
         self._step_count = 0
         self._steps_since_rho = 0
         self._action_in = z(n, 12, **f32)          # step()'s input, a fixed address for the graphs
@@ -470,7 +471,7 @@ class LaloEnv(VecEnv):
         speed_ratio_* and yaw_ratio_turn: 1 goes as told, 0 stands. A direction no world has this step keeps
         its last value."""
         c = state.command
-        onehot = torch.nn.functional.one_hot(command_direction(c), len(DIRECTIONS))[:, :4].to(c.dtype)
+        onehot = (command_direction(c).unsqueeze(1) == self._dir_index).to(c.dtype)  # [N, 4]; no one_hot (host checks)
         vc, cc = (state.base_lin_vel[:, :2] * c[:, :2]).sum(1), c[:, :2].square().sum(1)
         wc, ww = state.base_ang_vel[:, 2] * c[:, 2], c[:, 2].square()
         num = (torch.stack([vc, vc, vc, wc], 1) * onehot).sum(0)
