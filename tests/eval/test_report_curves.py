@@ -1,4 +1,5 @@
-"""Training curves read back from TensorBoard, with env steps counted over all ranks."""
+"""Report figures that need no rollout: training curves read back from TensorBoard (env steps counted over all
+ranks) and the by-direction tracking bars."""
 import json
 
 from omegaconf import OmegaConf
@@ -51,3 +52,17 @@ def test_compare_runs_plots_each_run(tmp_path):
     drawn = mod.main([*runs, "--out", str(out), "--steps-per-iteration", "96"])
     assert drawn["Metrics/lin_vel_error"] == 2 and drawn["Curriculum/randomization_level"] == 2
     assert drawn["Curriculum/rho"] == 0 and out.stat().st_size > 10_000
+
+
+def test_direction_plot_draws_groups_with_ratios_and_skips_without(tmp_path):
+    from lalo.eval.report import plot_direction_tracking
+
+    def group(**ratios):
+        keys = ("speed_ratio_forward", "speed_ratio_backward", "speed_ratio_sideways", "yaw_ratio_turn")
+        return {"metrics": {k: {"mean": ratios.get(k), "std": 0.05 if k in ratios else None, "n": 3} for k in keys}}
+
+    walker = group(speed_ratio_forward=0.78, speed_ratio_backward=-0.01, speed_ratio_sideways=0.05, yaw_ratio_turn=0.36)
+    path = plot_direction_tracking({"lalo": walker, "stands": group()}, tmp_path / "d.png")
+    assert path is not None and (tmp_path / "d.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert plot_direction_tracking({"stands": group()}, tmp_path / "none.png") is None
+    assert not (tmp_path / "none.png").exists()

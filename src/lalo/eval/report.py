@@ -6,7 +6,8 @@ Figures, after the paper:
 * ``actions.png`` -- per-joint distribution of the 12 leg actions in steady walking, one violin per group (Fig. 5);
 * ``training_curves.png`` -- Episode_Reward/base_height_tracking and Train/mean_episode_length vs env steps from
   the runs' TensorBoard event files (Fig. 4), when run directories were evaluated;
-* ``payload.png`` -- survival and base-height error over the payload grid, when a grid was given.
+* ``payload.png`` -- survival and base-height error over the payload grid, when a grid was given;
+* ``directions.png`` -- achieved / commanded velocity per command direction (forward, backward, sideways, turn).
 """
 from __future__ import annotations
 
@@ -23,6 +24,7 @@ __all__ = [
     "fmt",
     "fmt_agg",
     "plot_action_distributions",
+    "plot_direction_tracking",
     "plot_estimator_trace",
     "plot_payload",
     "plot_training_curves",
@@ -301,6 +303,40 @@ def plot_payload(groups: Mapping[str, Mapping[str, Any]], path: str | os.PathLik
                             bbox={"boxstyle": "round,pad=0.2", "fc": "white", "ec": "none", "alpha": 0.7})
             ax.set_title(f"{name}: {label}", fontsize=10)
             fig.colorbar(im, ax=ax)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return str(path)
+
+
+DIRECTION_RATIOS = (("forward", "speed_ratio_forward"), ("backward", "speed_ratio_backward"),
+                    ("sideways", "speed_ratio_sideways"), ("turn in place", "yaw_ratio_turn"))
+
+
+def plot_direction_tracking(groups: Mapping[str, Mapping[str, Any]], path: str | os.PathLike) -> str | None:
+    """Achieved / commanded velocity per command direction, one bar per group (mean ± std over its runs): a
+    policy that only walks forward shows one bar near 1 and the others near 0. None when no group has a ratio."""
+    names = [n for n, g in groups.items() if any((g["metrics"].get(k) or {}).get("mean") is not None
+                                                 for _, k in DIRECTION_RATIOS)]
+    if not names:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(7, 3.6))
+    width = 0.8 / len(names)
+    for j, n in enumerate(names):
+        ms = [groups[n]["metrics"].get(k) or {} for _, k in DIRECTION_RATIOS]
+        mean = [float("nan") if m.get("mean") is None else m["mean"] for m in ms]
+        std = [0.0 if not m.get("std") else m["std"] for m in ms]
+        ax.bar([i + (j - (len(names) - 1) / 2) * width for i in range(len(ms))], mean, width, yerr=std, label=n,
+               capsize=3)
+    ax.axhline(1.0, color="k", ls="--", lw=0.8)
+    ax.axhline(0.0, color="k", lw=0.8)
+    ax.set_xticks(range(len(DIRECTION_RATIOS)))
+    ax.set_xticklabels([d for d, _ in DIRECTION_RATIOS])
+    ax.set_ylabel("achieved / commanded velocity")
+    ax.set_title("tracking by command direction (1: goes as told, 0: stands)", fontsize=10)
+    if len(names) > 1:
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -605,6 +641,9 @@ def write_report(results: dict[str, Any], out_dir: str | os.PathLike, plots: boo
         lsg = {n: g["level_sweep"] for n, g in groups.items() if g.get("level_sweep")}
         if lsg:
             figures["level_sweep"] = plot_level_sweep(lsg, out / "level_sweep.png")
+        directions = plot_direction_tracking(groups, out / "directions.png")
+        if directions:
+            figures["directions"] = directions
         ff = {n: g["fall_factors"] for n, g in groups.items() if g.get("fall_factors")}
         if ff:
             figures["fall_factors"] = plot_fall_factors(ff, out / "fall_factors.png")
