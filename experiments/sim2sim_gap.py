@@ -20,6 +20,8 @@ SCENARIOS = {  # [vx, vy, wz, z_b*]
     "walk 0.5 m/s": [0.5, 0.0, 0.0, 0.85],
     "walk+turn": [0.3, 0.0, 0.5, 0.85],
     "side 0.2 m/s": [0.0, 0.2, 0.0, 0.85],
+    "back 0.3 m/s": [-0.3, 0.0, 0.0, 0.85],
+    "turn 0.5 rad/s": [0.0, 0.0, 0.5, 0.85],
     "squat 0.65 m": [0.0, 0.0, 0.0, 0.65],
 }
 KEYS = ("survival_rate", "height_error", "lin_vel_error", "yaw_rate_error")
