@@ -275,10 +275,9 @@ class LaloPPO(PPO):
 
     def _estimator_probe(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """(history, est_target, estimate) of up to ``SHIFT_PROBE`` samples spread over the rollout, before the update."""
-        obs = self.storage.observations
-        stride = max(1, obs[HISTORY_GROUP].flatten(0, 1).shape[0] // self.SHIFT_PROBE)
-        hist = obs[HISTORY_GROUP].flatten(0, 1)[::stride][: self.SHIFT_PROBE].clone()
-        target = obs[EST_TARGET_GROUP].flatten(0, 1)[::stride][: self.SHIFT_PROBE].clone()
+        hist, target = (self.storage.observations[k].flatten(0, 1) for k in (HISTORY_GROUP, EST_TARGET_GROUP))
+        stride = max(1, hist.shape[0] // self.SHIFT_PROBE)
+        hist, target = (t[::stride][: self.SHIFT_PROBE].clone() for t in (hist, target))
         with torch.no_grad():
             return hist, target, self.estimator.estimate(hist)
 
