@@ -7,6 +7,7 @@ Public API::
     env = lalo.make_env(sim={"num_worlds": 4096, "device": "cuda:0"})   # rsl-rl VecEnv
     runner = lalo.LaloRunner(env, lalo.default_train_cfg(), log_dir="runs/x", device="cuda:0")
     policy = lalo.load_exported_policy("runs/x/exported")                 # deployment
+    policy = lalo.load_exported_policy(lalo.default_policy())             # the shipped policy
 """
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ _LAZY = {
     "make_env": "lalo.env.env", "LaloEnv": "lalo.env.env", "EnvConfig": "lalo.env.config",
     "LaloRunner": "lalo.learning.runner", "default_train_cfg": "lalo.learning.runner",
     "load_exported_policy": "lalo.learning.export", "export_policy": "lalo.learning.export",
+    "default_policy": "lalo.policies",
 }
 __all__ = ["Robot", "RobotConfigError", "load_robot", *_LAZY]
 

@@ -289,3 +289,13 @@ def test_commanded_height_slews_at_the_trained_rate(policy_dir):
     meta["command"]["height_rate"] = -1.0
     with pytest.raises(MetadataError, match="height_rate"):
         DeploymentSpec.from_metadata(meta)
+
+
+def test_lalo_play_default_runs_the_shipped_policy(tmp_path, capsys):
+    from lalo.cli.play import main
+    from lalo.policies import default_policy
+
+    out = tmp_path / "play"
+    assert main(["default", "--duration", "0.2", "--no-frames", "--out", str(out)]) == 0
+    res = json.loads((out / "metrics.json").read_text())
+    assert res["config"]["policy_dir"] == str(default_policy())

@@ -6,8 +6,10 @@ from pathlib import Path
 import pytest
 import torch
 
+from lalo.policies import default_policy
+
 ROOT = Path(__file__).resolve().parents[2]
-POLICY = ROOT / "policies" / "interim-2026-12-14-h100-iter2125"
+POLICY = default_policy()
 
 
 def _gap_module():

@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
         os.environ["MUJOCO_GL"] = "egl"
     p = argparse.ArgumentParser(prog="lalo-play", description="Run an exported lalo policy in MuJoCo C (sim-to-sim).")
-    p.add_argument("policy_dir", help="export directory (policy.pt + policy.json)")
+    p.add_argument("policy_dir", help="export directory (policy.pt + policy.json), or 'default' (the shipped policy)")
     p.add_argument("--command", type=float, nargs=4, metavar=("VX", "VY", "WZ", "Z"), default=[0.0, 0.0, 0.0, 0.891],
                    help="command [v_x* m/s, v_y* m/s, w_z* rad/s, z_b* m] (default: stand at 0.891 m)")
     p.add_argument("--duration", type=float, default=10.0, help="seconds per episode (default 10)")
@@ -50,6 +50,10 @@ def main(argv: list[str] | None = None) -> int:
 
     from lalo.eval.sim2sim import Sim2SimRunner, metrics, save_frames, trajectory_to_jsonable
 
+    if args.policy_dir == "default" and not Path("default").exists():
+        from lalo.policies import default_policy
+
+        args.policy_dir = str(default_policy())
     t0 = time.perf_counter()
     runner = Sim2SimRunner(args.policy_dir, scene=args.scene, latency_ms=args.latency_ms,
                            obs_latency_ms=args.obs_latency_ms, seed=args.seed, num_episodes=args.episodes)

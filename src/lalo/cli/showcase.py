@@ -2,7 +2,7 @@
 
 1. Load the robot, stand it under PD at q_off(z) for 5 s in MuJoCo at several heights, print a
    summary and render ``robot.png``.
-2. Run the interim trained policy (``policies/interim-2026-12-14-h100-iter2125``: about 23 min of training
+2. Run the shipped default policy (``lalo.default_policy()``, ``policies/interim-2026-12-14-h100-iter2125``: about 23 min of training
    on one H100; it walks, a little slower than commanded, and squats) in the MuJoCo C deployment loop: stand, walk
    at a commanded 0.8 m/s, stop, squat to 0.70 m; print its speed and height tracking per segment and
    save a filmstrip ``policy_demo.png``.
@@ -16,7 +16,6 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-INTERIM_POLICY = Path(__file__).resolve().parents[3] / "policies" / "interim-2026-12-14-h100-iter2125"
 # stand, walk forward, stop, squat (segments: start time [s], command [vx, vy, wz, z_b*])
 DEMO_SCHEDULE = [(0.0, [0.0, 0.0, 0.0, 0.891]), (2.0, [0.8, 0.0, 0.0, 0.85]), (6.0, [0.0, 0.0, 0.0, 0.85]),
                  (8.0, [0.0, 0.0, 0.0, 0.70])]
@@ -92,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robot", default="tiangong2pro")
     p.add_argument("--out", default="outputs/showcase")
     p.add_argument("--heights", type=float, nargs="+", default=[0.95, 0.891, 0.80, 0.75])
-    p.add_argument("--policy", default=str(INTERIM_POLICY), help="exported policy for the demo ('' = none)")
+    p.add_argument("--policy", default=None, help="exported policy for the demo (default: the shipped policy; '' = none)")
     p.add_argument("--policy-duration", type=float, default=10.0, help="seconds of the stand-walk-stop-squat demo (default 10)")
     p.add_argument("--no-render", action="store_true", help="skip the images")
     args = p.parse_args(argv)
@@ -120,12 +119,17 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as e:  # rendering needs an OpenGL backend (MUJOCO_GL=egl|osmesa)
             print(f"\nrendering skipped ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa")
     ok = all(r.ok for r in results)
+    if args.policy is None:
+        from lalo.policies import default_policy
+
+        args.policy = str(default_policy())
     if args.policy:
         policy = Path(args.policy)
         if (policy / "policy.pt").is_file():
             ok &= policy_demo(policy, out, args.policy_duration, images=not args.no_render)
         else:
-            print(f"\nno exported policy at {policy}: policy demo skipped")
+            print(f"\nno exported policy at {policy} (policy.pt missing)")
+            ok = False
     return 0 if ok else 1
 
 

@@ -1,0 +1,36 @@
+"""The trained policies that ship with lalo (``policies/<name>/``: ``policy.pt``, ``policy.json``, README).
+
+``default_policy()`` is the folder of the embedded default policy, which ``lalo-showcase``,
+``lalo-play default`` and :func:`lalo.load_exported_policy` use::
+
+    import lalo
+    policy = lalo.load_exported_policy(lalo.default_policy())
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+POLICIES_DIR = Path(__file__).resolve().parents[2] / "policies"
+DEFAULT_POLICY = "interim-2026-12-14-h100-iter2125"
+"""Name of the default policy's folder under ``policies/`` (its README has its evaluation)."""
+
+
+def policies_dir() -> Path:
+    """Folder holding the shipped policies (``policies/`` of the checkout)."""
+    if not POLICIES_DIR.is_dir():
+        raise FileNotFoundError(f"the shipped policies are not at {POLICIES_DIR} (lalo must run from its checkout)")
+    return POLICIES_DIR
+
+
+def available_policies() -> list[str]:
+    """Names of the shipped policies (folders with a ``policy.json``)."""
+    return sorted(p.name for p in policies_dir().iterdir() if (p / "policy.json").is_file())
+
+
+def default_policy(name: str | None = None) -> Path:
+    """Folder of the shipped policy ``name`` (None: the default); raises naming the known ones."""
+    name = DEFAULT_POLICY if name is None else name
+    path = policies_dir() / name
+    if not (path / "policy.json").is_file() or not (path / "policy.pt").is_file():
+        raise FileNotFoundError(f"no shipped policy {name!r} in {policies_dir()}; known: {available_policies()}")
+    return path
