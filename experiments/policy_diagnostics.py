@@ -45,13 +45,18 @@ def torque_headroom(policy_dir: str, command: list[float], num_envs: int = 8, du
             "share_above_0.9": (R > 0.9).float().mean((0, 1)).tolist(), "up_at_end": int(alive.sum())}
 
 
-def height_offset(policy_dir: str, num_envs: int = 32, steps: int = 600, skip: int = 50) -> dict:
+def height_offset(policy_dir: str, num_envs: int = 32, steps: int = 600, skip: int = 50,
+                  action_std: float = 0.0, seed: int = 0) -> dict:
+    """``action_std`` > 0 adds Gaussian action noise of that std, as the stochastic training policy does."""
     env, policy = _policy_env(policy_dir, num_envs, "cpu")
+    gen = torch.Generator().manual_seed(seed)
     obs, rows = env.get_observations(), []
     for t in range(steps):
         with torch.no_grad():
             est = policy.estimate(obs["history"])
             action = policy(obs["history"])
+            if action_std > 0:
+                action = action + action_std * torch.randn(action.shape, generator=gen)
         if t >= skip:
             rows.append(torch.stack([est[:, 3] - obs["est_target"][:, 3], obs["est_target"][:, 3],
                                      env.commands.mode.float()], 1))
@@ -84,6 +89,8 @@ def main() -> None:
     h.add_argument("policy_dir")
     h.add_argument("--num-envs", type=int, default=32)
     h.add_argument("--steps", type=int, default=600)
+    h.add_argument("--action-std", type=float, default=0.0,
+                   help="Gaussian action noise, as in the stochastic training rollouts (0: deterministic)")
     a = p.parse_args()
     if a.what == "torque":
         r = torque_headroom(a.policy_dir, a.command, a.num_envs, a.duration)
@@ -91,7 +98,7 @@ def main() -> None:
         for n, m, s in zip(r["joints"], r["max"], r["share_above_0.9"]):
             print(f"{n:20s} max |tau|/tau_max {m:.2f}   steps > 0.9: {100 * s:.1f} %")
     else:
-        r = height_offset(a.policy_dir, a.num_envs, a.steps)
+        r = height_offset(a.policy_dir, a.num_envs, a.steps, action_std=a.action_std)
         print(f"MSE {r.pop('mse'):.3g}")
         for k, v in r.items():
             print(f"{k:16s} n {v['n']:6d}   z_hat - h_b {v['mean_cm']:+.2f} cm (std {v['std_cm']:.2f})")
