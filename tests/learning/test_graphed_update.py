@@ -118,6 +118,33 @@ def test_the_step_draws_no_random_numbers():
     assert torch.equal(torch.get_rng_state(), before)
 
 
+def test_captured_buffers_stay_bound_across_normaliser_updates():
+    """rsl-rl's EmpiricalNormalization.update rebinds ``_std``; a CUDA graph captured before would keep reading the old
+    tensor (H100, 2026-12-14: replay and eager step differed in value and surrogate loss, not in entropy). After each
+    update every buffer the captured step reads is again the captured tensor, holding the new statistics."""
+    r = _runner(True)
+    r.learn(1)
+    g = r.alg._graphed
+    g._record_buffers()  # as right after a CUDA capture
+    recorded = list(g._captured_buffers)
+    stds = [(mod, t) for mod, name, t in recorded if name == "_std"]
+    assert stds, "no normaliser std among the buffers"
+    before = [t.clone() for _, t in stds]
+    step, checked = g._step, []
+
+    def checking_step():  # every mini-batch step reads the captured tensors, holding the current statistics
+        assert all(mod._buffers[name] is t for mod, name, t in recorded)
+        checked.append(all(torch.allclose(t, torch.sqrt(mod._var)) for mod, t in stds))
+        step()
+
+    g._step = checking_step
+    for _ in range(2):
+        r.learn(1)  # rollout, update (actor and critic normalisers at its end), then the estimator's normalisers
+    assert g.buffer_rebinds > 0  # rsl-rl did rebind: the checks above can fail
+    assert checked and all(checked)
+    assert any(not torch.equal(t, old) for (_, t), old in zip(stds, before))
+
+
 def _grads(r: LaloRunner) -> list[torch.Tensor]:
     mods = (r.alg.actor, r.alg.critic, r.alg.estimator)
     return [torch.zeros_like(p) if p.grad is None else p.grad.detach().clone() for m in mods for p in m.parameters()]
@@ -137,6 +164,7 @@ def test_cuda_graph_replay_equals_an_eager_step():
     g = r.alg._graphed
     assert g.fallback is None, f"capture failed: {g.fallback}"
     assert g.graph is not None
+    g._rebind_buffers()  # as the next update does first: the estimator's normalisers were updated after this one
     state = _snapshot(r)
     n_params = sum(1 for m in (r.alg.actor, r.alg.critic, r.alg.estimator) for _ in m.parameters())
     results = {}

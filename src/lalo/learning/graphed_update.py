@@ -11,7 +11,11 @@ of 24 576 samples (docs/training.md#gpu-figures). :class:`GraphedMiniBatchUpdate
   to [1e-5, 1e-2]) to a device tensor that the optimisers read, instead of a Python float;
 * accumulates the loss means on the device and reads them once per update;
 * on CUDA, captures the step once, after ``WARMUP`` eager steps that create the optimiser state, and replays it
-  (the Adams are ``fused=True, capturable=True``).
+  (the Adams are ``fused=True, capturable=True``);
+* keeps every module buffer the captured step reads at the address it was captured with: rsl-rl's
+  ``EmpiricalNormalization.update`` *rebinds* ``_std`` (``self._std = torch.sqrt(self._var)``), which a replay
+  would never see -- it would normalise with the statistics of the capture for the rest of the run. Such a
+  buffer's new value is copied into the captured tensor, which is bound again (:meth:`_rebind_buffers`).
 
 On the CPU the same step runs eagerly; tests/learning/test_graphed_update.py holds it to ``PPO.update``. Only the
 feed-forward, single-process setup without RND, symmetry or mixed precision is handled; :class:`LaloPPO` uses
@@ -82,6 +86,10 @@ class GraphedMiniBatchUpdate:
         self.est_keys: list[str] | None = None
         self.est_sums: torch.Tensor | None = None
         self.graph: torch.cuda.CUDAGraph | None = None
+        self._captured_buffers: list[tuple[nn.Module, str, torch.Tensor]] = []
+        """(module, name, tensor) of every buffer of the actor, critic and estimator when the step was captured."""
+        self.buffer_rebinds = 0
+        """How many buffers were found rebound (and copied back into their captured tensors) so far."""
         self.eager_steps = 0
         self.fallback: str | None = None
         """Set (with the reason) when a capture failed: the rest of the run steps eagerly."""
@@ -104,6 +112,29 @@ class GraphedMiniBatchUpdate:
                     if self.graph is not None:
                         raise RuntimeError("an optimiser's learning rate was replaced after the update was captured")
                     group["lr"] = self.lr
+
+    # ------------------------------------------------------------------ buffers the graph reads
+    def _module_buffers(self) -> list[tuple[nn.Module, str, torch.Tensor]]:
+        alg = self.alg
+        return [(mod, name, buf) for net in (alg.actor, alg.critic, alg.estimator) for mod in net.modules()
+                for name, buf in mod._buffers.items() if buf is not None]
+
+    def _record_buffers(self) -> None:
+        """Remember the buffers the captured step reads (called right after the capture)."""
+        self._captured_buffers = self._module_buffers()
+
+    def _rebind_buffers(self) -> None:
+        """Copy a buffer that was rebound since the capture into its captured tensor and bind that again."""
+        for mod, name, captured in self._captured_buffers:
+            current = mod._buffers.get(name)
+            if current is captured:
+                continue
+            if current is None or current.shape != captured.shape or current.dtype != captured.dtype:
+                raise RuntimeError(f"graph_update: buffer {name!r} of {type(mod).__name__} changed shape or dtype "
+                                   "after the update was captured")
+            captured.copy_(current)
+            mod._buffers[name] = captured
+            self.buffer_rebinds += 1
 
     # ------------------------------------------------------------------ one mini-batch
     def _gather(self, flat: dict[str, Any], idx: torch.Tensor) -> None:
@@ -188,6 +219,7 @@ class GraphedMiniBatchUpdate:
                 self._step()
                 return
             self.graph = graph
+            self._record_buffers()
             log.info("graph_update: captured the PPO + estimator mini-batch update")
         self.graph.replay()
 
@@ -196,6 +228,7 @@ class GraphedMiniBatchUpdate:
         """One learning phase over the storage: (rsl-rl's loss dict, the estimator's mean stats). Clears the storage."""
         alg, st = self.alg, self.alg.storage
         self._bind_lr()
+        self._rebind_buffers()  # the estimator's normalisers were updated during the rollout
         self.loss_sums.zero_()
         if self.est_sums is not None:
             self.est_sums.zero_()
@@ -216,6 +249,7 @@ class GraphedMiniBatchUpdate:
         obs = flat["obs"]
         alg.actor.update_normalization(obs)
         alg.critic.update_normalization(obs)
+        self._rebind_buffers()
         sums = torch.cat([self.loss_sums, self.est_sums if self.est_sums is not None else self.loss_sums[:0]])
         means = (sums / n).tolist()  # the one host read of the update
         alg.learning_rate = float(self.lr)
