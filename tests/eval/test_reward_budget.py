@@ -23,12 +23,12 @@ def test_the_reference_behaviour_moves_the_feet() -> None:
     assert b.per_second["action_smoothness"] < s.per_second["action_smoothness"] == 0.0
 
 
-def test_the_interim_policy_walks_for_more_than_standing_pays() -> None:
-    from lalo.cli.showcase import INTERIM_POLICY
+def test_the_shipped_policy_walks_for_more_than_standing_pays() -> None:
+    from lalo.policies import default_policy
 
     cmd = [0.5, 0.0, 0.0, 0.85]
-    pol = reward_budget("policy", cmd, num_envs=2, duration=2.0, policy_dir=str(INTERIM_POLICY))
-    stand = reward_budget("stand", cmd, num_envs=2, duration=2.0, policy_dir=str(INTERIM_POLICY))
+    pol = reward_budget("policy", cmd, num_envs=2, duration=2.0, policy_dir=str(default_policy()))
+    stand = reward_budget("stand", cmd, num_envs=2, duration=2.0, policy_dir=str(default_policy()))
     assert pol.survived == 1.0
     assert pol.per_second["lin_vel_tracking"] > stand.per_second["lin_vel_tracking"] + 0.2
     assert pol.total > stand.total
