@@ -317,3 +317,33 @@ def test_level_sweep_draws_each_world_at_its_level(smoke_run):
     assert bool((rz.kp_factor[lvl0] == 1.0).all()) and bool((rz.kp_factor[lvl1] != 1.0).any())
     assert int(rz.action_delay[lvl0].max()) == int(rz.action_delay[lvl0].min()) < int(rz.action_delay[lvl1].max())
     assert res["envs_per_level"] == [3, 3] and len(res["survival_rate"]) == 2
+
+
+def test_targets_are_checked_in_json_and_markdown(cli_result):
+    """Every group gets one verdict per row of conf/eval/targets.yaml; the verdict follows the value."""
+    from lalo.eval.targets import load_targets
+
+    out, res = cli_result
+    rows = load_targets()
+    assert len(res["targets"]) == len(rows)
+    for g in res["groups"].values():
+        assert [v["metric"] for v in g["targets"]] == [t.metric for t in rows]
+        for v in g["targets"]:
+            if v["metric"] == "payload_survival_rate":  # the grid here is base=0,5 x box=0,2: no target cell
+                assert v["status"] == "not measured" and v["value"] is None
+                continue
+            assert v["status"] in ("met", "missed")
+            ok = v["value"] <= v["threshold"] if v["op"] == "max" else v["value"] >= v["threshold"]
+            assert (v["status"] == "met") == ok and v["margin"] == pytest.approx(v["value"] - v["threshold"])
+    md = (out / "report.md").read_text()
+    assert "## Targets" in md and md.index("## Targets") < md.index("## Summary")
+    assert "`survival_rate` ≥ 0.99" in md
+
+
+def test_a_bad_targets_file_fails_before_any_simulation(smoke_run, tmp_path, capsys):
+    bad = tmp_path / "targets.yaml"
+    bad.write_text("targets:\n  - {metric: survival, min: 0.9}\n")
+    with pytest.raises(SystemExit) as ex:
+        main([str(smoke_run), "--num-envs", "4", "--device", "cpu", "--out", str(tmp_path / "o"), "--targets", str(bad)])
+    assert ex.value.code == 1 and "unknown metric 'survival'" in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()

@@ -55,6 +55,7 @@ class EvalOptions:
     trace_env: int = 0
     group_by: str = "variant"
     plots: bool = True
+    targets: str | None = "default"      # targets file checked on the results (conf/eval/targets.yaml); None: none
 
     def validate(self) -> None:
         def need(ok: bool, msg: str) -> None:
@@ -446,6 +447,11 @@ def evaluate(paths: Sequence[str | Path], opts: EvalOptions | None = None, write
     if not paths:
         raise ValueError("no policy, checkpoint or run directory given")
     sources = [resolve_source(p, opts.group_by) for p in paths]
+    targets = None
+    if opts.targets is not None:  # a bad targets file fails before any simulation
+        from lalo.eval.targets import load_targets
+
+        targets = load_targets(None if opts.targets == "default" else opts.targets, list(METRICS))
     seen: dict[str, int] = {}
     for s in sources:  # unique labels
         k = seen.get(s.label, 0)
@@ -472,6 +478,11 @@ def evaluate(paths: Sequence[str | Path], opts: EvalOptions | None = None, write
         if s.run_dir is not None and s.run_dir not in curves:
             curves[s.run_dir] = {"label": s.label, "group": s.group, **report.read_training_curves(s.run_dir, s.config)}
     results["training_curves"] = list(curves.values())
+    if targets is not None:
+        from lalo.eval.targets import check
+
+        results["targets"] = [dataclasses.asdict(t) for t in targets]
+        check(results, targets)
     if write:
         out = opts.out or f"outputs/eval/{time.strftime('%Y-%m-%d_%H-%M-%S')}"
         results["files"] = report.write_report(results, out, plots=opts.plots)
@@ -538,6 +549,8 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument("--group-by", choices=GROUP_BY, default="variant",
                    help="aggregate runs by training variant (config.yaml), per source, or all together")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
+    p.add_argument("--targets", default="default", metavar="FILE",
+                   help="targets checked on the results (default conf/eval/targets.yaml; 'none': no check)")
     p.add_argument("--debug", action="store_true", help="show tracebacks")
     return p
 
@@ -554,7 +567,8 @@ def options_from_args(args: argparse.Namespace) -> EvalOptions:
                        level_sweep=tuple(args.level_sweep) if args.level_sweep else None,
                        level_sweep_duration_s=args.level_sweep_duration, steady_after_s=args.steady_after,
                        settle_s=args.settle, height_bin=args.height_bin, trace_env=args.trace_env,
-                       group_by=args.group_by, plots=not args.no_plots)
+                       group_by=args.group_by, plots=not args.no_plots,
+                       targets=None if args.targets == "none" else args.targets)
     opts.validate()
     return opts
 
@@ -579,6 +593,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     from lalo.eval.report import summary_table
 
     print(summary_table(results))
+    for name, verdicts in results["groups"].items():
+        if "targets" in verdicts:
+            missed = [v["metric"] for v in verdicts["targets"] if v["status"] == "missed"]
+            met = sum(v["status"] == "met" for v in verdicts["targets"])
+            print(f"targets ({name}): {met} of {len(verdicts['targets'])} met"
+                  + (f"; missed: {', '.join(missed)}" if missed else ""))
     for k, v in results["files"].items():
         print(f"{k}: {v}")
 

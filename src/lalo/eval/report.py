@@ -477,6 +477,11 @@ def write_markdown(results: Mapping[str, Any], path: str | os.PathLike, figures:
     for r in runs:
         L.append(f"| {r['label']} | {r['group']} | {r['kind']} | `{r['policy']}` | {r['seed']} "
                  f"| {r['env']['num_envs']} | {fmt(r['rollout_wall_s'])} |")
+    if results.get("targets"):
+        from lalo.eval.targets import Target, markdown
+
+        L += ["", *markdown({n: g["targets"] for n, g in groups.items()}, [Target(**t) for t in results["targets"]])]
+        L.pop()
     L += ["", "## Summary (mean ± std over runs)", "", *_metric_rows(results), ""]
     # height bins (rows: the union of the groups' bins)
     names = list(groups)
