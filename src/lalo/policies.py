@@ -11,7 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 POLICIES_DIR = Path(__file__).resolve().parents[2] / "policies"
-DEFAULT_POLICY = "interim-2026-12-14-h100-iter2125"
+DEFAULT_POLICY = "lalo-2026-12-14-h100-iter2125"
 """Name of the default policy's folder under ``policies/`` (its README has its evaluation)."""
 
 

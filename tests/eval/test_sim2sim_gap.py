@@ -1,4 +1,4 @@
-"""The trained interim policy gives the same metrics in MuJoCo Warp (LaloEnv) and in the MuJoCo C
+"""The shipped default policy gives the same metrics in MuJoCo Warp (LaloEnv) and in the MuJoCo C
 deployment loop built from its policy.json alone (experiments/sim2sim_gap.py, short)."""
 import importlib.util
 from pathlib import Path

@@ -2,7 +2,7 @@
 
 1. Load the robot, stand it under PD at q_off(z) for 5 s in MuJoCo at several heights, print a
    summary and render ``robot.png``.
-2. Run the shipped default policy (``lalo.default_policy()``, ``policies/interim-2026-12-14-h100-iter2125``: about 23 min of training
+2. Run the shipped default policy (``lalo.default_policy()``, ``policies/lalo-2026-12-14-h100-iter2125``: about 23 min of training
    on one H100; it walks, a little slower than commanded, and squats) in the MuJoCo C deployment loop: stand, walk
    at a commanded 0.8 m/s, stop, squat to 0.70 m; print its speed and height tracking per segment and
    save a filmstrip ``policy_demo.png``.
