@@ -192,6 +192,13 @@ def test_resolve_sources(smoke_run, tmp_path):
     assert c.kind == "checkpoint" and c.run_dir is None and c.config is None and c.group == c.label
 
 
+def test_default_resolves_to_the_shipped_policy():
+    from lalo.policies import default_policy
+
+    src = resolve_source("default")
+    assert src.kind == "exported" and Path(src.policy_path) == default_policy()
+
+
 def test_missing_and_corrupt_inputs(smoke_run, tmp_path, capsys):
     with pytest.raises(FileNotFoundError, match="no such"):
         resolve_source(tmp_path / "nope")

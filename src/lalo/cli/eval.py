@@ -141,6 +141,10 @@ def resolve_source(path: str | Path, group_by: str = "variant") -> Source:
     from lalo.learning.runner import load_checkpoint
 
     p = Path(path)
+    if str(path) == "default" and not p.exists():  # the shipped policy (lalo.default_policy())
+        from lalo.policies import default_policy
+
+        p = default_policy()
     if not p.exists():
         raise FileNotFoundError(f"{str(path)!r}: no such exported policy, checkpoint or run directory")
     kind: str
