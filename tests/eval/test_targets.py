@@ -73,6 +73,7 @@ def test_cli_writes_the_section_into_an_existing_report(tmp_path, capsys):
     assert "**0.2 missed** by 0.05" in capsys.readouterr().out
     md = (tmp_path / "report.md").read_text()
     assert md.index("## Runs") < md.index("## Targets") < md.index("## Summary")
+    assert f"Checked against `{tmp_path / 't.yaml'}`" in md
     assert main([str(ev), "--targets", str(tmp_path / "t.yaml"), "--write"]) == 1  # idempotent: one section
     assert (tmp_path / "report.md").read_text().count("## Targets") == 1
     assert json.loads(ev.read_text())["groups"]["policy"]["targets"][0]["status"] == "met"

@@ -480,7 +480,8 @@ def write_markdown(results: Mapping[str, Any], path: str | os.PathLike, figures:
     if results.get("targets"):
         from lalo.eval.targets import Target, markdown
 
-        L += ["", *markdown({n: g["targets"] for n, g in groups.items()}, [Target(**t) for t in results["targets"]])]
+        L += ["", *markdown({n: g["targets"] for n, g in groups.items()}, [Target(**t) for t in results["targets"]],
+                            pr.get("targets"))]
         L.pop()
     L += ["", "## Summary (mean ± std over runs)", "", *_metric_rows(results), ""]
     # height bins (rows: the union of the groups' bins)

@@ -144,10 +144,12 @@ def _verdict_cell(v: Mapping[str, Any]) -> str:
     return f"**{value} missed** by {_num(abs(v['margin']))}{rel}"
 
 
-def markdown(verdicts: Mapping[str, Sequence[Mapping[str, Any]]], targets: Sequence[Target]) -> list[str]:
-    """The report's "Targets" section: one row per target, one column per group."""
+def markdown(verdicts: Mapping[str, Sequence[Mapping[str, Any]]], targets: Sequence[Target],
+             path: str | None = None) -> list[str]:
+    """The report's "Targets" section (from the targets file ``path``): one row per target, one column per group."""
     names = list(verdicts)
-    L = [SECTION, "", "Checked against `conf/eval/targets.yaml` (or `--targets`): the group's mean over its runs.", "",
+    where = "conf/eval/targets.yaml" if path in (None, "default") else path
+    L = [SECTION, "", f"Checked against `{where}`: the group's mean over its runs.", "",
          "| target | source | " + " | ".join(names) + " |", "|---|---|" + "---|" * len(names)]
     for k, t in enumerate(targets):
         source = t.source.replace("|", "\\|")  # a bar would end the table cell
@@ -183,7 +185,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     targets = load_targets(a.targets, list(results.get("metric_info", {})) or None)
     verdicts = check(results, targets)
     results["targets"] = [dataclasses.asdict(t) for t in targets]
-    section = markdown(verdicts, targets)
+    section = markdown(verdicts, targets, a.targets)
     print("\n".join(section))
     if a.write:
         path.write_text(json.dumps(results, indent=1, allow_nan=False) + "\n", encoding="utf-8")
