@@ -27,6 +27,13 @@ def available_policies() -> list[str]:
     return sorted(p.name for p in policies_dir().iterdir() if (p / "policy.json").is_file())
 
 
+def resolve_policy_arg(path: str | Path) -> Path:
+    """A command-line policy argument: ``default`` (unless a file of that name exists) is the shipped policy."""
+    if str(path) == "default" and not Path(path).exists():
+        return default_policy()
+    return Path(path)
+
+
 def default_policy(name: str | None = None) -> Path:
     """Folder of the shipped policy ``name`` (None: the default); raises naming the known ones."""
     name = DEFAULT_POLICY if name is None else name

@@ -140,11 +140,9 @@ def resolve_source(path: str | Path, group_by: str = "variant") -> Source:
     from lalo.learning.export import load_exported_policy
     from lalo.learning.runner import load_checkpoint
 
-    p = Path(path)
-    if str(path) == "default" and not p.exists():  # the shipped policy (lalo.default_policy())
-        from lalo.policies import default_policy
+    from lalo.policies import resolve_policy_arg
 
-        p = default_policy()
+    p = resolve_policy_arg(path)
     if not p.exists():
         raise FileNotFoundError(f"{str(path)!r}: no such exported policy, checkpoint or run directory")
     kind: str
@@ -485,7 +483,6 @@ def evaluate(paths: Sequence[str | Path], opts: EvalOptions | None = None, write
     if targets is not None:
         from lalo.eval.targets import check
 
-        results["targets"] = [dataclasses.asdict(t) for t in targets]
         check(results, targets)
     if write:
         out = opts.out or f"outputs/eval/{time.strftime('%Y-%m-%d_%H-%M-%S')}"
@@ -597,11 +594,12 @@ def main(argv: Sequence[str] | None = None) -> None:
     from lalo.eval.report import summary_table
 
     print(summary_table(results))
-    for name, verdicts in results["groups"].items():
-        if "targets" in verdicts:
-            missed = [v["metric"] for v in verdicts["targets"] if v["status"] == "missed"]
-            met = sum(v["status"] == "met" for v in verdicts["targets"])
-            print(f"targets ({name}): {met} of {len(verdicts['targets'])} met"
+    from lalo.eval.targets import counts
+
+    for name, group in results["groups"].items():
+        if "targets" in group:
+            missed = [v["metric"] for v in group["targets"] if v["status"] == "missed"]
+            print(f"targets ({name}): {counts(group['targets'])['met']} of {len(group['targets'])} met"
                   + (f"; missed: {', '.join(missed)}" if missed else ""))
     for k, v in results["files"].items():
         print(f"{k}: {v}")

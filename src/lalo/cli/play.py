@@ -50,10 +50,9 @@ def main(argv: list[str] | None = None) -> int:
 
     from lalo.eval.sim2sim import Sim2SimRunner, metrics, save_frames, trajectory_to_jsonable
 
-    if args.policy_dir == "default" and not Path("default").exists():
-        from lalo.policies import default_policy
+    from lalo.policies import resolve_policy_arg
 
-        args.policy_dir = str(default_policy())
+    args.policy_dir = str(resolve_policy_arg(args.policy_dir))
     t0 = time.perf_counter()
     runner = Sim2SimRunner(args.policy_dir, scene=args.scene, latency_ms=args.latency_ms,
                            obs_latency_ms=args.obs_latency_ms, seed=args.seed, num_episodes=args.episodes)

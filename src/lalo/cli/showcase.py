@@ -91,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--robot", default="tiangong2pro")
     p.add_argument("--out", default="outputs/showcase")
     p.add_argument("--heights", type=float, nargs="+", default=[0.95, 0.891, 0.80, 0.75])
-    p.add_argument("--policy", default=None, help="exported policy for the demo (default: the shipped policy; '' = none)")
+    p.add_argument("--policy", default="default", help="exported policy for the demo (default: the shipped policy; '' = none)")
     p.add_argument("--policy-duration", type=float, default=10.0, help="seconds of the stand-walk-stop-squat demo (default 10)")
     p.add_argument("--no-render", action="store_true", help="skip the images")
     args = p.parse_args(argv)
@@ -119,12 +119,10 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as e:  # rendering needs an OpenGL backend (MUJOCO_GL=egl|osmesa)
             print(f"\nrendering skipped ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa")
     ok = all(r.ok for r in results)
-    if args.policy is None:
-        from lalo.policies import default_policy
-
-        args.policy = str(default_policy())
     if args.policy:
-        policy = Path(args.policy)
+        from lalo.policies import resolve_policy_arg
+
+        policy = resolve_policy_arg(args.policy)
         if (policy / "policy.pt").is_file():
             ok &= policy_demo(policy, out, args.policy_duration, images=not args.no_render)
         else:

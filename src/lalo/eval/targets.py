@@ -127,11 +127,17 @@ def check_group(group: Mapping[str, Any], targets: Sequence[Target]) -> list[dic
 
 
 def check(results: dict[str, Any], targets: Sequence[Target]) -> dict[str, list[dict[str, Any]]]:
-    """Verdicts per group; also stored as ``results["groups"][name]["targets"]``."""
+    """Verdicts per group, stored as ``results["groups"][name]["targets"]``; the table as ``results["targets"]``."""
     verdicts = {name: check_group(g, targets) for name, g in results["groups"].items()}
     for name, v in verdicts.items():
         results["groups"][name]["targets"] = v
+    results["targets"] = [dataclasses.asdict(t) for t in targets]
     return verdicts
+
+
+def counts(verdicts: Sequence[Mapping[str, Any]]) -> dict[str, int]:
+    """How many of a group's verdicts are met, missed and not measured."""
+    return {s: sum(v["status"] == s for v in verdicts) for s in ("met", "missed", "not measured")}
 
 
 def _verdict_cell(v: Mapping[str, Any]) -> str:
@@ -155,9 +161,9 @@ def markdown(verdicts: Mapping[str, Sequence[Mapping[str, Any]]], targets: Seque
         source = t.source.replace("|", "\\|")  # a bar would end the table cell
         L.append(f"| {t.label} | {source} | " + " | ".join(_verdict_cell(verdicts[n][k]) for n in names) + " |")
     for n in names:
-        counts = {s: sum(v["status"] == s for v in verdicts[n]) for s in ("met", "missed", "not measured")}
+        c = counts(verdicts[n])
         L.append("")
-        L.append(f"{n}: {counts['met']} met, {counts['missed']} missed, {counts['not measured']} not measured.")
+        L.append(f"{n}: {c['met']} met, {c['missed']} missed, {c['not measured']} not measured.")
     return L + [""]
 
 
@@ -184,7 +190,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     results = json.loads(path.read_text(encoding="utf-8"))
     targets = load_targets(a.targets, list(results.get("metric_info", {})) or None)
     verdicts = check(results, targets)
-    results["targets"] = [dataclasses.asdict(t) for t in targets]
     section = markdown(verdicts, targets, a.targets)
     print("\n".join(section))
     if a.write:
@@ -192,8 +197,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         md = path.with_name("report.md")
         if md.is_file():
             md.write_text(_replace_section(md.read_text(encoding="utf-8"), section), encoding="utf-8")
-    missed = sum(v["status"] == "missed" for vs in verdicts.values() for v in vs)
-    return 1 if missed else 0
+    return 1 if any(counts(vs)["missed"] for vs in verdicts.values()) else 0
 
 
 if __name__ == "__main__":
