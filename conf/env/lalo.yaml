@@ -35,6 +35,9 @@ terminations:
   min_base_height: 0.40
   max_tilt: 0.8
   contact_sensors: [undesired_pelvis, undesired_torso]
+  max_base_speed: 10.0      # m/s; faster = non-physical: reset as a numerical failure, counted
+  max_base_ang_speed: 50.0  # rad/s; likewise
+  max_base_height: 3.0      # m, pelvis z; likewise
 curriculum:
   mode: curriculum       # curriculum (training) | external (manipulation controller) | default
   interval_s: 1.0

@@ -65,6 +65,12 @@ class TerminationConfig:
     min_base_height: float = 0.40
     max_tilt: float = 0.8                # |projected gravity xy| above this (~53 deg) is a fall
     contact_sensors: tuple[str, ...] = ("undesired_pelvis", "undesired_torso")
+    # Non-physical states: finite, but no robot reaches them (a blown-up solve, a bad push). Such a world
+    # ends as a numerical failure before its values reach the observation normalisers; it is counted
+    # in extras["log"]["Sim/nonphysical_resets_total"] (docs/environment.md, docs/reliability.md).
+    max_base_speed: float = 10.0         # m/s, |pelvis linear velocity| (the fastest humans sprint ~12 m/s)
+    max_base_ang_speed: float = 50.0     # rad/s, |pelvis angular velocity|
+    max_base_height: float = 3.0         # m, pelvis z above the world origin (the floor)
 
 
 @dataclasses.dataclass
@@ -126,8 +132,16 @@ class EnvConfig:
             raise EnvConfigError(f"actions.scale must be > 0, got {self.actions.scale}")
         if self.observations.history_length < 1:
             raise EnvConfigError("observations.history_length must be >= 1")
-        if self.terminations.episode_length_s <= 0:
+        t = self.terminations
+        if t.episode_length_s <= 0:
             raise EnvConfigError("terminations.episode_length_s must be > 0")
+        for name in ("max_base_speed", "max_base_ang_speed", "max_base_height"):
+            v = getattr(t, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise EnvConfigError(f"terminations.{name} must be a finite number > 0, got {v!r}")
+        if t.max_base_height <= t.min_base_height:
+            raise EnvConfigError(f"terminations.max_base_height ({t.max_base_height}) must be above "
+                                 f"terminations.min_base_height ({t.min_base_height})")
         if self.curriculum.mode not in ("curriculum", "external", "default"):
             raise EnvConfigError(f"curriculum.mode must be curriculum|external|default, got {self.curriculum.mode!r}")
         if not 0.0 <= self.curriculum.rho_init <= 1.0:

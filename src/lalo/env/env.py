@@ -117,6 +117,8 @@ class LaloEnv(VecEnv):
         self.history = z(n, cfg.observations.history_length, POLICY_DIM, **f32)
         self.nonfinite_count = torch.zeros((), dtype=torch.long, device=dev)
         self.overflow_count = torch.zeros((), dtype=torch.long, device=dev)
+        self.nonphysical_count = torch.zeros((), dtype=torch.long, device=dev)
+        self._failed = torch.zeros(n, dtype=torch.bool, device=dev)  # worlds whose state was garbage this step
         self.q_target = self.default_pos.expand(n, -1).clone()
         self.termination_reason = torch.zeros(n, dtype=torch.long, device=dev)  # of the last step, see RUNNING..
         self.extras: dict[str, Any] = {"log": {}}
@@ -242,10 +244,15 @@ class LaloEnv(VecEnv):
         ref = self.reference.update(self.commands.command, 1, self.commands.standing)
         state = self._reward_state(ref, self._leg_nominal, self._q_stand)
         reward, _ = self.rewards.compute(state)
-        bad = ~torch.isfinite(sim.qpos).all(1) | ~torch.isfinite(sim.qvel).all(1) | (sim.qvel.abs() > 1e3).any(1)
+        nonfinite = ~torch.isfinite(sim.qpos).all(1) | ~torch.isfinite(sim.qvel).all(1) | (sim.qvel.abs() > 1e3).any(1)
+        nonphysical = ~nonfinite & self._nonphysical()
+        bad = nonfinite | nonphysical  # garbage state: none of its values may reach an observation or a log
         overflow = (sim.overflow & FATAL_OVERFLOW) != 0  # dropped contacts/rows: counted, reset
-        self.nonfinite_count += bad.sum()
+        self.nonfinite_count += nonfinite.sum()
+        self.nonphysical_count += nonphysical.sum()
         self.overflow_count += overflow.sum()
+        self._failed.copy_(bad)
+        self.rewards.zero_episode_sums(bad)  # their episode's sums are dropped (0 in the logged means)
         reward = torch.where(bad | overflow | ~torch.isfinite(reward), torch.zeros_like(reward), reward)
         fell = (state.base_height < cfg.terminations.min_base_height) | (state.projected_gravity[:, :2].norm(dim=1) > cfg.terminations.max_tilt)
         if self._term_contact_idx.numel():
@@ -272,8 +279,17 @@ class LaloEnv(VecEnv):
         # reset finished worlds, advance commands / randomization
         self._reset(dones, resample=dones | self.commands.tick())  # one command draw for resets and due timers
         self.randomizer.step(self.episode_length_buf)
-        obs = self._observations(self.proprio.read(self.randomizer.obs_delay), self._privileged_frame(fresh_reset=dones), successor)
+        privileged = self._privileged_frame(fresh_reset=dones)
+        successor = torch.where(bad.unsqueeze(1), privileged, successor)  # the reset pose, not the garbage
+        obs = self._observations(self.proprio.read(self.randomizer.obs_delay), privileged, successor)
         return obs, reward, dones, time_outs, log_
+
+    def _nonphysical(self) -> torch.Tensor:
+        """[N] bool: finite states no robot reaches (``terminations.max_base_speed`` / ``max_base_ang_speed`` /
+        ``max_base_height``); NaN compares false, so non-finite worlds are left to the finiteness check."""
+        t, qpos, qvel = self.cfg.terminations, self.sim.qpos, self.sim.qvel
+        return ((qvel[:, 0:3].norm(dim=1) > t.max_base_speed) | (qvel[:, 3:6].norm(dim=1) > t.max_base_ang_speed)
+                | (qpos[:, 2] > t.max_base_height))
 
     def _finish_step(self, obs: dict, reward: torch.Tensor, dones: torch.Tensor, time_outs: torch.Tensor,
                      log_: dict, with_log: bool) -> tuple[TensorDict, torch.Tensor, torch.Tensor, dict]:
@@ -459,8 +475,11 @@ class LaloEnv(VecEnv):
         out["Episode/terminations"] = (dones & (self.episode_length_buf < self.max_episode_length)).float().sum()
         out["Sim/nonfinite_resets_total"] = self.nonfinite_count.float()
         out["Sim/overflow_resets_total"] = self.overflow_count.float()
-        out["Metrics/base_height_error"] = (state.base_height - state.command[:, 3]).abs().mean()
-        out["Metrics/lin_vel_error"] = (state.base_lin_vel[:, :2] - state.command[:, :2]).norm(dim=1).mean()
+        out["Sim/nonphysical_resets_total"] = self.nonphysical_count.float()
+        ok = ~self._failed  # the metrics leave out worlds whose state was garbage this step
+        n_ok = ok.float().sum().clamp(min=1.0)
+        out["Metrics/base_height_error"] = torch.where(ok, (state.base_height - state.command[:, 3]).abs(), 0.0).sum() / n_ok
+        out["Metrics/lin_vel_error"] = torch.where(ok, (state.base_lin_vel[:, :2] - state.command[:, :2]).norm(dim=1), 0.0).sum() / n_ok
         out.update(self._direction_ratios(state))
         for k, v in self.randomizer.log_stats().items():
             out[k if "/" in k else f"Randomization/{k}"] = v
@@ -472,8 +491,10 @@ class LaloEnv(VecEnv):
         its last value."""
         c = state.command
         onehot = (command_direction(c).unsqueeze(1) == self._dir_index).to(c.dtype)  # [N, 4]; no one_hot (host checks)
+        onehot = onehot * (~self._failed).unsqueeze(1)  # not the worlds whose state was garbage this step
         vc, cc = (state.base_lin_vel[:, :2] * c[:, :2]).sum(1), c[:, :2].square().sum(1)
         wc, ww = state.base_ang_vel[:, 2] * c[:, 2], c[:, 2].square()
+        vc, wc = torch.where(self._failed, 0.0, vc), torch.where(self._failed, 0.0, wc)
         num = (torch.stack([vc, vc, vc, wc], 1) * onehot).sum(0)
         den = (torch.stack([cc, cc, cc, ww], 1) * onehot).sum(0)
         self._dir_held.copy_(torch.where(den > 0, num / den.clamp(min=1e-9), self._dir_held))
