@@ -21,6 +21,9 @@ profile_iterations: 0    # > 0: torch.profiler over that many iterations -> prof
 run_name: ${variant.name}_s${seed}
 
 hydra:
+  # .hydra/ in a new run directory; .hydra.resume<k>/ where a run was started before (a resume into the
+  # same directory never rewrites the original record: lalo.learning.run_record)
+  output_subdir: ${lalo_record_subdir:${hydra.runtime.output_dir}}
   run:
     dir: runs/${now:%Y-%m-%d_%H-%M-%S}_${run_name}
   sweep:

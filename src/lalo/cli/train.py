@@ -18,6 +18,7 @@ import json
 import logging
 import os
 import re
+import shutil
 import sys
 import time
 from dataclasses import dataclass
@@ -28,12 +29,16 @@ from typing import TYPE_CHECKING, Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from lalo.learning.run_record import (RunDirectoryError, append_start, claim_segment, hydra_subdir, newest_checkpoint,
+                                      record_name)
+
 if TYPE_CHECKING:
     from lalo.learning.distributed import DistInfo
     from lalo.learning.runner import LaloRunner
 
 CONF_DIR = str(Path(__file__).resolve().parents[3] / "conf")
 log = logging.getLogger("lalo.train")
+OmegaConf.register_new_resolver("lalo_record_subdir", hydra_subdir, replace=True)  # conf/config.yaml: hydra.output_subdir
 
 NON_MAIN_RANK_OVERRIDES = ("hydra.output_subdir=null", "hydra/job_logging=none", "hydra.run.dir=.")
 """Appended to the command line of ranks > 0: Hydra writes no files there (rank 0's run directory is used)."""
@@ -52,11 +57,16 @@ def resolve_device(name: str, local_rank: int = 0) -> str:
 
 
 def resolve_checkpoint(resume: str) -> str:
-    """A checkpoint file, or the newest ``model_*.pt`` of a run directory."""
+    """A checkpoint file, or the newest checkpoint of a run directory: the newest along the branch trained last
+    (its ``checkpoints.jsonl`` ledger, :mod:`lalo.learning.run_record`); in a directory without a ledger (runs
+    from before it) the ``model_*.pt`` with the highest iteration number."""
     p = Path(resume)
     if p.is_file():
         return str(p)
     if p.is_dir():
+        newest = newest_checkpoint(str(p))
+        if newest is not None:
+            return newest
         ckpts = sorted(glob.glob(str(p / "**" / "model_*.pt"), recursive=True),
                        key=lambda f: int(re.findall(r"model_(\d+)", f)[-1]) if re.findall(r"model_(\d+)", f) else -1)
         if not ckpts:
@@ -163,12 +173,13 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     env_cfg["seed"] = seed
     env_cfg["reward"] = OmegaConf.to_container(cfg.reward, resolve=True)
     env_cfg["randomization"] = OmegaConf.to_container(cfg.randomization, resolve=True)
+    segment = run_on_main(lambda: _start_segment(run_dir, ckpt), info)  # 0, or k for the k-th resume into run_dir
     if info.is_main:
-        os.makedirs(run_dir, exist_ok=True)
-        with open(os.path.join(run_dir, "config.yaml"), "w") as f:
+        with open(os.path.join(run_dir, record_name("config.yaml", segment)), "x") as f:
             f.write(OmegaConf.to_yaml(cfg, resolve=True))
-        with open(os.path.join(run_dir, "launch.json"), "w") as f:  # how many ranks share the env steps
-            json.dump({"world_size": info.world_size, "device": device, "torch": torch.__version__}, f)
+        with open(os.path.join(run_dir, record_name("launch.json", segment)), "x") as f:  # ranks sharing the env steps
+            json.dump({"world_size": info.world_size, "device": device, "torch": torch.__version__,
+                       "segment": segment, "resumed_from": ckpt}, f)
     env = lalo.make_env(env_cfg)
     log.info("env ready: %d worlds on %s in %.1f s", env.num_envs, device, time.time() - t0)
     runner = LaloRunner(env, train_cfg, log_dir=run_dir if info.is_main else None, device=device)
@@ -187,14 +198,36 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
         runner.learn(int(cfg.max_iterations), init_at_random_ep_len=True)
     if info.is_main:
         if cfg.export:
-            out = export_policy(runner, os.path.join(run_dir, "exported"), metadata=env.metadata())
+            out = export_policy(runner, os.path.join(run_dir, record_name("exported", segment)), metadata=env.metadata())
             log.info("exported deployable policy to %s", out)
         iterations = runner.current_learning_iteration + 1
-        with open(os.path.join(run_dir, "summary.json"), "w") as f:
+        with open(os.path.join(run_dir, record_name("summary.json", segment)), "x") as f:
             json.dump({"iterations": iterations, "last_iteration": runner.current_learning_iteration,
                        "wall_s": time.time() - t0, "world_size": info.world_size,
                        "env_steps": iterations * env.num_envs * train_cfg["num_steps_per_env"] * info.world_size}, f)
     return TrainResult(run_dir=run_dir, runner=runner, env=env, dist=info, seed=seed, device=device, checkpoint=ckpt)
+
+
+def _start_segment(run_dir: str, ckpt: str | None) -> int:
+    """Claim this launch's segment of ``run_dir`` (:mod:`lalo.learning.run_record`) and write its ledger entry.
+
+    Raises:
+        RunDirectoryError: ``run_dir`` holds another run's record and this launch does not resume (it would mix
+            two runs' checkpoints in one directory).
+    """
+    segment, hydra_wrote = claim_segment(run_dir)
+    if segment > 0 and ckpt is None:
+        if hydra_wrote:  # Hydra's files of this refused launch, written a moment ago
+            shutil.rmtree(os.path.join(run_dir, record_name(".hydra", segment)), ignore_errors=True)
+        raise RunDirectoryError(
+            f"run directory {run_dir} already holds a run (config.yaml); pass resume={run_dir} (or one of its "
+            "checkpoints) to continue it, or choose another hydra.run.dir for a new run")
+    os.makedirs(run_dir, exist_ok=True)
+    append_start(run_dir, segment, ckpt)
+    if segment:
+        log.info("run directory %s already holds a run: this resume writes config.resume%d.yaml, .hydra.resume%d/ ... "
+                 "beside its record", run_dir, segment, segment)
+    return segment
 
 
 @hydra.main(version_base="1.3", config_path=CONF_DIR, config_name="config")

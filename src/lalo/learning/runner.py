@@ -49,6 +49,7 @@ from lalo.learning.distributed import dist_info_from_env, init_distributed
 from lalo.learning.estimator import EST_TARGET_DIM, EstimatorConfig, HistoryEstimator
 from lalo.learning.progress import ProgressLine
 from lalo.learning.rollout_checks import DeferredEpisodeStats, DeferredNaNCheck
+from lalo.learning.run_record import append_save
 
 __all__ = [
     "POLICY_GROUP",
@@ -655,6 +656,8 @@ class LaloRunner(OnPolicyRunner):
         saved["progress"] = {"env_steps": int(self.logger.tot_timesteps)}
         saved["lalo_checkpoint_version"] = CHECKPOINT_VERSION
         _atomic_torch_save(saved, target)
+        if self.logger.log_dir is not None:  # the run directory's ledger: "newest" = along this branch
+            append_save(self.logger.log_dir, target, it)
         self._last_save = (path, it, target)
         self.logger.save_model(target, it)
         if self.collapse_guard is not None:
