@@ -26,6 +26,7 @@ collapse_guard:              # ours (lalo.learning.collapse_guard): when the mea
   healthy_ratio: 0.8
   max_rollbacks: 3
   lr_factor: 0.5
+  max_loss: 1.0e+10          # always on: a non-finite loss or one above this stops training (the last checkpoint stays)
 actor:
   hidden_dims: [512, 256, 256]   # Table IV
   activation: elu

@@ -75,8 +75,19 @@ def resolve_checkpoint(resume: str) -> str:
     raise FileNotFoundError(f"resume={resume!r}: no such checkpoint file or run directory")
 
 
+def check_launch_values(cfg: DictConfig) -> None:
+    """The top-level values lalo-train reads itself (``num_envs``); raises ``TrainConfigError`` naming the key."""
+    from lalo.learning.runner import TrainConfigError
+
+    n = cfg.num_envs
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise TrainConfigError(f"num_envs must be an integer >= 1, got {n!r}")
+
+
 def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
-    from lalo.learning.runner import default_train_cfg
+    """The runner's ``train_cfg`` from conf/agent and the top-level keys; raises ``ValueError`` (``TrainConfigError``
+    for a value that cannot train) naming an unknown or bad key, before any simulation."""
+    from lalo.learning.runner import default_train_cfg, validate_train_cfg
 
     agent = OmegaConf.to_container(cfg.agent, resolve=True)
     known = {"num_steps_per_env", "num_mini_batches", "init_std", "algorithm", "actor", "critic", "estimator",
@@ -93,6 +104,7 @@ def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
             if k not in train[group]:
                 raise ValueError(f"unknown agent.{group} key {k!r}; known: {sorted(train[group])}")
             train[group][k] = v
+    validate_train_cfg(train)
     return train
 
 
@@ -161,7 +173,8 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
 
     t0 = time.time()
     seed = int(cfg.seed) + info.rank  # own env/torch streams per rank; the weights are broadcast from rank 0
-    train_cfg = build_train_cfg(cfg)  # validate before any simulation work
+    check_launch_values(cfg)  # validate before any simulation work
+    train_cfg = build_train_cfg(cfg)
     profile_n = _check_profile(cfg)
     run_dir = run_on_main(partial(os.path.abspath, run_dir), info)  # rank 0's directory is authoritative
     ckpt = run_on_main(lambda: os.path.abspath(resolve_checkpoint(cfg.resume)), info) if cfg.resume else None

@@ -23,11 +23,21 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-__all__ = ["CollapseGuard", "CollapseGuardConfig", "TrainingCollapsedError"]
+__all__ = ["CollapseGuard", "CollapseGuardConfig", "LossExplosionError", "TrainingCollapsedError", "exploded_losses"]
 
 
 class TrainingCollapsedError(RuntimeError):
     """The run collapsed more often than ``collapse_guard.max_rollbacks`` allows."""
+
+
+class LossExplosionError(TrainingCollapsedError):
+    """A learning phase's losses were non-finite or above ``collapse_guard.max_loss``: training stops before the
+    exploded weights are saved, so the newest checkpoint stays the last good one."""
+
+
+def exploded_losses(losses: Mapping[str, float], max_loss: float) -> dict[str, float]:
+    """The entries of ``losses`` (one update's means) that are non-finite or above ``max_loss`` in magnitude."""
+    return {k: float(v) for k, v in losses.items() if not math.isfinite(float(v)) or abs(float(v)) > max_loss}
 
 
 @dataclass
@@ -52,6 +62,10 @@ class CollapseGuardConfig:
     max_rollbacks: int = 3
     lr_factor: float = 0.5
     """Learning rate after a rollback = this x the checkpoint's (the adaptive schedule adjusts it from there)."""
+    max_loss: float = 1.0e10
+    """Checked after every update, also with ``enabled: false``: a PPO or estimator loss that is non-finite or
+    above this stops training (:class:`LossExplosionError`) before the exploded weights are saved. Healthy runs
+    stay below ~1e3 (value loss); lr 5 gives a value loss of ~6e19 in the first update."""
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any] | CollapseGuardConfig | None) -> CollapseGuardConfig:
@@ -79,6 +93,8 @@ class CollapseGuardConfig:
         if cfg.drop_ratio > cfg.healthy_ratio:
             raise ValueError(f"agent.collapse_guard: drop_ratio ({cfg.drop_ratio}) above healthy_ratio "
                              f"({cfg.healthy_ratio}) would call a healthy run collapsed")
+        if cfg.max_loss <= 0:
+            raise ValueError(f"agent.collapse_guard.max_loss must be > 0, got {cfg.max_loss}")
         for key, lo in (("patience", 1), ("window", 2), ("warmup", 0), ("max_rollbacks", 0)):
             if getattr(cfg, key) < lo:
                 raise ValueError(f"agent.collapse_guard.{key} must be >= {lo}, got {getattr(cfg, key)}")

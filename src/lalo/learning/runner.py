@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import os
 import statistics
 import time
@@ -44,7 +45,8 @@ from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import reduce_gradients_in_buckets, resolve_class, resolve_obs_groups
 from tensordict import TensorDict
 
-from lalo.learning.collapse_guard import CollapseGuard, CollapseGuardConfig, SavedCheckpoint, TrainingCollapsedError
+from lalo.learning.collapse_guard import (CollapseGuard, CollapseGuardConfig, LossExplosionError, SavedCheckpoint,
+                                          TrainingCollapsedError, exploded_losses)
 from lalo.learning.distributed import dist_info_from_env, init_distributed
 from lalo.learning.estimator import EST_TARGET_DIM, EstimatorConfig, HistoryEstimator
 from lalo.learning.progress import ProgressLine
@@ -60,12 +62,14 @@ __all__ = [
     "ESTIMATE_GROUP",
     "CHECKPOINT_VERSION",
     "CheckpointError",
+    "TrainConfigError",
     "EstimatorRolloutStorage",
     "LaloPPO",
     "LaloInferencePolicy",
     "LaloRunner",
     "default_train_cfg",
     "load_checkpoint",
+    "validate_train_cfg",
 ]
 
 POLICY_GROUP = "policy"
@@ -149,6 +153,44 @@ def default_train_cfg(
     }
 
 
+class TrainConfigError(ValueError):
+    """A training setting has a value that cannot train (named by its lalo-train key)."""
+
+
+def _positive_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
+
+
+def _positive_finite(value: Any) -> bool:
+    return (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+            and value > 0)
+
+
+def validate_train_cfg(cfg: Mapping[str, Any]) -> None:
+    """Reject a ``train_cfg`` value that cannot train, naming its lalo-train key (``agent.*`` in conf/agent/ppo.yaml).
+
+    Called by :class:`LaloRunner` before it builds anything, and by ``lalo-train`` before any simulation.
+
+    Raises:
+        TrainConfigError: an iteration count, interval or batch count that is not an integer >= 1; an ``init_std``
+            or learning rate that is not a finite number > 0.
+    """
+    alg = cfg.get("algorithm", {})
+    ints = {"max_iterations": cfg.get("max_iterations"), "save_interval": cfg.get("save_interval"),
+            "agent.num_steps_per_env": cfg.get("num_steps_per_env"),
+            "agent.num_mini_batches": alg.get("num_mini_batches"),
+            "agent.algorithm.num_learning_epochs": alg.get("num_learning_epochs")}
+    for key, value in ints.items():
+        if not _positive_int(value):
+            raise TrainConfigError(f"{key} must be an integer >= 1, got {value!r}")
+    std = cfg.get("actor", {}).get("distribution_cfg", {}).get("init_std")
+    floats = {"agent.init_std": std, "agent.algorithm.learning_rate": alg.get("learning_rate"),
+              "agent.estimator.learning_rate": alg.get("estimator_cfg", {}).get("learning_rate", 1.0)}
+    for key, value in floats.items():
+        if not _positive_finite(value):
+            raise TrainConfigError(f"{key} must be a finite number > 0, got {value!r}")
+
+
 def _fused_adam(opt: torch.optim.Optimizer, capturable: bool = False) -> torch.optim.Optimizer:
     """The same Adam/AdamW (parameters and settings) with ``fused=True`` (and ``capturable`` for CUDA graphs);
     other optimisers unchanged. Call it before any state exists (the optimiser state is not carried over)."""
@@ -215,6 +257,8 @@ class LaloPPO(PPO):
         """Called with :attr:`estimator_stats` at the end of :meth:`update` (set by :class:`LaloRunner`)."""
         self.post_update_hook: Callable[[], None] | None = None
         """Called at the end of :meth:`update` on every rank (multi-GPU: averages the env's curriculum state)."""
+        self.loss_check: Callable[[dict[str, float]], None] | None = None
+        """Called with the update's mean losses before they are logged or saved; raises to stop (set by :class:`LaloRunner`)."""
         self._est_sums: dict[str, torch.Tensor] = {}
         self._est_steps = 0
 
@@ -315,6 +359,8 @@ class LaloPPO(PPO):
         obs = self.storage.observations.flatten(0, 1)
         self.estimator.update_normalization(obs[HISTORY_GROUP], obs[SUCCESSOR_GROUP])
         self.estimator_stats = {**self.estimator_stats, **self._estimator_shift(probe)}
+        if self.loss_check is not None:
+            self.loss_check({**loss_dict, **{f"estimator/{k}": v for k, v in self.estimator_stats.items()}})
         if self.estimator_log_hook is not None:
             self.estimator_log_hook(self.estimator_stats)
         if self.post_update_hook is not None:
@@ -480,10 +526,15 @@ class LaloRunner(OnPolicyRunner):
     alg: LaloPPO
 
     def __init__(self, env: VecEnv, train_cfg: dict, log_dir: str | None = None, device: str = "cpu") -> None:
+        validate_train_cfg(train_cfg)
         super().__init__(env, train_cfg, log_dir, device)
         if not isinstance(self.alg, LaloPPO):
             raise TypeError(f"LaloRunner requires a LaloPPO algorithm, got {type(self.alg).__name__}")
         self.alg.estimator_log_hook = self._log_estimator_stats
+        self.max_loss = CollapseGuardConfig.from_dict(train_cfg.get("collapse_guard")).max_loss
+        self.alg.loss_check = self._check_losses
+        self._updates = 0  # updates of this runner, for the iteration an explosion is reported at
+        self._learn_start = self._updates_before_learn = 0
         self.progress = ProgressLine(self.logger, train_cfg.get("console", "line"), dt=getattr(env, "dt", None))
         # rsl-rl's per-step NaN check and episode bookkeeping read the GPU back every env step; these read once
         # per iteration (lalo.learning.rollout_checks). ``check_for_nan`` keeps its meaning: a NaN raises.
@@ -526,6 +577,22 @@ class LaloRunner(OnPolicyRunner):
 
         self.logger.log = log_then_guard
         return guard
+
+    def _check_losses(self, losses: dict[str, float]) -> None:
+        """Stop (:class:`LossExplosionError`) when an update's losses exploded, before its weights are logged or
+        saved: the newest checkpoint stays the last good one."""
+        self._updates += 1
+        bad = exploded_losses(losses, self.max_loss)
+        if not bad:
+            return
+        it = self._learn_start + self._updates - self._updates_before_learn - 1
+        where = (f"the last good checkpoint is {self._last_save[2]} (iteration {self._last_save[1]})"
+                 if self._last_save is not None else "no checkpoint was written before it")
+        found = ", ".join(f"{k} = {v:.3g}" for k, v in bad.items())
+        raise LossExplosionError(
+            f"the learning phase of iteration {it} exploded: {found} (limit agent.collapse_guard.max_loss = "
+            f"{self.max_loss:.3g}; learning rate {self.alg.learning_rate:.3g}). Training stopped without saving these "
+            f"weights; {where}. Lower agent.algorithm.learning_rate and resume from it.")
 
     def _mean_episode_length(self) -> float | None:
         """Mean length (steps) of the logger's last finished episodes (rsl-rl's 100-episode ``lenbuffer``)."""
@@ -593,6 +660,7 @@ class LaloRunner(OnPolicyRunner):
         if self._iteration_completed:
             # rsl-rl keeps the index of the last finished iteration; continue with the next one.
             self.current_learning_iteration += 1
+        self._learn_start, self._updates_before_learn = self.current_learning_iteration, self._updates
         try:
             super().learn(num_learning_iterations, init_at_random_ep_len)
         finally:
