@@ -24,6 +24,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from lalo.policy_json import MetadataError, check_policy_json
+
 log = logging.getLogger("lalo.eval")
 
 UPPER_BODY = ("default", "curriculum", "carry")
@@ -175,14 +177,17 @@ def resolve_source(path: str | Path, group_by: str = "variant") -> Source:
                                     " a run directory (config.yaml, model_*.pt) nor a checkpoint file")
         if kind == "exported":
             metadata = load_exported_policy(policy).metadata  # FileNotFoundError / ValueError name the file
+            check_policy_json(metadata, str(policy / "policy.json"))  # no missing key runs with a default
             if run_dir is None and (policy.parent / "config.yaml").is_file():
                 run_dir = policy.parent
     cfg = _run_config(run_dir) if run_dir is not None else None
-    if metadata is not None and cfg is not None:
-        want = cfg.env.actions.offset
-        if metadata.get("offset", want) != want:
-            raise ValueError(f"{str(policy)!r}: exported with offset {metadata.get('offset')!r} but "
-                             f"{str(run_dir / 'config.yaml')!r} says {want!r}")
+    if metadata is not None and cfg is not None:  # the run's config builds the env: it must be the export's
+        pairs = (("offset", cfg.env.actions.offset), ("action_scale", cfg.env.actions.scale),
+                 ("action_clip", cfg.env.actions.clip), ("history_length", cfg.env.observations.history_length))
+        for key, want in pairs:
+            if metadata[key] != want:
+                raise MetadataError(f"{str(policy)!r}: exported with {key} {metadata[key]!r} but "
+                                    f"{str(run_dir / 'config.yaml')!r} says {want!r}")
     label = f"{policy.parent.name}/{policy.stem if kind == 'checkpoint' else policy.name}"
     if group_by == "variant":
         group = str(cfg.variant.name) if cfg is not None and "variant" in cfg and "name" in cfg.variant else "policy"
@@ -215,21 +220,12 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
         if "height_rate" not in commands:  # runs from before commands.height_rate were trained with height steps
             commands["height_rate"] = None
     else:
-        env_cfg = {}
-        meta = source.metadata or {}
-        if "robot" in meta:
-            env_cfg["robot"] = meta["robot"]
-        pairs = (("offset", "offset"), ("scale", "action_scale"), ("clip", "action_clip"))
-        acts = {k: meta[m] for k, m in pairs if m in meta}
-        if acts:
-            env_cfg["actions"] = acts
-        if "history_length" in meta:
-            env_cfg["observations"] = {"history_length": int(meta["history_length"])}
-        if "gait_cycle_time" in meta:
-            env_cfg["reference"] = {"cycle_time": float(meta["gait_cycle_time"])}
-        if meta:  # the height commands as trained: slewing at command.height_rate, or steps (older exports)
-            rate = meta["command"].get("height_rate") if isinstance(meta.get("command"), dict) else None
-            env_cfg["commands"] = {"height_rate": rate}
+        meta = source.metadata  # checked by resolve_source (lalo.policy_json): every key below is present
+        if meta is None:  # a checkpoint file without its run's config.yaml
+            log.warning("%s: no run config.yaml beside the checkpoint; the env uses the default config", source.path)
+            env_cfg = {}
+        else:
+            env_cfg = _env_config_of_export(meta, source.policy_path)
     if not opts.randomization:
         env_cfg["randomization"] = load_config(NOMINAL_CONFIG_PATH)
     # evaluation meets the full Table III (a training-time curriculum's level < 1 is off), or a fixed level
@@ -243,6 +239,18 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
         cur.update(rho_init=float(opts.rho), rho_step=0.0)  # frozen intensity
     env_cfg["curriculum"] = cur
     return env_cfg
+
+
+def _env_config_of_export(meta: dict, policy_path: str) -> dict:
+    """The env settings an exported policy was trained with, from its (checked) policy.json."""
+    if not isinstance(meta["command"], dict) or "height_rate" not in meta["command"]:
+        raise MetadataError(f"{policy_path}/policy.json: command must state height_rate (m/s, or null for steps)")
+    return {"robot": meta["robot"],
+            "actions": {"offset": meta["offset"], "scale": meta["action_scale"], "clip": meta["action_clip"]},
+            "observations": {"history_length": int(meta["history_length"])},
+            "reference": {"cycle_time": float(meta["gait_cycle_time"])},
+            # the height commands as trained: slewing at command.height_rate, or steps (null)
+            "commands": {"height_rate": meta["command"]["height_rate"]}}
 
 
 def set_upper_body(env: Any, upper_body: str) -> None:

@@ -52,6 +52,8 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from lalo.policy_json import DEPLOYMENT_KEYS, MetadataError, check_policy_json
+
 __all__ = [
     "DeploymentSpec",
     "MetadataError",
@@ -66,15 +68,7 @@ __all__ = [
 
 # Entries of the policy frame the controller knows how to fill (names of metadata["observation_layout"]).
 KNOWN_BLOCKS = ("phase", "projected_gravity", "ang_vel", "joint_pos", "joint_vel", "command", "last_actions")
-REQUIRED_KEYS = (
-    "robot", "joint_names", "leg_joint_ids", "default_joint_pos", "policy_dt", "physics_dt", "action_scale",
-    "action_clip", "offset", "offset_table", "observation_layout", "observation_scales", "joint_pos_obs",
-    "history_length", "gait_cycle_time", "height_range", "model",
-)
-
-
-class MetadataError(ValueError):
-    """policy.json lacks something the deployment loop needs, or contradicts itself / the plant."""
+REQUIRED_KEYS = DEPLOYMENT_KEYS  # every key of policy.json (lalo.policy_json): none missing, none unknown
 
 
 # ---------------------------------------------------------------------------------------------------
@@ -162,13 +156,8 @@ class DeploymentSpec:
     # -- construction ----------------------------------------------------------------------------
     @classmethod
     def from_metadata(cls, meta: Mapping[str, Any]) -> "DeploymentSpec":
-        missing = [k for k in REQUIRED_KEYS if k not in meta]
-        if missing:
-            raise MetadataError(f"policy.json lacks key(s) {missing} needed by the deployment loop")
+        check_policy_json(meta)  # no key missing (no silent default), none unknown (no renamed key ignored)
         model = meta["model"]
-        for k in ("frame_dim", "history_length", "num_actions", "frame_order"):
-            if k not in model:
-                raise MetadataError(f"policy.json: model section lacks {k!r}")
         derived: dict[str, str] = {}
         names = tuple(str(n) for n in meta["joint_names"])
         nj = len(names)
@@ -186,8 +175,8 @@ class DeploymentSpec:
         other = np.array([i for i in range(nj) if i not in set(leg_ids.tolist())], dtype=np.int64)
         derived["non_leg_targets"] = ("joints not in leg_joint_ids are held at default_joint_pos "
                                       "(metadata gives no upper-body target rule)")
-        kp = np.asarray(meta["kp"], dtype=np.float64) if "kp" in meta else None
-        kd = np.asarray(meta["kd"], dtype=np.float64) if "kd" in meta else None
+        kp = np.asarray(meta["kp"], dtype=np.float64)
+        kd = np.asarray(meta["kd"], dtype=np.float64)
         policy_dt, physics_dt = float(meta["policy_dt"]), float(meta["physics_dt"])
         dec = int(round(policy_dt / physics_dt))
         if dec < 1 or abs(dec * physics_dt - policy_dt) > 1e-9:
@@ -245,11 +234,13 @@ class DeploymentSpec:
         cycle = float(meta["gait_cycle_time"])
         if cycle <= 0:
             raise MetadataError(f"gait_cycle_time must be > 0, got {cycle}")
-        rate = meta["command"].get("height_rate") if isinstance(meta.get("command"), Mapping) else None
+        if not isinstance(meta["command"], Mapping) or "height_rate" not in meta["command"]:
+            raise MetadataError("policy.json: command must state height_rate (m/s, or null for height steps)")
+        rate = meta["command"]["height_rate"]
         if rate is not None and not float(rate) > 0:
             raise MetadataError(f"command.height_rate must be > 0 m/s or null, got {rate!r}")
         if rate is None:
-            derived["height_rate"] = "no command.height_rate in the metadata: z_b* steps as commanded"
+            derived["height_rate"] = "command.height_rate is null: z_b* steps as commanded"
         return cls(
             robot=str(meta["robot"]), joint_names=names, leg_ids=leg_ids, other_ids=other, default_pos=default,
             kp=kp, kd=kd, policy_dt=policy_dt, physics_dt=physics_dt, decimation=dec,

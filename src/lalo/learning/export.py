@@ -27,6 +27,7 @@ import torch
 import torch.nn as nn
 
 from lalo.learning.estimator import HEIGHT_DIM, VEL_DIM, HistoryEstimator, HistorySourceEncoder
+from lalo.policy_json import MetadataError, check_model_section
 
 __all__ = [
     "EXPORT_FORMAT_VERSION",
@@ -271,11 +272,16 @@ class ExportedPolicy:
         self.module = module
         self.metadata = metadata
         self.device = torch.device(device)
-        model = metadata.get("model", {})
-        self.input_dim = int(model.get("input_shape", [None, module.input_dim])[1])
-        self.num_actions = int(model.get("num_actions", module.num_actions))
-        self.history_length = int(model.get("history_length", module.history_length))
-        self.frame_dim = int(model.get("frame_dim", module.frame_dim))
+        model = metadata["model"]  # checked by load_exported_policy (lalo.policy_json.check_model_section)
+        self.input_dim = int(model["input_shape"][1])
+        self.num_actions = int(model["num_actions"])
+        self.history_length = int(model["history_length"])
+        self.frame_dim = int(model["frame_dim"])
+        got = (module.input_dim, module.num_actions, module.history_length, module.frame_dim)
+        if got != (self.input_dim, self.num_actions, self.history_length, self.frame_dim):
+            raise MetadataError(f"policy.json model section (input {self.input_dim}, actions {self.num_actions}, "
+                                f"history {self.history_length} x {self.frame_dim}) disagrees with policy.pt "
+                                f"(input {got[0]}, actions {got[1]}, history {got[2]} x {got[3]})")
 
     def _prepare(self, history: torch.Tensor | np.ndarray) -> tuple[torch.Tensor, bool]:
         x = torch.as_tensor(history, dtype=torch.float32, device=self.device)
@@ -304,7 +310,11 @@ class ExportedPolicy:
 
 
 def load_exported_policy(path_dir: str | os.PathLike, device: str | torch.device = "cpu") -> ExportedPolicy:
-    """Load ``policy.pt`` + ``policy.json`` written by :func:`export_policy`."""
+    """Load ``policy.pt`` + ``policy.json`` written by :func:`export_policy`.
+
+    The ``"model"`` section must hold exactly the keys :func:`export_policy` writes (:class:`MetadataError`
+    names missing and unknown ones); the env-side keys are checked by their consumers (lalo-eval, lalo-play:
+    :func:`lalo.policy_json.check_policy_json`), as library users may export their own."""
     path_dir = Path(path_dir)
     ts_path, meta_path = path_dir / TORCHSCRIPT_FILE, path_dir / METADATA_FILE
     for p in (ts_path, meta_path):
@@ -314,9 +324,11 @@ def load_exported_policy(path_dir: str | os.PathLike, device: str | torch.device
         metadata = json.loads(meta_path.read_text(encoding="utf-8"))
     except (OSError, ValueError) as exc:
         raise ValueError(f"Cannot read policy metadata {str(meta_path)!r}: {exc}") from exc
-    version = metadata.get("model", {}).get("format_version")
+    model = metadata.get("model") if isinstance(metadata, dict) else None
+    version = model.get("format_version") if isinstance(model, dict) else None
     if version != EXPORT_FORMAT_VERSION:
-        raise ValueError(f"{str(meta_path)!r}: unsupported export format_version {version!r}")
+        raise MetadataError(f"{str(meta_path)!r}: unsupported export format_version {version!r}")
+    check_model_section(metadata, str(meta_path))
     try:
         module = torch.jit.load(str(ts_path), map_location=device)
     except Exception as exc:
