@@ -16,6 +16,7 @@ import dataclasses
 import json
 import math
 import os
+import shutil
 import tempfile
 import warnings
 from collections.abc import Mapping
@@ -27,6 +28,7 @@ import torch
 import torch.nn as nn
 
 from lalo.learning.estimator import HEIGHT_DIM, VEL_DIM, HistoryEstimator, HistorySourceEncoder
+from lalo.learning.run_record import process_alive
 from lalo.policy_json import MetadataError, check_model_section
 
 __all__ = [
@@ -49,6 +51,7 @@ EXPORT_FORMAT_VERSION = 1
 TORCHSCRIPT_FILE = "policy.pt"
 ONNX_FILE = "policy.onnx"
 METADATA_FILE = "policy.json"
+EXPORT_FILES = (TORCHSCRIPT_FILE, ONNX_FILE, METADATA_FILE)
 INPUT_NAME = "history"
 OUTPUT_NAME = "actions"
 ONNX_OPSET = 18
@@ -210,7 +213,11 @@ def export_policy(
     Args:
         runner_or_modules: :class:`~lalo.learning.runner.LaloRunner`, ``LaloPPO``, ``(estimator, actor)`` or
             ``{"estimator": ..., "actor": ...}``.
-        path_dir: Output directory (created; existing export files are replaced atomically).
+        path_dir: Output directory. The three files are written into a hidden temporary folder beside it
+            (``.<name>.tmp.<pid>``) that is then renamed to ``path_dir``, so a killed export never leaves a
+            folder with ``policy.pt`` but no ``policy.json``. An existing ``path_dir`` holding only export files
+            is replaced (it is renamed aside first and removed after the rename); one holding anything else
+            raises ``FileExistsError``. Temporary folders of killed exports are removed.
         metadata: Env-side deployment metadata (joint order, default pose, offset table, gains, obs layout and
             scales, history length, action scale, ...). Must be JSON-serialisable (tensors / numpy arrays are
             converted to lists); the key ``"model"`` is reserved for the section written here.
@@ -228,7 +235,10 @@ def export_policy(
             f"{policy.history_length} frames"
         )
     out_dir = Path(path_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    foreign = sorted(p.name for p in out_dir.iterdir() if p.name not in EXPORT_FILES) if out_dir.is_dir() else []
+    if foreign or (out_dir.exists() and not out_dir.is_dir()):
+        raise FileExistsError(f"{str(out_dir)!r} exists and is not an export folder (it holds {foreign or 'a file'});"
+                              " choose another output folder")
     paths = {
         "torchscript": str(out_dir / TORCHSCRIPT_FILE),
         "onnx": str(out_dir / ONNX_FILE),
@@ -258,11 +268,53 @@ def export_policy(
         "torch_version": torch.__version__,
     }
     text = json.dumps(_to_jsonable(metadata, "metadata"), indent=2)  # fail before writing any model file
-    _save_torchscript(policy, paths["torchscript"])
-    _save_onnx(policy, paths["onnx"])
-    with _AtomicPath(paths["metadata"]) as tmp:
-        Path(tmp).write_text(text + "\n", encoding="utf-8")
+    remove_stale_export_folders(out_dir)
+    tmp_dir = out_dir.parent / f".{out_dir.name}.tmp.{os.getpid()}"
+    tmp_dir.mkdir(parents=True)
+    try:
+        _save_torchscript(policy, str(tmp_dir / TORCHSCRIPT_FILE))
+        _save_onnx(policy, str(tmp_dir / ONNX_FILE))
+        with _AtomicPath(str(tmp_dir / METADATA_FILE)) as tmp:
+            Path(tmp).write_text(text + "\n", encoding="utf-8")
+        _fsync_dir(tmp_dir)
+        _replace_folder(tmp_dir, out_dir)
+    finally:
+        if tmp_dir.exists():
+            shutil.rmtree(tmp_dir, ignore_errors=True)
     return paths
+
+
+def remove_stale_export_folders(out_dir: str | os.PathLike) -> list[str]:
+    """Remove the hidden ``.<name>.tmp.<pid>`` / ``.<name>.old.<pid>`` folders beside ``out_dir`` left by killed
+    exports (their process is gone); returns what was removed."""
+    out_dir = Path(out_dir)
+    removed = []
+    for kind in ("tmp", "old"):
+        for p in out_dir.parent.glob(f".{out_dir.name}.{kind}.*") if out_dir.parent.is_dir() else []:
+            pid = p.name.rsplit(".", 1)[-1]
+            if p.is_dir() and pid.isdigit() and not process_alive(int(pid)):
+                shutil.rmtree(p, ignore_errors=True)
+                removed.append(str(p))
+    if removed:
+        warnings.warn(f"removed the temporary folder(s) of killed export(s): {removed}")
+    return removed
+
+
+def _fsync_dir(folder: Path) -> None:
+    for f in folder.iterdir():
+        with open(f, "rb") as fh:
+            os.fsync(fh.fileno())
+
+
+def _replace_folder(src: Path, dst: Path) -> None:
+    """Rename ``src`` to ``dst``; an existing ``dst`` is renamed aside first and removed afterwards."""
+    if not dst.exists():
+        os.rename(src, dst)
+        return
+    old = dst.parent / f".{dst.name}.old.{os.getpid()}"
+    os.rename(dst, old)
+    os.rename(src, dst)
+    shutil.rmtree(old, ignore_errors=True)
 
 
 class ExportedPolicy:

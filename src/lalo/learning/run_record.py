@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 __all__ = ["LEDGER", "RunDirectoryError", "append_save", "append_start", "claim_segment", "newest_checkpoint",
-           "record_name", "hydra_subdir"]
+           "process_alive", "record_name", "hydra_subdir", "remove_stale_checkpoint_temps"]
 
 LEDGER = "checkpoints.jsonl"
 _RECORD = ("config.yaml", ".hydra")  # the files whose presence means "a run was started here"
@@ -123,3 +123,28 @@ def newest_checkpoint(run_dir: str) -> str | None:
     if not os.path.isfile(path):
         raise FileNotFoundError(f"{ledger}: the newest checkpoint of the branch trained last, {path}, is missing")
     return path
+
+
+def process_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists (this process counts as alive)."""
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def remove_stale_checkpoint_temps(run_dir: str) -> list[str]:
+    """Remove the ``.model_*.pt.tmp.<pid>`` files of saves that were killed (their process is gone); a checkpoint
+    is written to such a file and renamed, so they are never a checkpoint. Returns what was removed."""
+    removed = []
+    for p in sorted(Path(run_dir).glob(".model_*.pt.tmp.*")) if os.path.isdir(run_dir) else []:
+        pid = p.name.rsplit(".", 1)[-1]
+        if p.is_file() and pid.isdigit() and not process_alive(int(pid)):
+            p.unlink(missing_ok=True)
+            removed.append(str(p))
+    return removed

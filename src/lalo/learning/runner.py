@@ -51,7 +51,7 @@ from lalo.learning.distributed import dist_info_from_env, init_distributed
 from lalo.learning.estimator import EST_TARGET_DIM, EstimatorConfig, HistoryEstimator
 from lalo.learning.progress import ProgressLine
 from lalo.learning.rollout_checks import DeferredEpisodeStats, DeferredNaNCheck
-from lalo.learning.run_record import append_save
+from lalo.learning.run_record import append_save, remove_stale_checkpoint_temps
 
 __all__ = [
     "POLICY_GROUP",
@@ -547,6 +547,10 @@ class LaloRunner(OnPolicyRunner):
         self._iteration_completed = False
         self._last_save: tuple[str, int, str] | None = None  # (requested path, iteration, written path)
         self.collapse_guard = self._make_collapse_guard(train_cfg.get("collapse_guard"))
+        if self.logger.log_dir is not None and self.is_main_process:
+            stale = remove_stale_checkpoint_temps(self.logger.log_dir)
+            if stale:
+                warnings.warn(f"removed the temporary file(s) of killed checkpoint save(s): {stale}")
 
     def _average_curriculum(self) -> None:
         """Multi-GPU: every rank's env raises its curriculum (ρ) from its own episodes; once per iteration the
