@@ -64,8 +64,8 @@ class CollapseGuardConfig:
     """Learning rate after a rollback = this x the checkpoint's (the adaptive schedule adjusts it from there)."""
     max_loss: float = 1.0e10
     """Checked after every update, also with ``enabled: false``: a PPO or estimator loss that is non-finite or
-    above this stops training (:class:`LossExplosionError`) before the exploded weights are saved. Healthy runs
-    stay below ~1e3 (value loss); lr 5 gives a value loss of ~6e19 in the first update."""
+    above this stops training (:class:`LossExplosionError`) before the exploded weights are saved. Measured on
+    4 CPU worlds (2026-12-18): value loss 0.5-2.3 over the first 8 iterations at Table IV's lr, 1e16-6e19 at lr 5."""
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any] | CollapseGuardConfig | None) -> CollapseGuardConfig:

@@ -345,6 +345,7 @@ class LaloPPO(PPO):
         """PPO update (rsl-rl) with one estimator step per mini-batch; estimator stats go to ``estimator_stats``."""
         probe = self._estimator_probe()
         self._est_sums, self._est_steps = {}, 0
+        self.update_start_lr = float(self.learning_rate)  # for the loss check's message (the schedule moves it)
         with torch.profiler.record_function("lalo/ppo_update"):  # a marked range for lalo-train profile_iterations=N
             if self.graph_update:
                 if self._graphed is None:
@@ -595,7 +596,8 @@ class LaloRunner(OnPolicyRunner):
         found = ", ".join(f"{k} = {v:.3g}" for k, v in bad.items())
         raise LossExplosionError(
             f"the learning phase of iteration {it} exploded: {found} (limit agent.collapse_guard.max_loss = "
-            f"{self.max_loss:.3g}; learning rate {self.alg.learning_rate:.3g}). Training stopped without saving these "
+            f"{self.max_loss:.3g}; learning rate {getattr(self.alg, 'update_start_lr', self.alg.learning_rate):.3g} at "
+            f"the start of the update). Training stopped without saving these "
             f"weights; {where}. Lower agent.algorithm.learning_rate and resume from it.")
 
     def _mean_episode_length(self) -> float | None:
