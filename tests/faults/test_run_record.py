@@ -95,3 +95,13 @@ def test_a_missing_newest_checkpoint_is_named(tmp_path):
     (tmp_path / "model_3.pt").write_bytes(b"x")  # an older one exists, but the newest along the branch is gone
     with pytest.raises(FileNotFoundError, match="model_7.pt, is missing"):
         resolve_checkpoint(str(tmp_path))
+
+
+def test_a_launch_that_failed_its_checks_leaves_the_directory_free(tmp_path):
+    run = tmp_path / "run"
+    bad = lalo_train("max_iterations=0", f"hydra.run.dir={run}")
+    assert bad.returncode != 0 and "max_iterations" in bad.stderr
+    assert not (run / "config.yaml").exists()
+    from lalo.learning.run_record import claim_segment
+
+    assert claim_segment(str(run)) == (0, False)  # the next launch there is a new run, not refused

@@ -27,7 +27,10 @@ __all__ = ["LEDGER", "RunDirectoryError", "append_save", "append_start", "claim_
            "process_alive", "record_name", "hydra_subdir", "remove_stale_checkpoint_temps"]
 
 LEDGER = "checkpoints.jsonl"
-_RECORD = ("config.yaml", ".hydra")  # the files whose presence means "a run was started here"
+_RECORD = ("config.yaml", ".hydra")  # the files of one segment's record
+# A run was started in a directory once its config.yaml exists (written after every check passed): a launch that
+# failed its checks leaves at most Hydra's .hydra/, and the next launch there is a new run, not a resume.
+_STARTED = "config.yaml"
 _claims: dict[str, int] = {}  # run dir -> segment chosen by the Hydra resolver, taken by claim_segment()
 
 
@@ -47,7 +50,7 @@ def record_name(name: str, segment: int) -> str:
 
 def _next_segment(run_dir: str) -> int:
     d = Path(run_dir)
-    if not any((d / n).exists() for n in _RECORD):
+    if not (d / _STARTED).exists():
         return 0
     k = 1
     while any((d / record_name(n, k)).exists() for n in _RECORD):
