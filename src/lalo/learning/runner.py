@@ -261,6 +261,8 @@ class LaloPPO(PPO):
         """Called with the update's mean losses before they are logged or saved; raises to stop (set by :class:`LaloRunner`)."""
         self._est_sums: dict[str, torch.Tensor] = {}
         self._est_steps = 0
+        self.update_start_lr = float(self.learning_rate)
+        """The learning rate at the start of the last :meth:`update` (the adaptive schedule moves it within)."""
 
     # ------------------------------------------------------------------ rollout
     def augment_obs(self, obs: TensorDict, clone: bool = True) -> TensorDict:
@@ -345,7 +347,7 @@ class LaloPPO(PPO):
         """PPO update (rsl-rl) with one estimator step per mini-batch; estimator stats go to ``estimator_stats``."""
         probe = self._estimator_probe()
         self._est_sums, self._est_steps = {}, 0
-        self.update_start_lr = float(self.learning_rate)  # for the loss check's message (the schedule moves it)
+        self.update_start_lr = float(self.learning_rate)
         with torch.profiler.record_function("lalo/ppo_update"):  # a marked range for lalo-train profile_iterations=N
             if self.graph_update:
                 if self._graphed is None:
@@ -588,6 +590,11 @@ class LaloRunner(OnPolicyRunner):
         saved: the newest checkpoint stays the last good one."""
         self._updates += 1
         bad = exploded_losses(losses, self.max_loss)
+        if self.is_distributed:  # every rank stops together (one rank alone would leave the others in a collective)
+            flag = torch.tensor(float(bool(bad)), device=self.device)
+            torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+            if flag.item() > 0 and not bad:
+                bad = {"(another rank's losses)": float("nan")}
         if not bad:
             return
         it = self._learn_start + self._updates - self._updates_before_learn - 1
@@ -596,7 +603,7 @@ class LaloRunner(OnPolicyRunner):
         found = ", ".join(f"{k} = {v:.3g}" for k, v in bad.items())
         raise LossExplosionError(
             f"the learning phase of iteration {it} exploded: {found} (limit agent.collapse_guard.max_loss = "
-            f"{self.max_loss:.3g}; learning rate {getattr(self.alg, 'update_start_lr', self.alg.learning_rate):.3g} at "
+            f"{self.max_loss:.3g}; learning rate {self.alg.update_start_lr:.3g} at "
             f"the start of the update). Training stopped without saving these "
             f"weights; {where}. Lower agent.algorithm.learning_rate and resume from it.")
 
