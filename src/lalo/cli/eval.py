@@ -221,8 +221,8 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
             commands["height_rate"] = None
     else:
         meta = source.metadata  # checked by resolve_source (lalo.policy_json): every key below is present
-        if meta is None:  # a checkpoint file without its run's config.yaml
-            log.warning("%s: no run config.yaml beside the checkpoint; the env uses the default config", source.path)
+        if not meta:  # a checkpoint file without its run's config.yaml
+            log.warning("%s: no run config.yaml and no policy.json; the env uses the default config", source.path)
             env_cfg = {}
         else:
             env_cfg = _env_config_of_export(meta, source.policy_path)

@@ -38,7 +38,8 @@ if TYPE_CHECKING:
 
 CONF_DIR = str(Path(__file__).resolve().parents[3] / "conf")
 log = logging.getLogger("lalo.train")
-OmegaConf.register_new_resolver("lalo_record_subdir", hydra_subdir, replace=True)  # conf/config.yaml: hydra.output_subdir
+# conf/config.yaml: hydra.output_subdir = .hydra, or .hydra.resume<k> where a run was started before
+OmegaConf.register_new_resolver("lalo_record_subdir", hydra_subdir, replace=True)
 
 NON_MAIN_RANK_OVERRIDES = ("hydra.output_subdir=null", "hydra/job_logging=none", "hydra.run.dir=.")
 """Appended to the command line of ranks > 0: Hydra writes no files there (rank 0's run directory is used)."""
@@ -211,7 +212,8 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
         runner.learn(int(cfg.max_iterations), init_at_random_ep_len=True)
     if info.is_main:
         if cfg.export:
-            out = export_policy(runner, os.path.join(run_dir, record_name("exported", segment)), metadata=env.metadata())
+            out_dir = os.path.join(run_dir, record_name("exported", segment))
+            out = export_policy(runner, out_dir, metadata=env.metadata())
             log.info("exported deployable policy to %s", out)
         iterations = runner.current_learning_iteration + 1
         with open(os.path.join(run_dir, record_name("summary.json", segment)), "x") as f:

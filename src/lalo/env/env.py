@@ -478,8 +478,10 @@ class LaloEnv(VecEnv):
         out["Sim/nonphysical_resets_total"] = self.nonphysical_count.float()
         ok = ~self._failed  # the metrics leave out worlds whose state was garbage this step
         n_ok = ok.float().sum().clamp(min=1.0)
-        out["Metrics/base_height_error"] = torch.where(ok, (state.base_height - state.command[:, 3]).abs(), 0.0).sum() / n_ok
-        out["Metrics/lin_vel_error"] = torch.where(ok, (state.base_lin_vel[:, :2] - state.command[:, :2]).norm(dim=1), 0.0).sum() / n_ok
+        height_err = (state.base_height - state.command[:, 3]).abs()
+        vel_err = (state.base_lin_vel[:, :2] - state.command[:, :2]).norm(dim=1)
+        out["Metrics/base_height_error"] = torch.where(ok, height_err, 0.0).sum() / n_ok
+        out["Metrics/lin_vel_error"] = torch.where(ok, vel_err, 0.0).sum() / n_ok
         out.update(self._direction_ratios(state))
         for k, v in self.randomizer.log_stats().items():
             out[k if "/" in k else f"Randomization/{k}"] = v
