@@ -15,6 +15,13 @@ targets:
   - {metric: height_error, max: 0.02, source: "mean |height error| <= 2 cm"}
   - {metric: height_error_worst_bin, max: 0.02, source: "<= 2 cm across the commanded height range"}
   - {metric: lin_vel_error, max: 0.15, source: "linear-velocity tracking error <= 0.15 m/s"}
+  - {metric: yaw_rate_error, max: 0.2, source: "yaw-rate tracking error <= 0.2 rad/s (issue #17)"}
+  - {metric: speed_ratio_forward, min: 0.8, source: "walks forward at >= 80 % of the command (issue #17)"}
+  - {metric: speed_ratio_backward, min: 0.8, source: "walks backward at >= 80 % of the command (issue #17)"}
+  - {metric: speed_ratio_sideways, min: 0.8, source: "steps sideways at >= 80 % of the command (issue #17)"}
+  - {metric: yaw_ratio_turn, min: 0.8, source: "turns in place at >= 80 % of the commanded rate (issue #17)"}
+  - {metric: in_place_swing_fraction, min: 0.5, source: "steps in place at a zero walk command (issue #17)"}
+  - {metric: impact_force_p99_bw, max: 3.0, source: "touch-down impact p99 <= 3x body weight (issue #17)"}
   - {metric: est_mse_vx, max: 2.15e-3, source: "paper §IV-C: estimator MSE v_x 2.15e-3"}
   - {metric: est_mse_vy, max: 8.86e-4, source: "paper §IV-C: estimator MSE v_y 8.86e-4"}
   - {metric: est_mse_height, max: 1.0e-4, source: "estimator MSE height <= 1e-4"}

@@ -179,3 +179,11 @@ terms:
   collision:
     weight: -1.0
     enabled: true
+
+  # ---- ours, beyond Table II (off here; conf/recipe/omni.yaml turns them on) ----
+  # 0.5 (exp(-sigma ||e_xy||) + exp(-sigma |e_wz|)) - linear (||e_xy|| + |e_wz|)   (humanoid-gym's track_vel_hard)
+  vel_tracking_hard:
+    weight: 0.5
+    enabled: false
+    sigma: 10.0
+    linear: 0.2

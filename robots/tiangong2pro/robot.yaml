@@ -7,6 +7,7 @@ mjcf: robot.xml
 scenes:
   flat: scene_flat.xml          # training / evaluation: floor only
   warehouse: scene_warehouse.xml  # box-handling: floor, 5 kg box, rack, pallet stack
+  harness: scene_harness.xml      # reward landscape: the flat scene with a soft pelvis weld to a mocap body
 base_body: pelvis
 imu_site: imu
 feet:                           # sole sites (ankle axes -> sole 0.057 m), left then right

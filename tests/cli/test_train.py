@@ -27,11 +27,24 @@ def test_variants_differ_only_as_the_paper_says():
 
 
 def test_table_iv_in_agent_config():
-    t = build_train_cfg(_cfg())
+    t = build_train_cfg(_cfg("recipe=paper"))
     a = t["algorithm"]
     assert (a["value_loss_coef"], a["num_learning_epochs"], a["clip_param"], a["entropy_coef"]) == (1.0, 5, 0.2, 0.003)
+    assert build_train_cfg(_cfg())["algorithm"]["entropy_coef"] == 0.01  # the omni recipe explores more
     assert (a["gamma"], a["lam"], a["desired_kl"], a["learning_rate"], a["schedule"]) == (0.99, 0.95, 0.01, 1e-3, "adaptive")
     assert t["actor"]["hidden_dims"] == [512, 256, 256]
+
+
+def test_recipes_differ_only_in_commands_tracking_and_exploration():
+    omni, paper = _cfg(), _cfg("recipe=paper")
+    assert omni.recipe.name == "omni" and paper.recipe.name == "paper"
+    assert omni.env.commands.step_in_place and not paper.env.commands.step_in_place
+    assert omni.reward.terms.vel_tracking_hard.enabled and not paper.reward.terms.vel_tracking_hard.enabled
+    for key in ("actions", "observations", "terminations", "curriculum", "reference", "sim"):
+        assert omni.env[key] == paper.env[key], key
+    assert omni.randomization == paper.randomization
+    assert {k: v for k, v in omni.reward.terms.items() if k != "vel_tracking_hard"} == \
+        {k: v for k, v in paper.reward.terms.items() if k != "vel_tracking_hard"}
 
 
 def test_bad_agent_override_is_named():

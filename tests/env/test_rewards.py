@@ -113,9 +113,25 @@ def test_check_rejects_bad_shape() -> None:
 # ------------------------------------------------------------------------------------------
 # every term: shape, dtype, finiteness, range, weight sign
 # ------------------------------------------------------------------------------------------
+OURS = ("vel_tracking_hard",)  # registered after Table II, off in conf/reward/lalo.yaml
+
+
 def test_registry_is_table_ii_in_order() -> None:
-    assert list(REGISTRY) == list(TABLE_II)
-    assert len(REGISTRY) == 24
+    assert list(REGISTRY) == [*TABLE_II, *OURS]
+    assert len(TABLE_II) == 24
+
+
+def test_vel_tracking_hard_pays_the_last_cm_per_second() -> None:
+    s = random_state(3)
+    s.command[:] = torch.tensor([0.15, 0.0, 0.0, 0.85])
+    s.base_lin_vel[:] = 0.0
+    s.base_ang_vel[:] = 0.0
+    s.base_lin_vel[1, 0] = 0.15  # on target
+    s.base_lin_vel[2, 0] = 0.10  # 5 cm/s short
+    r = REGISTRY["vel_tracking_hard"](s)
+    assert r[1] == pytest.approx(1.0)
+    assert r[0] == pytest.approx(0.5 * (math.exp(-1.5) + 1.0) - 0.2 * 0.15, rel=1e-5)
+    assert r[0] < r[2] < r[1]
 
 
 @pytest.mark.parametrize("name", list(TABLE_II))
@@ -486,7 +502,8 @@ def test_yaml_is_table_ii() -> None:
     cfg = load_yaml()
     assert R.load_config() == cfg  # the packaged default is this file
     assert cfg["scale_by_dt"] is True
-    assert list(cfg["terms"]) == list(TABLE_II) == list(REGISTRY)  # complete, in table order
+    assert list(cfg["terms"]) == [*TABLE_II, *OURS] == list(REGISTRY)  # complete, in table order
+    assert all(cfg["terms"][k]["enabled"] is False for k in OURS)  # the paper's table alone
     for name, w in TABLE_II.items():
         assert cfg["terms"][name]["weight"] == pytest.approx(w), name
         assert cfg["terms"][name]["enabled"] is True

@@ -227,9 +227,14 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
             env_cfg["observations"] = {"history_length": int(meta["history_length"])}
         if "gait_cycle_time" in meta:
             env_cfg["reference"] = {"cycle_time": float(meta["gait_cycle_time"])}
-        if meta:  # the height commands as trained: slewing at command.height_rate, or steps (older exports)
-            rate = meta["command"].get("height_rate") if isinstance(meta.get("command"), dict) else None
-            env_cfg["commands"] = {"height_rate": rate}
+        command = meta.get("command") if isinstance(meta.get("command"), dict) else {}
+        if "training_distribution" in command:  # the commands as trained (exports since 2026-12-18)
+            env_cfg["commands"] = dict(command["training_distribution"])
+        elif meta:  # the height commands as trained: slewing at command.height_rate, or steps (older exports)
+            env_cfg["commands"] = {"height_rate": command.get("height_rate")}
+        phase = meta.get("phase") if isinstance(meta.get("phase"), dict) else {}
+        if meta and "commands" in env_cfg:  # stepping in place at a zero walk command, or standing there
+            env_cfg["commands"]["step_in_place"] = phase.get("in_stand_modes", "clock") == "zero"
     if not opts.randomization:
         env_cfg["randomization"] = load_config(NOMINAL_CONFIG_PATH)
     # evaluation meets the full Table III (a training-time curriculum's level < 1 is off), or a fixed level

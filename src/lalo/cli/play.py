@@ -31,6 +31,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--command", type=float, nargs=4, metavar=("VX", "VY", "WZ", "Z"), default=[0.0, 0.0, 0.0, 0.891],
                    help="command [v_x* m/s, v_y* m/s, w_z* rad/s, z_b* m] (default: stand at 0.891 m)")
     p.add_argument("--duration", type=float, default=10.0, help="seconds per episode (default 10)")
+    p.add_argument("--step-in-place", action="store_true",
+                   help="a zero velocity command steps in place (walk mode) instead of standing (policies trained so)")
     p.add_argument("--episodes", type=int, default=1, help="episodes (random initial phase and yaw; default 1)")
     p.add_argument("--latency-ms", type=float, default=20.0, help="action latency, ms (default 20)")
     p.add_argument("--obs-latency-ms", type=float, default=None,
@@ -55,7 +57,8 @@ def main(argv: list[str] | None = None) -> int:
     args.policy_dir = str(resolve_policy_arg(args.policy_dir))
     t0 = time.perf_counter()
     runner = Sim2SimRunner(args.policy_dir, scene=args.scene, latency_ms=args.latency_ms,
-                           obs_latency_ms=args.obs_latency_ms, seed=args.seed, num_episodes=args.episodes)
+                           obs_latency_ms=args.obs_latency_ms, seed=args.seed, num_episodes=args.episodes,
+                           step_in_place=args.step_in_place)
     render = not args.no_frames
     every = max(1, int(round(1.0 / (args.fps * runner.spec.policy_dt))))
     t1 = time.perf_counter()

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from lalo.env.config import CommandConfig
+from lalo.env.config import WALK_KINDS, CommandConfig
 
 MODES = ("walk", "stand", "squat")
 DIRECTIONS = ("forward", "backward", "sideways", "turn", "still")
@@ -42,6 +42,11 @@ class CommandSampler:
         probs = torch.tensor([cfg.mode_probs.get(m, 0.0) for m in MODES], dtype=torch.float32)
         self.mode_probs = (probs / probs.sum()).to(device)
         self._mode_cdf = self.mode_probs.cumsum(0)  # inverse-CDF sampling: graph-safe, no multinomial
+        kinds = torch.tensor([cfg.walk_mix.get(k, 0.0) for k in WALK_KINDS], dtype=torch.float32)
+        self._kind_cdf = (kinds / kinds.sum()).cumsum(0).to(device)
+        # which of (vx, vy, wz) each walk kind draws: omni, sagittal, lateral, turn, in_place
+        self._kind_axes = torch.tensor([[1, 1, 1], [1, 0, 0], [0, 1, 0], [0, 0, 1], [0, 0, 0]], dtype=torch.float32,
+                                       device=device)
         self.command = torch.zeros(num_envs, 4, device=device)
         self.command[:, 3] = cfg.stand_height
         self.height_target = self.command[:, 3].clone()  # z_b* the command slews to (cfg.height_rate)
@@ -52,7 +57,10 @@ class CommandSampler:
 
     @property
     def standing(self) -> torch.Tensor:
-        """[N] bool: zero planar velocity and yaw-rate command (stand-still or squat)."""
+        """[N] bool: the worlds that stand (both feet down, the stand pose): the stand and squat modes with
+        ``step_in_place`` (a zero walk command steps in place), else every zero-velocity command."""
+        if self.cfg.step_in_place:
+            return self.mode != 0
         return self.command[:, :3].abs().sum(dim=1) == 0
 
     def resample(self, mask: torch.Tensor, snap: torch.Tensor | None = None) -> None:
@@ -64,7 +72,9 @@ class CommandSampler:
         mode = torch.searchsorted(self._mode_cdf, u, right=True).clamp(max=len(MODES) - 1)
         vx, vy, wz = _uniform(*c.lin_vel_x, n, d, g), _uniform(*c.lin_vel_y, n, d, g), _uniform(*c.ang_vel_z, n, d, g)
         walk = mode == 0
-        vel = torch.stack([vx, vy, wz], dim=1) * walk.unsqueeze(1)
+        kind = torch.searchsorted(self._kind_cdf, torch.rand(n, device=d, generator=g), right=True)
+        axes = self._kind_axes[kind.clamp(max=len(WALK_KINDS) - 1)]
+        vel = torch.stack([vx, vy, wz], dim=1) * axes * walk.unsqueeze(1)
         small = vel[:, :2].norm(dim=1) < c.zero_threshold
         vel[:, :2] = torch.where(small.unsqueeze(1), torch.zeros_like(vel[:, :2]), vel[:, :2])
         vel[:, 2] = torch.where(vel[:, 2].abs() < c.zero_threshold, torch.zeros_like(vel[:, 2]), vel[:, 2])
@@ -97,15 +107,28 @@ class CommandSampler:
         """Advance timers by one policy step; resample where they ran out."""
         self.resample(self.tick())
 
-    def set(self, command: torch.Tensor, envs: torch.Tensor | None = None) -> None:
+    def set(self, command: torch.Tensor, envs: torch.Tensor | None = None, mode: str | torch.Tensor | None = None) -> None:
         """Hold ``command`` ([N,4] or [4]) fixed for ``envs`` (bool [N]; all if None) until :meth:`release`.
-        The velocities apply at once; z_b* slews to the new height at ``height_rate`` (a reset snaps it)."""
+        The velocities apply at once; z_b* slews to the new height at ``height_rate`` (a reset snaps it).
+        ``mode``: one of :data:`MODES` or a long [N] tensor of mode indices; None = walk for a moving command,
+        else squat (a zero command stands). A stand or squat mode needs a zero velocity command."""
         mask = torch.ones(self.n, dtype=torch.bool, device=self.device) if envs is None else envs.to(self.device)
         cmd = command.to(self.device, torch.float32).expand(self.n, 4)
+        moving = cmd[:, :3].abs().sum(1) > 0
+        if mode is None:
+            m = torch.where(moving, 0, 2)
+        elif isinstance(mode, str):
+            if mode not in MODES:
+                raise ValueError(f"unknown command mode {mode!r}; known: {list(MODES)}")
+            m = torch.full((self.n,), MODES.index(mode), dtype=torch.long, device=self.device)
+        else:
+            m = mode.to(self.device, torch.long).expand(self.n)
+        if mode is not None and bool(((m != 0) & moving & mask).any()):  # set() is not in the step path
+            raise ValueError("the stand and squat modes need a zero velocity command [0, 0, 0, z]")
         self.height_target.copy_(torch.where(mask, cmd[:, 3], self.height_target))
         self.command[:, :3].copy_(torch.where(mask.unsqueeze(1), cmd[:, :3], self.command[:, :3]))
         self._snap_heights(None)  # with a height rate, z_b* slews to the new height as in training
-        self.mode.copy_(torch.where(mask, torch.where(cmd[:, :3].abs().sum(1) > 0, 0, 2), self.mode))
+        self.mode.copy_(torch.where(mask, m, self.mode))
         self.fixed |= mask
 
     def release(self) -> None:

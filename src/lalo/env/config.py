@@ -15,6 +15,8 @@ class EnvConfigError(ValueError):
 
 
 Range = tuple[float, float]
+WALK_KINDS = ("omni", "sagittal", "lateral", "turn", "in_place")
+"""Walk-mode command kinds of ``commands.walk_mix``: which of (vx*, vy*, wz*) are drawn (the rest are 0)."""
 
 
 @dataclasses.dataclass
@@ -29,7 +31,15 @@ class CommandConfig:
     squat_height: Range = (0.60, 0.93)   # z_b* in squat mode (zero velocity)
     stand_height: float = 0.891          # z_b* in stand-still mode (the default pose)
     mode_probs: dict[str, float] = dataclasses.field(default_factory=lambda: {"walk": 0.6, "stand": 0.15, "squat": 0.25})
-    zero_threshold: float = 0.1          # |planar command| below this is set to zero (stand-still)
+    zero_threshold: float = 0.1          # |planar command| below this is set to zero
+    # Walk-mode command kinds (ours): omni draws vx, vy, wz independently; sagittal keeps vx only, lateral
+    # vy only, turn wz only; in_place is the zero walk command. Probabilities, normalised.
+    walk_mix: dict[str, float] = dataclasses.field(default_factory=lambda: {"omni": 1.0})
+    # True (ours): the walk mode keeps the gait clock and the stepping reference at every command, zero
+    # included (stepping in place, as humanoid-gym / TienKung-Lab); stand and squat are the modes that stand,
+    # and the policy tells them apart by the phase features, which are (0, 0) there. False (the paper's
+    # setup, the 2026-12-14 policy): any zero-velocity command stands, and the phase always runs.
+    step_in_place: bool = False
     # z_b* slews to a newly sampled height at this rate (m/s), like an operator's joystick; None = steps.
     # A step in z_b* is a step in q_off(z_b*): under plain PD a 0.1 m step up topples the robot, a
     # 0.5 s ramp of 0.24 m does not. Resets start at the commanded height (no slew).
@@ -118,6 +128,11 @@ class EnvConfig:
             raise EnvConfigError(f"commands.mode_probs: unknown mode(s) {sorted(unknown)}; known: walk, stand, squat")
         if any(p < 0 for p in c.mode_probs.values()) or sum(c.mode_probs.values()) <= 0:
             raise EnvConfigError(f"commands.mode_probs must be >= 0 and not all zero, got {c.mode_probs}")
+        unknown = set(c.walk_mix) - set(WALK_KINDS)
+        if unknown:
+            raise EnvConfigError(f"commands.walk_mix: unknown kind(s) {sorted(unknown)}; known: {', '.join(WALK_KINDS)}")
+        if any(not math.isfinite(p) or p < 0 for p in c.walk_mix.values()) or sum(c.walk_mix.values()) <= 0:
+            raise EnvConfigError(f"commands.walk_mix must be finite, >= 0 and not all zero, got {c.walk_mix}")
         if c.height_rate is not None and not (isinstance(c.height_rate, (int, float)) and c.height_rate > 0):
             raise EnvConfigError(f"commands.height_rate must be > 0 m/s or null (steps), got {c.height_rate!r}")
         if self.actions.offset not in ("ik", "fixed"):

@@ -12,6 +12,8 @@ Data flow of one ``step(actions)`` (one policy step, 100 Hz):
 """
 from __future__ import annotations
 
+import dataclasses
+import json
 import logging
 from pathlib import Path
 from typing import Any
@@ -86,6 +88,7 @@ class LaloEnv(VecEnv):
         rc = cfg.reference
         self.reference = GaitReference(n, GaitReferenceConfig(cycle_time=rc.cycle_time, swing_height=rc.clearance,
                                                               double_support=rc.double_support, dt=self.dt,
+                                                              stand_when_still=not cfg.commands.step_in_place,
                                                               height_range=(self.offsets.z_min, self.offsets.z_max)),
                                        robot=robot, device=dev, generator=self.gen)
         self.upper_body = UpperBodyTargets(cfg.curriculum, self.default_pos[self.upper_ids], self.joint_lower[self.upper_ids],
@@ -366,6 +369,8 @@ class LaloEnv(VecEnv):
             qj, vj = u(qj, oc.noise_joint_pos), u(vj, oc.noise_joint_vel)
         phi = 2 * torch.pi * self.reference.phase
         phase = torch.stack([torch.sin(phi), torch.cos(phi)], dim=1)
+        if self.cfg.commands.step_in_place:  # the gait clock is off in the stand and squat modes: (0, 0)
+            phase = phase * (~self.commands.standing).unsqueeze(1)
         return torch.cat([phase, grav, ang, qj, vj, self.commands.command, self.actions], dim=1)
 
     def _privileged_frame(self, state: RewardState | None = None, fresh_reset: torch.Tensor | None = None) -> torch.Tensor:
@@ -488,12 +493,14 @@ class LaloEnv(VecEnv):
             raise RuntimeError("set_upper_body_targets needs curriculum.mode='external'")
         self.upper_body.set_targets(q, envs)
 
-    def set_command(self, command: torch.Tensor, envs: torch.Tensor | None = None) -> None:
-        """Hold a command [vx, vy, wz, z_b*] for ``envs`` (all if None) instead of sampling."""
+    def set_command(self, command: torch.Tensor, envs: torch.Tensor | None = None,
+                    mode: str | torch.Tensor | None = None) -> None:
+        """Hold a command [vx, vy, wz, z_b*] for ``envs`` (all if None) instead of sampling; ``mode`` as in
+        :meth:`CommandSampler.set` (``"walk"`` with a zero command steps in place under ``commands.step_in_place``)."""
         lo, hi = self.offsets.z_min, self.offsets.z_max
         if ((command[..., 3] < lo) | (command[..., 3] > hi)).any():
             raise ValueError(f"commanded base height outside the feasible range [{lo:.3f}, {hi:.3f}] m")
-        self.commands.set(command, envs)
+        self.commands.set(command, envs, mode)
 
     def reset(self) -> TensorDict:
         all_envs = torch.ones(self.num_envs, dtype=torch.bool, device=self.device)
@@ -538,11 +545,17 @@ class LaloEnv(VecEnv):
                              if self.cfg.actions.offset == "ik" else None),
             "phase": {"formula": "phi = frac(k * policy_dt / gait_cycle_time + phi0), k = policy ticks since reset",
                       "features": ["sin(2 pi phi)", "cos(2 pi phi)"], "advances_while_standing": True,
+                      # "zero": the features are (0, 0) in the stand and squat modes; a zero walk command steps in place
+                      "in_stand_modes": "zero" if self.cfg.commands.step_in_place else "clock",
                       "phi0": "uniform [0, 1) per episode in training; any value at deployment"},
             "command": {"order": ["vx", "vy", "wz", "z_b"], "units": ["m/s", "m/s", "rad/s", "m"],
+                        "modes": (["walk", "stand", "squat"] if self.cfg.commands.step_in_place
+                                  else "a zero velocity command stands"),
                         "frame": "base (pelvis) frame; z_b = pelvis height above the lower sole",
                         # trained with z_b slewing to new heights at this rate (m/s); null = steps
-                        "height_rate": self.cfg.commands.height_rate},
+                        "height_rate": self.cfg.commands.height_rate,
+                        # the command distribution it was trained on (lalo-eval of an export samples from it)
+                        "training_distribution": json.loads(json.dumps(dataclasses.asdict(self.cfg.commands)))},
             "imu": {"frame": "pelvis", "orientation_sensor": "imu_quat", "gyro_sensor": "imu_gyro",
                     "projected_gravity": "R_pelvis^T (0, 0, -1)"},
             "last_actions": "the previous policy outputs after clipping to +-action_clip (not scaled)",

@@ -72,7 +72,10 @@ class GaitReferenceConfig:
     min_leg_height: float | None = 0.50
     """Lower the swing peak so that z_b* - h >= this (m); None: never."""
     stand_threshold: float = 1e-3
-    """A world stands still when |v_x*|, |v_y*|, |ω_z*| are all <= this."""
+    """A world stands still when |v_x*|, |v_y*|, |ω_z*| are all <= this (with ``stand_when_still``)."""
+    stand_when_still: bool = True
+    """True: a zero velocity command stands; False: only the ``standing`` mask stands (a zero walk command steps
+    in place, ``commands.step_in_place``)."""
     height_range: tuple[float, float] | None = (0.55, 0.97)
     """Commanded heights are clamped to this range (that of the offset table); None: no clamp."""
 
@@ -199,6 +202,8 @@ class GaitReference:
         phase_obs = torch.stack([torch.sin(two_pi_phi), torch.cos(two_pi_phi)], -1)
 
         still = (cmd[:, :3].abs() <= c.stand_threshold).all(-1)
+        if not c.stand_when_still:
+            still = torch.zeros_like(still)
         standing = still if standing is None else (still | standing.to(device=self.device, dtype=torch.bool))
 
         # per-foot cycle coordinate ψ in [0, 1): stance on [0, β), swing on [β, 1)

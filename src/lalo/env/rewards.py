@@ -374,6 +374,22 @@ def collision(s: RewardState) -> Tensor:
 
 
 # ------------------------------------------------------------------------------------------
+# ours: beyond Table II (off in conf/reward/lalo.yaml; the omnidirectional recipe turns them on)
+# ------------------------------------------------------------------------------------------
+@reward_term
+def vel_tracking_hard(s: RewardState, sigma: float = 10.0, linear: float = 0.2) -> Tensor:
+    """Sharp velocity tracking (humanoid-gym's ``track_vel_hard``), not in Table II:
+    ½ (exp(-σ ||e_xy||) + exp(-σ |e_wz|)) - linear (||e_xy|| + |e_wz|), e = achieved - commanded.
+
+    Table II's kernels exp(-4 e²) are flat near zero error: a robot that stands under a 0.15 m/s command
+    keeps 91 % of the lin-vel term. This one pays for the last few cm/s and charges a slope for any error.
+    Range (-inf, 1]."""
+    e_xy = (s.base_lin_vel[:, :2] - s.command[:, :2]).norm(dim=-1)
+    e_wz = (s.base_ang_vel[:, 2] - s.command[:, 2]).abs()
+    return 0.5 * (torch.exp(-sigma * e_xy) + torch.exp(-sigma * e_wz)) - linear * (e_xy + e_wz)
+
+
+# ------------------------------------------------------------------------------------------
 # manager
 # ------------------------------------------------------------------------------------------
 class RewardConfigError(ValueError):

@@ -91,11 +91,18 @@ METRICS: dict[str, tuple[str, str]] = {
     "swing_time_mean": ("s", "mean time in the air of those swings; (1 - stance fraction) x T_c for the reference gait"),
     "impact_force_peak": ("N", "largest touch-down impact force (max F_z within the impact window after a touch-down)"),
     "impact_force_mean": ("N", "mean touch-down impact force"),
+    "impact_force_p99": ("N", "99th percentile of the touch-down impact forces (histogram of 100 N bins)"),
+    "impact_force_p99_bw": ("-", "impact_force_p99 / the nominal robot weight (metric_config_for_env's body_weight)"),
+    "in_place_swing_fraction": ("-", "fraction of physics substeps with a foot off the ground (F_z <= 5 N) at a zero walk "
+                                     "command (walk mode, c = 0), after the settle time: ~0 for a policy that stands "
+                                     "there, ~0.9 for one that steps in place with the reference gait"),
     "slip_speed_mean": ("m/s", "mean planar foot speed ||v_foot,xy|| over physics substeps in contact (F_z > 5 N)"),
     "slip_speed_max": ("m/s", "largest planar foot speed in contact"),
     "stumble_rate": ("-", "fraction of loaded foot-steps (||F|| > 5 N) with ||F_xy|| > 3 |F_z| at some substep"),
     "env_steps": ("-", "world-steps accumulated"),
 }
+
+IMPACT_HIST_BIN, IMPACT_HIST_MAX = 100.0, 30000.0  # N: touch-down impact histogram (for impact_force_p99)
 
 # fall attribution by the command in effect: planar speed ||c_xy||, |yaw rate|, commanded height
 COMMAND_FACTORS: tuple[tuple[str, str, float, float], ...] = (
@@ -143,6 +150,7 @@ class MetricConfig:
     num_actions: int = 12
     trace_env: int | None = 0          # world whose estimator trace is recorded (None: no trace)
     trace_steps: int = 0               # length of the trace buffer (policy steps)
+    body_weight: float | None = None   # N: the nominal robot's weight (impact_force_p99_bw); None = not reported
 
     def validate(self) -> None:
         e = self.height_edges
@@ -245,6 +253,9 @@ class MetricAccumulator:
         self._min_swing = max(1, round(cfg.min_swing_time / cfg.physics_dt))
         self.swing_n, self.swing_air = z(G), z(G)  # swings and their summed air time (substeps)
         self.impact_sum, self.impact_n, self.impact_max = z(G), z(G), z(G)
+        self._impact_edges = torch.arange(0.0, IMPACT_HIST_MAX + 1.0, IMPACT_HIST_BIN, device=dev)
+        self.impact_hist = z(G, len(self._impact_edges) + 1)  # 0 under, then bins, last over
+        self.inplace_n, self.inplace_air = z(G), z(G)  # substeps at a zero walk command, and those with a foot up
         self.slip_sum, self.slip_n, self.slip_max = z(G), z(G), z(G)
         self.stumble_steps, self.loaded_steps = z(G), z(G)
         # actions: [G, A, bins + 2] (index 0 underflow, bins + 1 overflow)
@@ -375,6 +386,9 @@ class MetricAccumulator:
             self.win = self.win - active.long()
             closed = active & (self.win == 0) & self.wvalid
             self._gadd(self.impact_sum, (self.wmax * closed).sum(dim=1))
+            bins = torch.bucketize(self.wmax, self._impact_edges, right=True)  # [N, 2]
+            flat = (self.groups[:, None] * self.impact_hist.shape[1] + bins).view(-1)
+            self.impact_hist.view(-1).index_add_(0, flat, closed.view(-1).double())
             self._gadd(self.impact_n, closed.sum(dim=1))
             self._gmax(self.impact_max, torch.where(closed, self.wmax, torch.zeros_like(self.wmax)).amax(dim=1))
             # foot-steps: touch-downs that end at least min_air_time in the air; swings: at least min_swing_time
@@ -386,6 +400,10 @@ class MetricAccumulator:
             self._gadd(self.swing_air, (self.air * swing).sum(dim=1))
             self.air = torch.where(c, torch.zeros_like(self.air), self.air + 1)
             self.c_prev = c
+        zero_walk = (s.mode == 0) & (s.command[:, :3].abs().sum(1) == 0) & valid[:, 0]  # [N]
+        foot_up = (~contact).any(dim=2).double().sum(dim=0)  # [N] substeps of this step with a foot off the ground
+        self._gadd(self.inplace_n, zero_walk.double() * F.shape[0])
+        self._gadd(self.inplace_air, foot_up * zero_walk)
         d = s.done[:, None]                                   # reset worlds start a new episode
         self.win = torch.where(d, torch.zeros_like(self.win), self.win)
         self.air = torch.where(d, torch.zeros_like(self.air), self.air)
@@ -460,6 +478,8 @@ class MetricAccumulator:
             })
             for i, k in enumerate(("vx", "vy", "vz", "height")):
                 m[f"est_mse_{k}"] = ratio(c["est_se"][g, i], c["est_n"][g])
+            q = histogram_quantiles(self._impact_edges.cpu().double(), c["impact_hist"][g], (0.99,))
+            p99 = q["q99"][0] if q else None
             m.update({
                 "touchdowns": float(c["impact_n"][g]),
                 "steps_per_s": ratio(c["steps_n"][g], n_track * self.cfg.policy_dt),
@@ -467,6 +487,9 @@ class MetricAccumulator:
                 "swing_time_mean": ratio(c["swing_air"][g] * self.cfg.physics_dt, c["swing_n"][g]),
                 "impact_force_peak": if_any(c["impact_max"][g], c["impact_n"][g]),
                 "impact_force_mean": ratio(c["impact_sum"][g], c["impact_n"][g]),
+                "impact_force_p99": p99,
+                "impact_force_p99_bw": (p99 / self.cfg.body_weight) if (p99 is not None and self.cfg.body_weight) else None,
+                "in_place_swing_fraction": ratio(c["inplace_air"][g], c["inplace_n"][g]),
                 "slip_speed_mean": ratio(c["slip_sum"][g], c["slip_n"][g]),
                 "slip_speed_max": if_any(c["slip_max"][g], c["slip_n"][g]),
                 "stumble_rate": ratio(c["stumble_steps"][g], c["loaded_steps"][g]),
@@ -551,6 +574,8 @@ def metric_config_for_env(env: Any, *, trace_steps: int = 0, trace_env: int | No
                ("command_height", "m", lo, hi if hi > lo else lo + 1e-3))
     factors += tuple(env.randomizer.factor_spec())
     overrides.setdefault("factors", factors)
+    mjm = env.sim.mjm
+    overrides.setdefault("body_weight", float(mjm.body_subtreemass[1]) * float(-mjm.opt.gravity[2]))  # body 1: the robot
     return MetricConfig(policy_dt=dt, physics_dt=float(env.sim.physics_dt),
                         height_edges=tuple(height_bin_edges(lo, hi, height_bin)),
                         settle_steps=int(round(settle_s / dt)), steady_steps=int(round(steady_after_s / dt)),

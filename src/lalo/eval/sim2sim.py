@@ -141,6 +141,7 @@ class DeploymentSpec:
     height_range: tuple[float, float]
     derived: dict[str, str]
     height_rate: float | None = None  # z_b* slews to a new commanded height at this rate (m/s); None = steps
+    stand_phase: str = "clock"  # phase features while standing: "clock" runs on, "zero" = (0, 0) (policy.json phase.in_stand_modes)
     _offset_m: np.ndarray = dataclasses.field(repr=False, default=None)  # spline second derivatives
 
     @property
@@ -250,6 +251,13 @@ class DeploymentSpec:
             raise MetadataError(f"command.height_rate must be > 0 m/s or null, got {rate!r}")
         if rate is None:
             derived["height_rate"] = "no command.height_rate in the metadata: z_b* steps as commanded"
+        phase_meta = meta.get("phase") if isinstance(meta.get("phase"), Mapping) else {}
+        stand_phase = phase_meta.get("in_stand_modes")
+        if stand_phase is None:
+            stand_phase = "clock"
+            derived["stand_phase"] = "no phase.in_stand_modes in the metadata: the phase runs while standing (clock)"
+        if stand_phase not in ("clock", "zero"):
+            raise MetadataError(f"phase.in_stand_modes must be 'clock' or 'zero', got {stand_phase!r}")
         return cls(
             robot=str(meta["robot"]), joint_names=names, leg_ids=leg_ids, other_ids=other, default_pos=default,
             kp=kp, kd=kd, policy_dt=policy_dt, physics_dt=physics_dt, decimation=dec,
@@ -257,7 +265,7 @@ class DeploymentSpec:
             offset_z=oz, offset_q=oq, layout=layout, frame_dim=frame_dim, history_length=history,
             num_actions=num_actions, cycle_time=cycle, height_range=(hr[0], hr[1]), derived=derived,
             _offset_m=_not_a_knot_second_derivatives(oz, oq),
-            height_rate=None if rate is None else float(rate),
+            height_rate=None if rate is None else float(rate), stand_phase=str(stand_phase),
         )
 
     @classmethod
@@ -338,9 +346,17 @@ class ObservationBuilder:
         self.last_actions = np.zeros((batch, spec.num_actions), dtype=np.float64)
 
     def observe(self, imu_quat: np.ndarray, imu_gyro: np.ndarray, joint_pos: np.ndarray, joint_vel: np.ndarray,
-                command: np.ndarray) -> np.ndarray:
-        """Build this tick's frame, append it to the history and return the flat history [B, H·F]."""
-        frame = self.spec.frame(phase=self.spec.phase(self.step, self.phase0), imu_quat=imu_quat, imu_gyro=imu_gyro,
+                command: np.ndarray, standing: np.ndarray | None = None) -> np.ndarray:
+        """Build this tick's frame, append it to the history and return the flat history [B, H·F].
+
+        ``standing`` (bool [B]): robots in the stand or squat mode; with ``stand_phase == "zero"`` their phase
+        features are (0, 0). None: a zero velocity command stands."""
+        phase = self.spec.phase(self.step, self.phase0)
+        if self.spec.stand_phase == "zero":
+            if standing is None:
+                standing = np.abs(np.asarray(command, dtype=np.float64)[..., :3]).sum(-1) == 0
+            phase = phase * ~np.asarray(standing, dtype=bool)[..., None]
+        frame = self.spec.frame(phase=phase, imu_quat=imu_quat, imu_gyro=imu_gyro,
                                 joint_pos=joint_pos, joint_vel=joint_vel, command=command,
                                 last_actions=self.last_actions)
         self.history = np.concatenate([self.history[:, 1:], frame[:, None]], axis=1)
@@ -516,6 +532,8 @@ class Sim2SimRunner:
         random_yaw: random initial heading (as in training) or 0.
         imu_quat_sensor / imu_gyro_sensor: plant sensor names.
         termination: fall criteria for the metrics.
+        step_in_place: a zero velocity command is the walk mode's (stepping in place) instead of the stand mode
+            (policies whose ``phase.in_stand_modes`` is "zero"; others stand at any zero command).
         policy: optional stand-in for the exported network (``history [B, H·F] float32 -> actions [B, A]``),
             e.g. a zero policy or a call counter; the metadata still comes from ``policy_dir``.
         torch_threads: torch intra-op threads during :meth:`run` (restored afterwards); ``None`` leaves
@@ -529,7 +547,8 @@ class Sim2SimRunner:
                  phase0: float | Sequence[float] | None = None,
                  random_yaw: bool = True, imu_quat_sensor: str = "imu_quat", imu_gyro_sensor: str = "imu_gyro",
                  termination: TerminationSpec | None = None, device: str = "cpu",
-                 policy: Callable[[np.ndarray], Any] | None = None, torch_threads: int | None = 1):
+                 policy: Callable[[np.ndarray], Any] | None = None, torch_threads: int | None = 1,
+                 step_in_place: bool = False):
         from lalo.learning.export import load_exported_policy
 
         self.policy_dir = Path(policy_dir)
@@ -552,6 +571,10 @@ class Sim2SimRunner:
         self.phase0 = phase0
         self.random_yaw = random_yaw
         self.torch_threads = torch_threads
+        if step_in_place and self.spec.stand_phase != "zero":
+            raise ValueError("step_in_place needs a policy trained with stepping in place (policy.json "
+                             "phase.in_stand_modes = 'zero'); this one stands at any zero command")
+        self.step_in_place = bool(step_in_place)
 
     def ms_to_steps(self, ms: float) -> int:
         """Latency in whole physics steps (rounded)."""
@@ -717,7 +740,9 @@ class Sim2SimRunner:
                         c[3] = cmd[0, 3] + np.clip(c[3] - cmd[0, 3], -step, step)
                     cmd = np.repeat(c[None], E, axis=0)
                     prop = obs_line.read(Lo)
-                    hist = obs.observe(prop[:, 0:4], prop[:, 4:7], prop[:, 7:7 + nj], prop[:, 7 + nj:7 + 2 * nj], cmd)
+                    standing = (np.abs(cmd[:, :3]).sum(1) == 0) & (not self.step_in_place)
+                    hist = obs.observe(prop[:, 0:4], prop[:, 4:7], prop[:, 7:7 + nj], prop[:, 7 + nj:7 + 2 * nj], cmd,
+                                       standing)
                     if record_observations:
                         out["observations"][:, k] = obs.frame
                     raw = self.policy_fn(hist)
