@@ -14,6 +14,7 @@ seed: 1
 device: auto             # auto = cuda if available, else cpu
 num_envs: 4096
 max_iterations: 1500
+max_wall_s: null         # stop after this many seconds of training (with a checkpoint), whatever max_iterations says
 save_interval: 50        # iterations between checkpoints (all kept)
 resume: null             # a run directory or a model_*.pt checkpoint to continue from
 export: true             # write policy.pt / policy.onnx / policy.json at the end

@@ -38,7 +38,7 @@ def test_table_iv_in_agent_config():
 def test_recipes_differ_only_in_commands_tracking_and_exploration():
     omni, paper = _cfg(), _cfg("recipe=paper")
     assert omni.recipe.name == "omni" and paper.recipe.name == "paper"
-    assert omni.env.commands.step_in_place and not paper.env.commands.step_in_place
+    assert omni.env.commands.step_in_place and not paper.env.commands.get("step_in_place", False)
     assert omni.reward.terms.vel_tracking_hard.enabled and not paper.reward.terms.vel_tracking_hard.enabled
     for key in ("actions", "observations", "terminations", "curriculum", "reference", "sim"):
         assert omni.env[key] == paper.env[key], key

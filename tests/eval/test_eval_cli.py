@@ -19,7 +19,8 @@ PNG = b"\x89PNG\r\n\x1a\n"
 # may be None when their sample is empty (no touch-down, no loaded foot, a command mode not drawn)
 OPTIONAL = {"impact_force_peak": "touchdowns", "impact_force_mean": "touchdowns", "slip_speed_mean": None,
             "slip_speed_max": None, "stumble_rate": None, "height_error_walk": None, "height_error_stand": None,
-            "height_error_squat": None,
+            "height_error_squat": None, "swing_time_mean": "swings_per_s", "impact_force_p99": "touchdowns",
+            "impact_force_p99_bw": "touchdowns", "in_place_swing_fraction": None,  # no zero walk command drawn
             # by command direction: 4 worlds x 1 s need not draw every direction
             **{k: None for k in METRICS if k.startswith(("lin_vel_error_", "speed_ratio_", "yaw_rate_error_", "yaw_ratio_"))
                and k not in ("lin_vel_error_x", "lin_vel_error_y")}}
@@ -338,6 +339,9 @@ def test_targets_are_checked_in_json_and_markdown(cli_result):
         for v in g["targets"]:
             if v["metric"] == "payload_survival_rate":  # the grid here is base=0,5 x box=0,2: no target cell
                 assert v["status"] == "not measured" and v["value"] is None
+                continue
+            if v["value"] is None:  # 4 worlds x 1 s need not draw every command direction, nor a touch-down
+                assert v["status"] == "not measured" and v["metric"] in OPTIONAL, v
                 continue
             assert v["status"] in ("met", "missed")
             ok = v["value"] <= v["threshold"] if v["op"] == "max" else v["value"] >= v["threshold"]

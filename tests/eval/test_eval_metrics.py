@@ -284,3 +284,22 @@ def test_tracking_by_command_direction_tells_a_walker_from_a_stander():
                      actions=torch.zeros(n, 2)))
     m = acc.results()[0]["metrics"]
     assert m["speed_ratio_backward"] is None and m["yaw_ratio_turn"] is None and m["lin_vel_error_forward"] is None
+
+
+def test_stepping_in_place_and_the_impact_percentile_by_hand():
+    """World 0 steps at a zero walk command (a foot up half the substeps), world 1 stands there in the stand mode."""
+    acc = MetricAccumulator(2, _cfg(trace_env=None, impact_window=1, body_weight=700.0))
+    Z = torch.zeros
+    for k in range(4):
+        f = Z(2, 2, 2, 3)
+        f[:, :, :, 2] = 400.0
+        if k % 2:
+            f[:, 0, 0, 2] = 0.0  # world 0: left foot up on odd steps (both substeps)
+        one = dict(command=Z(2, 4) + torch.tensor([0.0, 0.0, 0.0, 0.85]), lin_vel=Z(2, 3), yaw_rate=Z(2),
+                   height=torch.tensor([0.85, 0.85]), mode=torch.tensor([0, 1]), standing=torch.tensor([False, True]),
+                   est=Z(2, 4), est_target=Z(2, 4), actions=Z(2, 2))
+        acc.update(_step(2, done=[False, False], fell=[False, False], episode_step=[k, k], k=2, force=f, **one))
+    m = acc.results()[0]["metrics"]
+    assert m["in_place_swing_fraction"] == pytest.approx(0.5)  # world 1 (stand mode) is not a zero walk command
+    assert m["impact_force_p99"] == pytest.approx(400.0, abs=100.0)  # every touch-down lands at 400 N
+    assert m["impact_force_p99_bw"] == pytest.approx(m["impact_force_p99"] / 700.0)

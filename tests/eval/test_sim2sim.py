@@ -36,7 +36,8 @@ def _make_env(randomization):
     import lalo
 
     return lalo.make_env(sim={"num_worlds": 2, "device": "cpu"}, observations={"noise": False},
-                         randomization=randomization, curriculum={"mode": "default"})
+                         randomization=randomization, curriculum={"mode": "default"},
+                         commands={"step_in_place": True})  # as the smoke run's default recipe (omni)
 
 
 def _zero_policy(h):
@@ -61,8 +62,10 @@ def test_frame_from_metadata_equals_env_policy_frame(runner):
             mujoco.mj_forward(m, d)
             s.append(plant.sample(d))  # imu_quat, imu_gyro sensors + joint pos/vel by metadata joint names
         s = np.stack(s)
-        return builder.observe(s[:, :4], s[:, 4:7], s[:, 7:7 + nj], s[:, 7 + nj:], env.commands.command.numpy())
+        return builder.observe(s[:, :4], s[:, 4:7], s[:, 7:7 + nj], s[:, 7 + nj:], env.commands.command.numpy(),
+                               env.commands.standing.numpy())
 
+    assert spec.stand_phase == "zero"  # the stand and squat modes observe the phase as (0, 0)
     obs = env.get_observations()
     np.testing.assert_allclose(observe(), obs["history"].numpy(), atol=1e-4)
     env.set_command(torch.tensor(CMD))

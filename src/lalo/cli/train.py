@@ -83,6 +83,7 @@ def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
             if k not in train[group]:
                 raise ValueError(f"unknown agent.{group} key {k!r}; known: {sorted(train[group])}")
             train[group][k] = v
+    train["max_wall_s"] = cfg.get("max_wall_s")  # lalo.learning.runner: stop (with a checkpoint) after this long
     return train
 
 

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import os
 import statistics
 import time
@@ -49,6 +50,7 @@ from lalo.learning.distributed import dist_info_from_env, init_distributed
 from lalo.learning.estimator import EST_TARGET_DIM, EstimatorConfig, HistoryEstimator
 from lalo.learning.progress import ProgressLine
 from lalo.learning.rollout_checks import DeferredEpisodeStats, DeferredNaNCheck
+from lalo.learning.target_watch import TargetWatch, wrap_logger
 
 __all__ = [
     "POLICY_GROUP",
@@ -94,9 +96,12 @@ def default_train_cfg(
     seed: int = 1,
     console: str = "line",
     collapse_guard: CollapseGuardConfig | Mapping[str, Any] | None = None,
+    max_wall_s: float | None = None,
 ) -> dict[str, Any]:
     """rsl-rl 5.5.1 ``train_cfg`` for :class:`LaloRunner` with the PPO settings of paper Table IV.
 
+    ``max_wall_s``: :meth:`LaloRunner.learn` stops after the first iteration that ends this many seconds after the
+    runner was built, with that iteration's checkpoint (None: no limit).
     ``max_iterations``, ``experiment_name`` and ``seed`` are not read by rsl-rl; they are carried for launch scripts.
     ``console``: ``line`` (one line per iteration, :mod:`lalo.learning.progress`), ``full`` (rsl-rl's block) or ``none``.
     """
@@ -107,6 +112,7 @@ def default_train_cfg(
         "save_interval": save_interval,
         "experiment_name": experiment_name,
         "run_name": run_name,
+        "max_wall_s": max_wall_s,
         "logger": copy.deepcopy(logger),
         "seed": seed,
         "console": console,
@@ -495,6 +501,26 @@ class LaloRunner(OnPolicyRunner):
         self._iteration_completed = False
         self._last_save: tuple[str, int, str] | None = None  # (requested path, iteration, written path)
         self.collapse_guard = self._make_collapse_guard(train_cfg.get("collapse_guard"))
+        self._t_built = time.time()
+        self.max_wall_s = train_cfg.get("max_wall_s")
+        if self.max_wall_s is not None:
+            if not (isinstance(self.max_wall_s, (int, float)) and math.isfinite(self.max_wall_s) and self.max_wall_s > 0):
+                raise ValueError(f"max_wall_s must be a positive number of seconds or null, got {self.max_wall_s!r}")
+            log_fn = self.logger.log
+
+            def log_within_budget(*args: Any, **kwargs: Any) -> None:
+                log_fn(*args, **kwargs)
+                if time.time() - self._t_built > self.max_wall_s:
+                    raise WallClockBudgetReached(int(kwargs["it"]) if "it" in kwargs else int(args[0]))
+
+            self.logger.log = log_within_budget
+        self.target_watch = None
+        if self.logger.log_dir is not None and train_cfg.get("target_watch", True):
+            self.target_watch = TargetWatch.from_targets_file(self.logger.log_dir)
+            wrap_logger(self.logger, self.target_watch, float(getattr(env, "max_episode_length", 0)),
+                        lambda fp: print(f"time to target: {fp.metric} {'<=' if fp.bound == 'max' else '>='} {fp.value:g} "
+                                         f"first met at iteration {fp.iteration}, {fp.env_steps / 1e6:.1f} M env steps, "
+                                         f"{fp.wall_s:.0f} s (training value {fp.measured:.4g})", flush=True))
 
     def _average_curriculum(self) -> None:
         """Multi-GPU: every rank's env raises its curriculum (ρ) from its own episodes; once per iteration the
@@ -594,6 +620,10 @@ class LaloRunner(OnPolicyRunner):
             self.current_learning_iteration += 1
         try:
             super().learn(num_learning_iterations, init_at_random_ep_len)
+        except WallClockBudgetReached as stop:  # max_wall_s: end here, with the iteration's checkpoint
+            print(f"max_wall_s = {self.max_wall_s} s reached after iteration {stop.iteration}", flush=True)
+            if self.logger.writer is not None:
+                self.save(os.path.join(self.logger.log_dir, f"model_{self.current_learning_iteration}.pt"))
         finally:
             self.progress.close()
         self._iteration_completed = True
@@ -708,6 +738,14 @@ class LaloRunner(OnPolicyRunner):
         from lalo.learning.export import export_onnx
 
         export_onnx(self, os.path.join(path, filename), verbose=verbose)
+
+
+class WallClockBudgetReached(Exception):
+    """``max_wall_s`` ran out (raised after an iteration's log, caught by :meth:`LaloRunner.learn`)."""
+
+    def __init__(self, iteration: int):
+        super().__init__(f"wall-clock budget reached after iteration {iteration}")
+        self.iteration = iteration
 
 
 def _free_path(path: str) -> str:

@@ -1,0 +1,127 @@
+"""Time to policy: the iteration, env steps and wall clock at which training's own metrics first pass the targets.
+
+``conf/eval/targets.yaml`` holds what an evaluated policy must reach (``lalo-eval``). Training logs proxies of
+most of those numbers every iteration (the env's ``Metrics/*``, the estimator's MSE, the episode length); this
+watches them and writes, once per target, when it was first met, to ``<run>/first_pass.json`` and TensorBoard
+(``TimeToTarget/<metric>_env_steps``, ``..._wall_s``). Training metrics are measured on the training
+distribution at the training randomization level, so they are a leading indicator: ``lalo-eval`` has the last word.
+"""
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import time
+from dataclasses import asdict, dataclass
+from typing import Any, Callable
+
+import torch
+
+TRAINING_PROXIES: dict[str, str] = {
+    "lin_vel_error": "Metrics/lin_vel_error",
+    "height_error": "Metrics/base_height_error",
+    "speed_ratio_forward": "Metrics/speed_ratio_forward",
+    "speed_ratio_backward": "Metrics/speed_ratio_backward",
+    "speed_ratio_sideways": "Metrics/speed_ratio_sideways",
+    "yaw_ratio_turn": "Metrics/yaw_ratio_turn",
+    "est_mse_vx": "Estimator/rollout_vx_mse",
+    "est_mse_vy": "Estimator/rollout_vy_mse",
+    "est_mse_height": "Estimator/rollout_height_mse",
+}
+"""lalo-eval metric -> the training log key that measures the same thing during training."""
+
+EXTRA_TARGETS: tuple[tuple[str, str, str, float], ...] = (
+    ("full_randomization", "Curriculum/randomization_level", "min", 0.99),
+    ("episode_length_fraction", "Train/mean_episode_length_fraction", "min", 0.95),
+)
+"""(name, key, bound, value): milestones with no lalo-eval counterpart: every world at the full Table III, and
+episodes that last (mean length >= 95 % of the maximum; the survival target's training proxy)."""
+
+
+@dataclass
+class FirstPass:
+    metric: str
+    key: str
+    bound: str           # "max" | "min"
+    value: float
+    iteration: int
+    env_steps: int
+    wall_s: float         # since the runner was built (the env was built before it: see lalo-train's summary.json)
+    measured: float
+
+
+class TargetWatch:
+    """Called once per logged iteration with the iteration's mean training extras."""
+
+    def __init__(self, log_dir: str | None, targets: list[tuple[str, str, str, float]], t0: float | None = None):
+        self.log_dir, self.targets = log_dir, targets
+        self.t0 = time.time() if t0 is None else t0
+        self.passed: dict[str, FirstPass] = {}
+        if log_dir is not None and os.path.exists(self.path):  # a resumed run keeps its first passes
+            for row in json.loads(open(self.path).read()).get("first_pass", []):
+                self.passed[row["metric"]] = FirstPass(**row)
+
+    @classmethod
+    def from_targets_file(cls, log_dir: str | None, path: str | None = None, t0: float | None = None) -> "TargetWatch":
+        from lalo.eval.targets import load_targets
+
+        rows = []
+        for t in load_targets(path):
+            key = TRAINING_PROXIES.get(t.metric)
+            if key is not None and t.cell is None:
+                rows.append((t.metric, key, t.op, float(t.threshold)))
+        return cls(log_dir, rows + list(EXTRA_TARGETS), t0)
+
+    @property
+    def path(self) -> str:
+        return os.path.join(self.log_dir or ".", "first_pass.json")
+
+    def observe(self, it: int, env_steps: int, values: dict[str, float | None], writer: Any = None) -> list[FirstPass]:
+        new = []
+        for metric, key, bound, value in self.targets:
+            v = values.get(key)
+            if metric in self.passed or v is None:
+                continue
+            if (v <= value) if bound == "max" else (v >= value):
+                fp = FirstPass(metric, key, bound, value, int(it), int(env_steps), time.time() - self.t0, float(v))
+                self.passed[metric] = fp
+                new.append(fp)
+                if writer is not None:
+                    writer.add_scalar(f"TimeToTarget/{metric}_env_steps", env_steps, it)
+                    writer.add_scalar(f"TimeToTarget/{metric}_wall_s", fp.wall_s, it)
+        if new and self.log_dir is not None:
+            tmp = self.path + ".tmp"
+            with open(tmp, "w") as f:
+                json.dump({"first_pass": [asdict(p) for p in self.passed.values()],
+                           "pending": [m for m, *_ in self.targets if m not in self.passed]}, f, indent=1)
+            os.replace(tmp, self.path)
+        return new
+
+
+def mean_extras(ep_extras: list[dict[str, Any]], keys: list[str]) -> dict[str, float | None]:
+    """The iteration's mean of each key over rsl-rl's ``ep_extras`` (one host read per key)."""
+    out: dict[str, float | None] = {}
+    for key in keys:
+        vals = [torch.as_tensor(e[key], dtype=torch.float32).reshape(-1) for e in ep_extras if key in e]
+        out[key] = float(torch.cat(vals).mean()) if vals else None
+    return out
+
+
+def wrap_logger(logger: Any, watch: TargetWatch, max_episode_length: float, on_pass: Callable[[FirstPass], None]) -> None:
+    """Make ``logger.log`` feed ``watch`` (the extras are read before rsl-rl's log clears them)."""
+    log = logger.log
+    keys = [k for _, k, _, _ in watch.targets if not k.startswith("Train/")]
+
+    def log_and_watch(*args: Any, **kwargs: Any) -> None:
+        values = mean_extras(logger.ep_extras, keys) if logger.writer is not None else {}
+        log(*args, **kwargs)
+        if logger.writer is None:
+            return
+        lengths = getattr(logger, "lenbuffer", None)
+        if lengths and max_episode_length > 0:
+            values["Train/mean_episode_length_fraction"] = statistics.mean(lengths) / max_episode_length
+        it = int(kwargs["it"]) if "it" in kwargs else int(args[0])
+        for fp in watch.observe(it, int(logger.tot_timesteps), values, logger.writer):
+            on_pass(fp)
+
+    logger.log = log_and_watch
