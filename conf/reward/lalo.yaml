@@ -169,7 +169,8 @@ terms:
   #          indicator would penalise good height tracking)
   # ours:    I[stand-still mode] * I(|h_b,rel - z_b*| < 0.01) * sum_legs |q_j - q_j^stand|
   #          the indicator is a gate: the robot may first reach the commanded height, then it
-  #          is held at the stand pose q_off(z*). height_tolerance: null = no height gate.
+  #          is held at the stand pose q_off(z*) (the default pose in the fixed-offset variants).
+  #          height_tolerance: null = no height gate.
   stand_still:
     weight: -3.0
     enabled: true

@@ -22,14 +22,14 @@ from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
 from lalo.env.commands import DIRECTIONS, CommandSampler, command_direction
-from lalo.env.config import EnvConfig, env_config_from_dict
+from lalo.env.config import EnvConfig, EnvConfigError, env_config_from_dict
 from lalo.env.curriculum import UpperBodyTargets, tracking_success_ratio
 from lalo.env.observations import POLICY_DIM, ActionDelay, ProprioceptionDelay, projected_gravity, quat_rotate_inverse
 from lalo.env.randomization import RandomizationConfig, Randomizer
 from lalo.env.reference import GaitReference, GaitReferenceConfig
 from lalo.env.reward_state import RewardState
 from lalo.env.step_graph import StepGraphs
-from lalo.env.rewards import RewardManager
+from lalo.env.rewards import REFERENCE_TERMS, RewardManager
 from lalo.kinematics.offset import HeightOffsetTable
 from lalo.robot import load_robot
 from lalo.sim import FATAL_OVERFLOW, Simulator
@@ -80,7 +80,7 @@ class LaloEnv(VecEnv):
         self._vel_limits = torch.tensor(robot.velocity_limit, **f32)
         self._torque_limits = torch.tensor(robot.effort_limit, **f32)
         self._hip_ids = torch.tensor([robot.joint_names.index(f"{s}_hip_{j}") for s in ("left", "right") for j in ("roll", "yaw")], device=dev)
-        self.offsets = HeightOffsetTable.from_robot(robot, device=dev)
+        self.offsets = HeightOffsetTable.from_robot(robot, device=dev)  # the q_off(z) table ("ik") and the feasible z range
         # parts
         self.commands = CommandSampler(cfg.commands, n, self.dt, dev, self.gen, (self.offsets.z_min, self.offsets.z_max))
         rc = cfg.reference
@@ -94,6 +94,7 @@ class LaloEnv(VecEnv):
         self.randomizer = Randomizer(RandomizationConfig.from_dict(rand_cfg), sim, robot, generator=self.gen)
         reward_cfg = cfg.reward if cfg.reward is not None else _load_yaml(CONF_DIR / "reward" / "lalo.yaml")
         self.rewards = RewardManager.from_config(reward_cfg, dt=self.dt)
+        _check_variant(cfg, self.rewards)
         max_delay = self.randomizer.max_delay_steps
         self.action_delay = ActionDelay(n, mjm.nu, sim.decimation, max_delay, dev)
         self.proprio = ProprioceptionDelay(n, 7 + 2 * robot.num_joints, max_delay + sim.decimation, dev)
@@ -126,7 +127,9 @@ class LaloEnv(VecEnv):
         self._step_count = 0
         self._steps_since_rho = 0
         self._action_in = z(n, 12, **f32)          # step()'s input, a fixed address for the graphs
-        self._q_stand = z(n, 12, **f32)            # q_off(z_b*) of this step
+        self._q_stand = z(n, 12, **f32)            # q_off of this step (leg_offset(z_b*))
+        self._no_stance = torch.zeros(n, 2, dtype=torch.bool, device=dev)  # reward-state placeholders without
+        self._no_foot_ref = z(n, 2, **f32)                                  # a reference (never read: _check_variant)
         self._rho_ratio = torch.zeros((), **f32)   # curriculum statistic of the last log step
         self._rho_any = torch.zeros((), dtype=torch.bool, device=dev)
         tracks = bool(self.rewards.weights.get("lin_vel_tracking"))
@@ -180,15 +183,23 @@ class LaloEnv(VecEnv):
         return torch.stack([self.sim.sensor(s) for s in names], dim=1)
 
     def leg_offset(self, height: torch.Tensor) -> torch.Tensor:
-        """q_off (§III-B): IK(z_b*) in the paper's method, the default pose in the fixed-offset variants."""
+        """q_off (§III-B): IK(z_b*) in the paper's method, the default pose in the fixed-offset variants
+        (§IV-B), which never evaluate the IK table."""
         if self.cfg.actions.offset == "ik":
             return self.offsets(height)
-        return self._default_legs
+        return self._default_legs[0].expand(*height.shape, -1)
+
+    def _reset_base_height(self, height: torch.Tensor) -> torch.Tensor:
+        """Pelvis height above the soles of the reset pose ``leg_offset(height)``: z_b* for q_off(z_b*) ("ik"),
+        the default pose's own height (forward kinematics of the MJCF) in the fixed variants."""
+        if self.cfg.actions.offset == "ik":
+            return height
+        return torch.full_like(height, self.robot.default_base_height)
 
     @property
     def _leg_nominal(self) -> torch.Tensor:
-        """This step's q_off: ``_q_stand`` = IK(z_b*) in the paper's method, the default pose in the fixed variants."""
-        return self._q_stand if self.cfg.actions.offset == "ik" else self._default_legs
+        """This step's q_off (``leg_offset`` of the commanded height), the pose the residual actions are added to."""
+        return self._q_stand
 
     def _proprio_now(self) -> torch.Tensor:
         return torch.cat([self.base_quat, self.sim.qvel[:, 3:6], self.joint_pos, self.joint_vel], dim=1)
@@ -224,7 +235,7 @@ class LaloEnv(VecEnv):
         self.last_actions.copy_(self.actions)
         self.actions.copy_(a)
         # targets: legs = offset + residual, upper body = curriculum / external targets
-        self._q_stand.copy_(self.offsets(self.commands.command[:, 3]))  # q_off(z_b*): one evaluation per step
+        self._q_stand.copy_(self.leg_offset(self.commands.command[:, 3]))  # q_off(z_b*): one evaluation per step
         q = self.q_target
         q[:, self.leg_ids] = self._leg_nominal + cfg.actions.scale * a
         q[:, self.upper_ids] = self.upper_body.step()
@@ -239,8 +250,12 @@ class LaloEnv(VecEnv):
         self.proprio.push(torch.cat([sim.qpos_substeps[:, :, 3:7], sim.qvel_substeps[:, :, 3:6],
                                      sim.qpos_substeps[:, :, self._qadr], sim.qvel_substeps[:, :, self._vadr]], dim=2))
         # rewards and terminations on the post-physics state
-        ref = self.reference.update(self.commands.command, 1, self.commands.standing)
-        state = self._reward_state(ref, self._leg_nominal, self._q_stand)
+        if self.cfg.reference.enabled:
+            ref = self.reference.update(self.commands.command, 1, self.commands.standing)
+        else:  # no kinematic reference (§IV-B baseline): only the phase clock of the observation advances
+            self.reference.advance(1)
+            ref = None
+        state = self._reward_state(ref, self._leg_nominal)
         reward, _ = self.rewards.compute(state)
         bad = ~torch.isfinite(sim.qpos).all(1) | ~torch.isfinite(sim.qvel).all(1) | (sim.qvel.abs() > 1e3).any(1)
         overflow = (sim.overflow & FATAL_OVERFLOW) != 0  # dropped contacts/rows: counted, reset
@@ -332,7 +347,9 @@ class LaloEnv(VecEnv):
         """h_b,rel: pelvis height above the lower (supporting) sole."""
         return self.sim.qpos[:, 2] - foot_pos[:, :, 2].min(dim=1).values
 
-    def _reward_state(self, ref, leg_nominal: torch.Tensor, q_stand: torch.Tensor) -> RewardState:
+    def _reward_state(self, ref, leg_nominal: torch.Tensor) -> RewardState:
+        """The reward terms' state. ``ref``: the gait reference's output, None without a reference; the stand pose
+        of the stand-still row is the variant's q_off (IK(z_b*) for "ik", the default pose for "fixed")."""
         sim = self.sim
         quat = self.base_quat
         foot_pos = self._sensor_stack(self._foot_pos_s)
@@ -348,9 +365,10 @@ class LaloEnv(VecEnv):
             joint_pos_limits=self._pos_limits,
             joint_vel_limits=self._vel_limits, joint_torque_limits=self._torque_limits,
             leg_ids=self.leg_ids, hip_ids=self._hip_ids,
-            leg_nominal=leg_nominal, leg_stand=q_stand,
-            leg_ref=ref.q_ref if self.cfg.reference.enabled else leg_nominal, stance_mask=ref.stance_mask, foot_force=-self._sensor_stack(self._foot_force_s),
-            foot_vel=self._sensor_stack(self._foot_vel_s), foot_height=foot_pos[:, :, 2], foot_height_ref=ref.foot_height_ref,
+            leg_nominal=leg_nominal, leg_stand=leg_nominal,
+            leg_ref=leg_nominal if ref is None else ref.q_ref, stance_mask=self._no_stance if ref is None else ref.stance_mask,
+            foot_force=-self._sensor_stack(self._foot_force_s), foot_vel=self._sensor_stack(self._foot_vel_s),
+            foot_height=foot_pos[:, :, 2], foot_height_ref=self._no_foot_ref if ref is None else ref.foot_height_ref,
             actions=self.actions, last_actions=self.last_actions, last_last_actions=self.last_last_actions,
             undesired_contacts=undesired, stand_still=self.commands.standing,
         )
@@ -411,9 +429,9 @@ class LaloEnv(VecEnv):
         height = self.commands.command[:, 3]
         qpos = sim.qpos0.expand(n, -1).clone()
         joints = self.default_pos.expand(n, -1).clone()
-        joints[:, self.leg_ids] = self.offsets(height)
+        joints[:, self.leg_ids] = self.leg_offset(height)
         qpos[:, self._qadr] = joints
-        qpos[:, 2] = height + self.RESET_CLEARANCE  # q_off(z) puts the soles z below the pelvis
+        qpos[:, 2] = self._reset_base_height(height) + self.RESET_CLEARANCE  # soles on the floor (+ clearance)
         yaw = (2 * torch.rand(n, device=self.device, generator=self.gen) - 1) * torch.pi
         qpos[:, 3] = torch.cos(yaw / 2)
         qpos[:, 4:6] = 0
@@ -551,6 +569,17 @@ class LaloEnv(VecEnv):
             "trained_latency_ms": {"action": list(self.randomizer.cfg.action_latency.range),
                                    "observation": list(self.randomizer.cfg.obs_latency.range)},
         }
+
+
+def _check_variant(cfg: EnvConfig, rewards: RewardManager) -> None:
+    """Without a kinematic reference (§IV-B baseline) no reward term may read it (q_ref, the stance schedule,
+    the swing heights): :data:`lalo.env.rewards.REFERENCE_TERMS` must be disabled."""
+    if cfg.reference.enabled:
+        return
+    on = [t for t in rewards.active_terms if t in REFERENCE_TERMS]
+    if on:
+        raise EnvConfigError(f"reference.enabled=false but reward term(s) {on} read the kinematic reference; disable "
+                             f"them (reward.terms.<name>.enabled=false) or enable the reference")
 
 
 def _clone(tree: Any) -> Any:

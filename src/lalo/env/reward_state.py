@@ -78,10 +78,11 @@ class RewardState:
 
     # --- leg poses (12, action order) ------------------------------------------------------
     leg_nominal: Tensor
-    """[N, 12] q^0: the offset the residual actions are added to, q_off(z_b*) (rad)."""
+    """[N, 12] q^0: the offset the residual actions are added to (rad): q_off(z_b*) = IK(z_b*)
+    with ``actions.offset=ik``, the default pose with ``fixed`` (§IV-B)."""
     leg_stand: Tensor
-    """[N, 12] stand pose for the commanded height, q_off(z_b*) (rad). Usually the same
-    tensor as ``leg_nominal``; kept separate so the stand-still row can use another pose."""
+    """[N, 12] stand pose of the stand-still row (rad). The env passes ``leg_nominal`` (so a
+    fixed-offset variant never sees IK(z_b*)); kept separate so the row can use another pose."""
     leg_ref: Tensor
     """[N, 12] kinematic reference q_ref (absolute joint positions, offset included) (rad)."""
 

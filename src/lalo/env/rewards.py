@@ -35,6 +35,7 @@ from lalo.env.reward_state import RewardState
 
 __all__ = [
     "DEFAULT_CONFIG_PATH",
+    "REFERENCE_TERMS",
     "REGISTRY",
     "Joints",
     "RewardConfigError",
@@ -48,6 +49,10 @@ __all__ = [
 RewardFn = Callable[..., Tensor]
 REGISTRY: dict[str, RewardFn] = {}
 """Every reward term by name, in definition order (= Table II order)."""
+
+REFERENCE_TERMS = ("feet_contact_consistency", "joint_imitation", "foot_height_tracking")
+"""The terms that read the kinematic reference of §III-B (``leg_ref``, ``stance_mask``, ``foot_height_ref``):
+off in the variant without a reference (§IV-B baseline; ``conf/variant/fixed_offset_no_ref.yaml``)."""
 
 Joints = Literal["legs", "all"]
 """Joint set of a regulariser: the 12 leg joints the policy drives, or all 27."""
@@ -352,7 +357,8 @@ def stand_still(s: RewardState, height_tolerance: float | None = 0.01) -> Tensor
     Interpretation: as printed, the indicator would be *added* and, with the negative weight,
     penalise good height tracking. We read it as a gate:
         r = I[stand-still mode] * I(|h_b,rel - z_b*| < tol) * sum_legs |q_j - q_j^stand|,
-    with q^stand = ``leg_stand`` (q_off(z*) for the commanded height). In stand-still mode
+    with q^stand = ``leg_stand``: the variant's q_off (IK(z*) for the commanded height; the
+    default pose in the fixed-offset variants of §IV-B). In stand-still mode
     the robot may first move to the commanded height unpenalised; once there it is pulled to
     the stand pose and kept still. ``height_tolerance=None`` drops the height gate (penalty
     whenever the command is stand-still). Range [0, inf) (rad).
