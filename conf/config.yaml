@@ -14,7 +14,8 @@ device: auto             # auto = cuda if available, else cpu
 num_envs: 4096
 max_iterations: 1500
 save_interval: 50        # iterations between checkpoints (all kept)
-resume: null             # a run directory or a model_*.pt checkpoint to continue from
+resume: null             # a run directory or a model_*.pt checkpoint to continue from (max_iterations more);
+                         # auto: continue this run directory up to max_iterations in all, skip it if finished
 export: true             # write policy.pt / policy.onnx / policy.json at the end
 console: line            # line: one line per iteration | full: rsl-rl's block | none
 profile_iterations: 0    # > 0: torch.profiler over that many iterations -> profile.txt, profile_trace.json

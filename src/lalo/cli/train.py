@@ -3,6 +3,7 @@
     lalo-train                                        # paper setup: variant=lalo, 4096 envs
     lalo-train variant=fixed_offset_ref seed=2
     lalo-train resume=runs/2026-12-13_17-00-00_lalo_s1
+    lalo-train resume=auto hydra.run.dir=runs/lalo_s1   # continue this run dir to max_iterations in all (or skip)
     lalo-train -m variant=lalo,fixed_offset_ref,fixed_offset_no_ref seed=1,2,3   # ablation sweep
     torchrun --nproc_per_node=4 -m lalo.cli.train num_envs=4096       # 4 GPUs x 4096 envs (docs/multi_gpu.md)
 
@@ -65,6 +66,41 @@ def resolve_checkpoint(resume: str) -> str:
     raise FileNotFoundError(f"resume={resume!r}: no such checkpoint file or run directory")
 
 
+AUTO_RESUME = "auto"
+"""``resume=auto``: continue the run in the run directory itself (its newest checkpoint) up to ``max_iterations``
+iterations *in all*, or start it there if it has none; a run that finished (``summary.json``) is not redone. A sweep
+rerun after an interruption (a time limit, a preempted SLURM job) so finishes what is left and nothing more."""
+
+
+def newest_checkpoint(run_dir: str | os.PathLike) -> str | None:
+    """The newest ``model_*.pt`` of a run directory (by iteration number), None if it has none."""
+    try:
+        return resolve_checkpoint(str(run_dir)) if Path(run_dir).is_dir() else None
+    except FileNotFoundError:
+        return None
+
+
+def run_finished(run_dir: str | os.PathLike, max_iterations: int) -> bool:
+    """Whether ``run_dir`` holds a finished run of at least ``max_iterations`` iterations (its ``summary.json``)."""
+    path = Path(run_dir) / "summary.json"
+    if not path.is_file():
+        return False
+    try:
+        return int(json.loads(path.read_text())["iterations"]) >= int(max_iterations)
+    except (ValueError, KeyError, TypeError):
+        return False
+
+
+def _auto_checkpoint(run_dir: str) -> str | None:
+    """``resume=auto``: the newest checkpoint of ``run_dir``; None for a fresh directory; an error for a directory
+    that holds a run but no checkpoint (starting afresh would mix two runs' logs)."""
+    ckpt = newest_checkpoint(run_dir)
+    if ckpt is None and (Path(run_dir) / "summary.json").is_file():
+        raise FileNotFoundError(f"resume=auto: {run_dir!r} holds a finished run of fewer iterations than asked but "
+                                "no model_*.pt checkpoint to continue it from")
+    return ckpt
+
+
 def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
     from lalo.learning.runner import default_train_cfg
 
@@ -124,6 +160,9 @@ def train(cfg: DictConfig, run_dir: str) -> str:
     from lalo.learning.distributed import dist_info_from_env, init_distributed, shutdown_distributed
 
     info = dist_info_from_env()
+    if cfg.get("resume") == AUTO_RESUME and run_finished(run_dir, cfg.max_iterations):
+        log.info("resume=auto: %s already finished %d iterations; nothing to do", run_dir, cfg.max_iterations)
+        return os.path.abspath(run_dir)
     device = resolve_device(cfg.device, info.local_rank)
     created = init_distributed(device, info)
     try:
@@ -154,7 +193,10 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     train_cfg = build_train_cfg(cfg)  # validate before any simulation work
     profile_n = _check_profile(cfg)
     run_dir = run_on_main(partial(os.path.abspath, run_dir), info)  # rank 0's directory is authoritative
-    ckpt = run_on_main(lambda: os.path.abspath(resolve_checkpoint(cfg.resume)), info) if cfg.resume else None
+    if cfg.resume == AUTO_RESUME:
+        ckpt = run_on_main(partial(_auto_checkpoint, run_dir), info)
+    else:
+        ckpt = run_on_main(lambda: os.path.abspath(resolve_checkpoint(cfg.resume)), info) if cfg.resume else None
     if info.is_distributed:
         log.info("rank %d/%d: device %s, seed %d, run dir %s", info.rank, info.world_size, device, seed, run_dir)
     torch.manual_seed(seed)
@@ -167,14 +209,23 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
         os.makedirs(run_dir, exist_ok=True)
         with open(os.path.join(run_dir, "config.yaml"), "w") as f:
             f.write(OmegaConf.to_yaml(cfg, resolve=True))
+        launch = {"world_size": info.world_size, "device": device, "torch": torch.__version__,
+                  "card": torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu",
+                  "start_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "resume": ckpt}
         with open(os.path.join(run_dir, "launch.json"), "w") as f:  # how many ranks share the env steps
-            json.dump({"world_size": info.world_size, "device": device, "torch": torch.__version__}, f)
+            json.dump(launch, f)
+        with open(os.path.join(run_dir, "chunks.jsonl"), "a") as f:  # one line per start of this run directory
+            f.write(json.dumps(launch) + "\n")
     env = lalo.make_env(env_cfg)
     log.info("env ready: %d worlds on %s in %.1f s", env.num_envs, device, time.time() - t0)
     runner = LaloRunner(env, train_cfg, log_dir=run_dir if info.is_main else None, device=device)
+    iterations = int(cfg.max_iterations)
     if ckpt is not None:
         runner.load(ckpt)
         log.info("resumed from %s at iteration %d", ckpt, runner.current_learning_iteration)
+        if cfg.resume == AUTO_RESUME:  # max_iterations in all: what is left of them
+            iterations = max(0, iterations - (runner.current_learning_iteration + 1))
+            log.info("resume=auto: %d of %d iterations left", iterations, cfg.max_iterations)
     profiler = contextlib.nullcontext()
     if profile_n and info.is_main:
         from lalo.learning.profiling import IterationProfiler
@@ -184,7 +235,7 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     with profiler:
         # Random initial episode lengths, also when resuming: a resumed run starts a fresh env, whose worlds would
         # otherwise all time out together every 20 s (and the episode statistics restart from short episodes only).
-        runner.learn(int(cfg.max_iterations), init_at_random_ep_len=True)
+        runner.learn(iterations, init_at_random_ep_len=True)
     if info.is_main:
         if cfg.export:
             out = export_policy(runner, os.path.join(run_dir, "exported"), metadata=env.metadata())
