@@ -138,7 +138,6 @@ def run_sweep(specs: Sequence[RunSpec], sweep_dir: str | os.PathLike, overrides:
     """
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
-    t0 = time.time()
     sweep = Path(sweep_dir)
     (sweep / LOG_DIR).mkdir(parents=True, exist_ok=True)
     outcome: dict[str, str] = {}
@@ -149,6 +148,7 @@ def run_sweep(specs: Sequence[RunSpec], sweep_dir: str | os.PathLike, overrides:
             outcome[spec.name] = "finished"
         else:
             pending.append(spec)
+    t0 = time.time()  # the time limit counts from the first launch
     running: dict[str, subprocess.Popen] = {}
     logs: dict[str, Any] = {}
     last_start = -float("inf")
@@ -172,12 +172,11 @@ def run_sweep(specs: Sequence[RunSpec], sweep_dir: str | os.PathLike, overrides:
             if (pending and len(running) < jobs and left() >= min_start_s
                     and time.time() - last_start >= (stagger_s if running else 0.0)):
                 spec = pending.pop(0)
+                cmd = train_command(spec, sweep, overrides)
                 log = open(sweep / LOG_DIR / f"{spec.name}.log", "a")
-                log.write(f"\n=== {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} "
-                          f"{' '.join(train_command(spec, sweep, overrides))}\n")
+                log.write(f"\n=== {time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())} {' '.join(cmd)}\n")
                 log.flush()
-                running[spec.name] = subprocess.Popen(train_command(spec, sweep, overrides), stdout=log,
-                                                      stderr=subprocess.STDOUT, start_new_session=True)
+                running[spec.name] = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, start_new_session=True)
                 logs[spec.name] = log
                 last_start = time.time()
                 continue
