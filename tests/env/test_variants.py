@@ -161,3 +161,15 @@ def test_reference_terms_without_a_reference_are_named():
     with pytest.raises(EnvConfigError, match="feet_contact_consistency"):
         _check_variant(env_config_from_dict({"reference": {"enabled": False}}), rewards)
     _check_variant(env_config_from_dict({"reference": {"enabled": True}}), rewards)
+
+
+def test_base_height_probe_of_the_fixed_offset_variants():
+    """The static probe of docs/ablation.md: at the default pose's height the default-pose stand-still costs nothing;
+    deep squats cost more than the height row's gate pays at Table II's weight (w_h = 2)."""
+    from lalo.eval.ablation import base_height_probe
+
+    rows = {round(r["z"], 3): r for r in base_height_probe((0.6, 0.65, 0.8, 0.891))}
+    assert rows[0.891]["D"] < 0.01
+    assert rows[0.6]["D"] > rows[0.65]["D"] > rows[0.8]["D"] > 1.0
+    assert rows[0.65]["w_h_min"] == pytest.approx(3.0 * rows[0.65]["D"] / (1 - torch.exp(torch.tensor(-0.5)).item()))
+    assert rows[0.65]["stand_still_per_s"] > rows[0.65]["height_gain_per_s"]  # w_h = 2 does not pay for the squat

@@ -60,8 +60,12 @@ ACTION_METRICS: dict[str, tuple[int, str]] = {
     "action_spread": (-1, "Fig. 5: mean per-joint std of the actions (spread)"),
     "action_asymmetry": (-1, "Fig. 5: mean |left mean - mirrored right mean| (symmetry)"),
 }
-MIRROR = {"hip_roll": -1.0, "hip_yaw": -1.0, "ankle_roll": -1.0, "hip_pitch": 1.0, "knee": 1.0, "ankle_pitch": 1.0}
-"""Sign of a right-leg joint mirrored onto the left leg (roll and yaw change sign)."""
+
+
+def mirror_sign(joint: str) -> float:
+    """Sign of a right-leg joint's angle mirrored onto the left leg: both legs' axes point the same way (MJCF), so a
+    sagittal mirror flips roll and yaw and keeps pitch."""
+    return -1.0 if joint.endswith(("_roll", "_yaw")) else 1.0
 
 
 # ---------------------------------------------------------------------------------------------- runs
@@ -166,7 +170,7 @@ def action_stats(eval_results: Mapping[str, Any]) -> dict[str, dict[str, float |
             if n.startswith("left_"):
                 joint = n[len("left_"):]
                 k = names.index(f"right_{joint}")
-                pairs.append(abs(mu[j] - MIRROR[joint] * mu[k]))
+                pairs.append(abs(mu[j] - mirror_sign(joint) * mu[k]))
         out[r["label"]] = {"action_bias": sum(abs(m) for m in mu) / len(mu), "action_spread": sum(sd) / len(sd),
                            "action_asymmetry": sum(pairs) / len(pairs) if pairs else None}
     return out
@@ -193,15 +197,48 @@ def ordering(values: Mapping[str, tuple[float | None, float | None, int]], bette
         rel = gap / abs(mb) if mb else None
         gaps.append({"better": a, "worse": b, "gap": gap, "relative": rel, "clear": gap > noise, "noise": noise})
     def says(g: dict[str, Any]) -> str:
+        if g["gap"] == 0:
+            return f"{TITLES[g['better']]} level with {TITLES[g['worse']]}"
         rel = "" if g["relative"] is None else f" ({100 * g['relative']:+.0f} %)"
-        word = "ahead of" if g["gap"] > 0 else ("level with" if g["gap"] == 0 else "behind")
-        clear = "" if g["gap"] <= 0 else (", clear of the seed std" if g["clear"] else ", within the seed std")
+        word = "ahead of" if g["gap"] > 0 else "behind"
+        clear = "" if g["gap"] < 0 else (", clear of the seed std" if g["clear"] else ", within the seed std")
         return f"{TITLES[g['better']]} {word} {TITLES[g['worse']]} by {fmt(abs(g['gap']))}{rel}{clear}"
     if all(g["gap"] > 0 for g in gaps):
         verdict = "holds" if all(g["clear"] for g in gaps) else "holds within noise"
     else:
         verdict = "does not hold"
     return {"verdict": verdict, "text": "; ".join(says(g) for g in gaps), "gaps": gaps}
+
+
+def base_height_probe(heights: Sequence[float] = (0.60, 0.65, 0.70, 0.75, 0.80, 0.85, 0.891, 0.93),
+                      reward_cfg: Mapping[str, Any] | None = None) -> list[dict[str, float]]:
+    """Why a fixed-offset variant may need a larger base-height weight (a static probe, no training).
+
+    In a fixed-offset variant the stand-still row holds the *default* pose (Table II, conf/reward/lalo.yaml: gated
+    by |h - z_b*| < tol in stand/squat mode). Squatting at z_b* in a pose like q_off(z_b*) then costs
+    |w_ss| * D(z) per second inside the gate, D(z) = sum_legs |q_off(z) - q_default|, while the height row pays
+    at most w_h (1 - exp(-sigma tol)) more inside the gate than just outside it. Below
+    ``w_h_min = |w_ss| D(z) / (1 - exp(-sigma tol))`` a policy gains by holding the squat just outside the gate
+    (>= tol off the commanded height). "Ours" has D = 0 (its stand pose is q_off(z_b*)).
+    """
+    import torch
+
+    from lalo.env.rewards import load_config
+    from lalo.kinematics.offset import HeightOffsetTable
+    from lalo.robot import load_robot
+
+    terms = (reward_cfg or load_config())["terms"]
+    w_ss = abs(float(terms["stand_still"]["weight"]))
+    tol = terms["stand_still"].get("height_tolerance")
+    sigma = float(terms["base_height_tracking"].get("sigma", 50.0))
+    w_h = float(terms["base_height_tracking"]["weight"])
+    robot = load_robot()
+    table = HeightOffsetTable.from_robot(robot)
+    z = torch.tensor(list(heights), dtype=torch.float64)
+    d = (table(z) - torch.as_tensor(robot.default_pos[robot.ids("legs")], dtype=torch.float64)).abs().sum(-1)
+    gain = 1.0 - math.exp(-sigma * float(tol)) if tol is not None else 1.0
+    return [{"z": float(zi), "D": float(di), "stand_still_per_s": w_ss * float(di), "height_gain_per_s": w_h * gain,
+             "w_h_min": w_ss * float(di) / gain} for zi, di in zip(z, d)]
 
 
 # ---------------------------------------------------------------------------------------------- figures
@@ -355,13 +392,24 @@ def build(sweeps: Sequence[str | os.PathLike], eval_json: str | os.PathLike | No
 
 def main(argv: Sequence[str] | None = None) -> None:
     p = argparse.ArgumentParser(prog="python -m lalo.eval.ablation", description=__doc__.split("\n\n")[0])
-    p.add_argument("sweeps", nargs="+", help="sweep directories (or run directories) of the ablation")
+    p.add_argument("sweeps", nargs="*", help="sweep directories (or run directories) of the ablation")
+    p.add_argument("--base-height-probe", action="store_true",
+                   help="print the static base-height-weight probe of the fixed-offset variants (base_height_probe)")
     p.add_argument("--eval", default=None, help="lalo-eval output directory (or eval.json) of the runs; "
                    "with --run-eval it is written there first")
     p.add_argument("--run-eval", action="store_true", help="run lalo-eval on the runs' final policies into --eval")
     p.add_argument("--eval-args", default="", help="more lalo-eval arguments, e.g. \"--num-envs 2000 --device cuda:0\"")
     p.add_argument("--out", default="docs/results/ablation.md", help="the Markdown report (figures in <stem>/)")
     a = p.parse_args(argv)
+    if a.base_height_probe:
+        print("| z_b* (m) | D = sum_legs |q_off - q_default| (rad) | stand-still cost in the gate (1/s) "
+              "| height gain of the gate (1/s) | w_h needed |\n|---|---|---|---|---|")
+        for r in base_height_probe():
+            print(f"| {r['z']:.3f} | {r['D']:.2f} | {r['stand_still_per_s']:.2f} | {r['height_gain_per_s']:.2f} "
+                  f"| {r['w_h_min']:.1f} |")
+        return
+    if not a.sweeps:
+        p.error("give the sweep directories (or --base-height-probe)")
     eval_json = None
     if a.eval:
         e = Path(a.eval)
