@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import shlex
 import subprocess
 import sys
@@ -101,10 +102,14 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     from lalo.eval import ablation
 
-    runs = ablation.find_runs([sweep])
+    finished = [r for r in ablation.find_runs([sweep]) if r["summary"] is not None]  # the final policies
+    if not finished:
+        raise SystemExit(f"{sweep}: no finished run to evaluate yet (python experiments/ablation.py status {sweep})")
     eval_json = sweep / "eval" / "eval.json"
-    if a.rerun_eval or not eval_json.is_file():
-        eval_json = Path(ablation.evaluate_sweep(runs, sweep / "eval", shlex.split(a.eval_args)))
+    stale = not eval_json.is_file() or {os.path.abspath(r["run_dir"]) for r in json.loads(eval_json.read_text())["runs"]} != {
+        os.path.abspath(r["run_dir"]) for r in finished}
+    if a.rerun_eval or stale:  # evaluated once per set of finished runs
+        eval_json = Path(ablation.evaluate_sweep(finished, sweep / "eval", shlex.split(a.eval_args)))
     command = shlex.join(["python", "experiments/ablation.py", *argv])
     res = ablation.build([sweep], eval_json, a.out, command=command)
     for name, v in res["verdicts"].items():

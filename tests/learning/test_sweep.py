@@ -78,3 +78,25 @@ def test_slurm_launcher_config_composes():
     cmd = sw.slurm_command(sw.ablation_plan(), "/tmp/sweep", ["num_envs=4096"])
     assert cmd[3:7] == ["-m", "hydra/launcher=slurm", "variant=lalo,fixed_offset_ref,fixed_offset_no_ref", "seed=1,2,3"]
     assert "resume=auto" in cmd and "hydra.sweep.dir=/tmp/sweep" in cmd
+
+
+def _ablation_cli():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[2] / "experiments" / "ablation.py"
+    spec = importlib.util.spec_from_file_location("ablation_cli", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_a_sweep_keeps_its_plan(tmp_path):
+    """experiments/ablation.py stores the plan at the first train; a rerun reuses it and refuses another budget."""
+    cli = _ablation_cli()
+    specs, ovr = cli._plan(tmp_path, None, [1, 2], ["max_iterations=300"], fresh=True)
+    assert [s.name for s in specs] == [f"{v}_s{k}" for v in sw.VARIANTS for k in (1, 2)] and ovr == ["max_iterations=300"]
+    again, ovr2 = cli._plan(tmp_path, None, None, [], fresh=True)  # a bare rerun: the stored plan
+    assert again == specs and ovr2 == ovr
+    with pytest.raises(SystemExit, match="max_iterations=300"):
+        cli._plan(tmp_path, None, None, ["max_iterations=500"], fresh=True)

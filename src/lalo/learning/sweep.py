@@ -153,6 +153,11 @@ def run_sweep(specs: Sequence[RunSpec], sweep_dir: str | os.PathLike, overrides:
     logs: dict[str, Any] = {}
     last_start = -float("inf")
 
+    def terminate(signum: int, frame: Any) -> None:  # SIGTERM: stop the trainings as on Ctrl-C
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, terminate)
+
     def left() -> float:
         return float("inf") if time_limit_s is None else time_limit_s - (time.time() - t0)
 
@@ -187,6 +192,7 @@ def run_sweep(specs: Sequence[RunSpec], sweep_dir: str | os.PathLike, overrides:
         _stop(running, grace_s)
         raise
     finally:
+        signal.signal(signal.SIGTERM, previous)
         for f in logs.values():
             f.close()
     for spec in pending:
@@ -229,6 +235,8 @@ def pack(sweep_dir: str | os.PathLike, out: str | os.PathLike, checkpoints: str 
                 tar.add(f, arcname=str(f.relative_to(sweep.parent)))
         if (sweep / LOG_DIR).is_dir():
             tar.add(sweep / LOG_DIR, arcname=str((sweep / LOG_DIR).relative_to(sweep.parent)))
+        for f in sorted(p for p in sweep.glob("*.json") if p.is_file()):  # the plan (sweep.json), the last status
+            tar.add(f, arcname=str(f.relative_to(sweep.parent)))
     return str(out)
 
 
