@@ -34,7 +34,7 @@ def _plan(sweep: Path, variants, seeds, overrides: list[str], fresh: bool) -> tu
         given = {"variants": list(variants or stored["variants"]), "seeds": list(seeds or stored["seeds"]),
                  "overrides": overrides or stored["overrides"]}
         diff = [k for k in given if given[k] != stored[k]]
-        if diff and not fresh:
+        if diff:
             raise SystemExit(f"{f}: this sweep was planned with {({k: stored[k] for k in diff})}, not "
                              f"{({k: given[k] for k in diff})}; use another SWEEP directory")
         plan = stored
