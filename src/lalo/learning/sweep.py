@@ -30,8 +30,9 @@ VARIANTS = ("lalo", "fixed_offset_ref", "fixed_offset_no_ref")
 LOG_DIR = "logs"
 """Sub-directory of a sweep with one training log per run (appended to by every chunk)."""
 PACKED = ("config.yaml", "launch.json", "chunks.jsonl", "summary.json", "rollbacks.jsonl", "events.out.tfevents.*",
-          "exported/*", ".hydra/*")
-"""What :func:`pack` keeps of a run besides its newest checkpoint: all a report and a resume need."""
+          "exported/policy.pt", "exported/policy.json", ".hydra/*")
+"""What :func:`pack` keeps of a run besides its newest checkpoint: all a report and a resume need (not the ONNX
+export, which ``lalo-export`` rewrites from the checkpoint or lalo-eval does not read)."""
 
 
 @dataclasses.dataclass(frozen=True)
