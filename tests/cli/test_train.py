@@ -102,3 +102,13 @@ def test_graph_update_trains_the_real_env(tmp_path):
     ckpt = load_checkpoint(sorted(glob.glob(str(run / "model_*.pt")))[-1])
     group_lr = ckpt["optimizer_state_dict"]["param_groups"][0]["lr"]
     assert isinstance(group_lr, float) and 1e-5 <= group_lr <= 1e-2  # a float: loadable with either update
+
+
+def test_resume_auto_refuses_a_finished_run_without_checkpoint(tmp_path):
+    from lalo.cli.train import _auto_checkpoint, run_finished
+
+    assert _auto_checkpoint(str(tmp_path)) is None  # a fresh directory starts from scratch
+    (tmp_path / "summary.json").write_text('{"iterations": 5}')
+    assert run_finished(tmp_path, 5) and not run_finished(tmp_path, 6)
+    with pytest.raises(FileNotFoundError, match="no model_"):
+        _auto_checkpoint(str(tmp_path))  # asked for more than it has, nothing to continue from
