@@ -115,15 +115,21 @@ def train_command(spec: RunSpec, sweep_dir: str | os.PathLike, overrides: Sequen
 
 def _stop(procs: dict[str, subprocess.Popen], grace_s: float) -> None:
     """SIGINT, then SIGKILL after ``grace_s``: each run keeps its checkpoints (it loses what came after the newest)."""
+    def signal_group(p: subprocess.Popen, sig: int) -> None:
+        try:
+            os.killpg(p.pid, sig)  # each run is its own session: its group is its pid
+        except ProcessLookupError:  # it has just exited
+            pass
+
     for p in procs.values():
         if p.poll() is None:
-            os.killpg(p.pid, signal.SIGINT)
+            signal_group(p, signal.SIGINT)
     end = time.time() + grace_s
     for p in procs.values():
         try:
             p.wait(timeout=max(0.1, end - time.time()))
         except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
+            signal_group(p, signal.SIGKILL)
             p.wait()
 
 
