@@ -106,8 +106,9 @@ def main(argv: list[str] | None = None) -> int:
     if not finished:
         raise SystemExit(f"{sweep}: no finished run to evaluate yet (python experiments/ablation.py status {sweep})")
     eval_json = sweep / "eval" / "eval.json"
-    stale = not eval_json.is_file() or {os.path.abspath(r["run_dir"]) for r in json.loads(eval_json.read_text())["runs"]} != {
-        os.path.abspath(r["run_dir"]) for r in finished}
+    evaluated = {os.path.abspath(r["run_dir"]) for r in json.loads(eval_json.read_text())["runs"]} \
+        if eval_json.is_file() else None
+    stale = evaluated != {os.path.abspath(r["run_dir"]) for r in finished}
     if a.rerun_eval or stale:  # evaluated once per set of finished runs
         eval_json = Path(ablation.evaluate_sweep(finished, sweep / "eval", shlex.split(a.eval_args)))
     command = shlex.join(["python", "experiments/ablation.py", *argv])

@@ -44,7 +44,7 @@ def _diff(a, b) -> set[str]:
 def test_each_variant_config():
     ours, fixed_ref, base = (_cfg(v) for v in VARIANTS)
     assert (ours.env.actions.offset, fixed_ref.env.actions.offset, base.env.actions.offset) == ("ik", "fixed", "fixed")
-    assert (ours.env.reference.enabled, fixed_ref.env.reference.enabled, base.env.reference.enabled) == (True, True, False)
+    assert [c.env.reference.enabled for c in (ours, fixed_ref, base)] == [True, True, False]
     for c in (ours, fixed_ref):
         assert all(c.reward.terms[t].enabled for t in REFERENCE_TERMS)
     assert not any(base.reward.terms[t].enabled for t in REFERENCE_TERMS)
@@ -101,7 +101,8 @@ def _run_and_check_fixed_offset(env) -> None:
         obs, rew, dones, _ = env.step(a)
         assert torch.isfinite(rew).all() and all(torch.isfinite(v).all() for v in obs.values())
         # PD targets: the default pose + residuals, whatever z_b* is
-        torch.testing.assert_close(env.q_target[:, env.leg_ids], default_legs + env.cfg.actions.scale * a.clamp(-10, 10))
+        want = default_legs + env.cfg.actions.scale * a.clamp(-10, 10)
+        torch.testing.assert_close(env.q_target[:, env.leg_ids], want)
         if dones.any():  # reset worlds start in the default pose at its own height, not in q_off(z_b*)
             resets += 1
             q = env.joint_pos[dones][:, env.leg_ids]

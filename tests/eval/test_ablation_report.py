@@ -14,8 +14,8 @@ from lalo.learning import sweep as sw
 
 COMMON = ["experiment=smoke", "num_envs=2", "env.terminations.episode_length_s=0.04", "agent.num_steps_per_env=8",
           "export=false", "resume=auto"]
-EVAL = ["--num-envs", "2", "--duration", "0.12", "--steady-after", "0", "--settle", "0", "--device", "cpu", "--no-plots",
-        "--targets", "none"]
+EVAL = ["--num-envs", "2", "--duration", "0.12", "--steady-after", "0", "--settle", "0", "--device", "cpu",
+        "--no-plots", "--targets", "none"]
 
 
 @pytest.fixture(scope="module")

@@ -95,7 +95,8 @@ def test_a_sweep_keeps_its_plan(tmp_path):
     """experiments/ablation.py stores the plan at the first train; a rerun reuses it and refuses another budget."""
     cli = _ablation_cli()
     specs, ovr = cli._plan(tmp_path, None, [1, 2], ["max_iterations=300"], fresh=True)
-    assert [s.name for s in specs] == [f"{v}_s{k}" for v in sw.VARIANTS for k in (1, 2)] and ovr == ["max_iterations=300"]
+    assert [s.name for s in specs] == [f"{v}_s{k}" for v in sw.VARIANTS for k in (1, 2)]
+    assert ovr == ["max_iterations=300"]
     again, ovr2 = cli._plan(tmp_path, None, None, [], fresh=True)  # a bare rerun: the stored plan
     assert again == specs and ovr2 == ovr
     with pytest.raises(SystemExit, match="max_iterations=300"):

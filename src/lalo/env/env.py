@@ -80,7 +80,7 @@ class LaloEnv(VecEnv):
         self._vel_limits = torch.tensor(robot.velocity_limit, **f32)
         self._torque_limits = torch.tensor(robot.effort_limit, **f32)
         self._hip_ids = torch.tensor([robot.joint_names.index(f"{s}_hip_{j}") for s in ("left", "right") for j in ("roll", "yaw")], device=dev)
-        self.offsets = HeightOffsetTable.from_robot(robot, device=dev)  # the q_off(z) table ("ik") and the feasible z range
+        self.offsets = HeightOffsetTable.from_robot(robot, device=dev)  # q_off(z) ("ik") and the feasible z range
         # parts
         self.commands = CommandSampler(cfg.commands, n, self.dt, dev, self.gen, (self.offsets.z_min, self.offsets.z_max))
         rc = cfg.reference
@@ -366,7 +366,8 @@ class LaloEnv(VecEnv):
             joint_vel_limits=self._vel_limits, joint_torque_limits=self._torque_limits,
             leg_ids=self.leg_ids, hip_ids=self._hip_ids,
             leg_nominal=leg_nominal, leg_stand=leg_nominal,
-            leg_ref=leg_nominal if ref is None else ref.q_ref, stance_mask=self._no_stance if ref is None else ref.stance_mask,
+            leg_ref=leg_nominal if ref is None else ref.q_ref,
+            stance_mask=self._no_stance if ref is None else ref.stance_mask,
             foot_force=-self._sensor_stack(self._foot_force_s), foot_vel=self._sensor_stack(self._foot_vel_s),
             foot_height=foot_pos[:, :, 2], foot_height_ref=self._no_foot_ref if ref is None else ref.foot_height_ref,
             actions=self.actions, last_actions=self.last_actions, last_last_actions=self.last_last_actions,

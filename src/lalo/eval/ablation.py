@@ -78,7 +78,10 @@ def find_runs(sweeps: Sequence[str | os.PathLike]) -> list[dict[str, Any]]:
         p = Path(s)
         if not p.is_dir():
             raise FileNotFoundError(f"no sweep or run directory {str(p)!r}")
-        dirs += [p] if (p / "config.yaml").is_file() else sorted(d for d in p.iterdir() if (d / "config.yaml").is_file())
+        if (p / "config.yaml").is_file():
+            dirs.append(p)
+        else:
+            dirs += sorted(d for d in p.iterdir() if (d / "config.yaml").is_file())
     runs = []
     for d in dirs:
         cfg = OmegaConf.load(d / "config.yaml")
@@ -324,7 +327,8 @@ def build(sweeps: Sequence[str | os.PathLike], eval_json: str | os.PathLike | No
           "Reference in training speed and stability (Fig. 4), height tracking and contact quality, and more "
           "structured residual actions (Fig. 5).", ""]
     # runs
-    L += ["## Runs", "", "| run | variant | seed | base-height weight | iterations | env steps | card | chunks (UTC starts) |",
+    L += ["## Runs", "",
+          "| run | variant | seed | base-height weight | iterations | env steps | card | chunks (UTC starts) |",
           "|---|---|---|---|---|---|---|---|"]
     for r in runs:
         s = r["summary"] or {}

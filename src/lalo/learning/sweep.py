@@ -84,7 +84,8 @@ def _iteration(ckpt: str | None) -> int | None:
     return int(torch.load(ckpt, map_location="cpu", weights_only=False)["iter"])
 
 
-def sweep_status(specs: Sequence[RunSpec], sweep_dir: str | os.PathLike, overrides: Sequence[str] = ()) -> list[RunStatus]:
+def sweep_status(specs: Sequence[RunSpec], sweep_dir: str | os.PathLike,
+                 overrides: Sequence[str] = ()) -> list[RunStatus]:
     """Where every run of the sweep stands."""
     out = []
     for spec in specs:
@@ -232,7 +233,8 @@ def pack(sweep_dir: str | os.PathLike, out: str | os.PathLike, checkpoints: str 
     if not sweep.is_dir():
         raise FileNotFoundError(f"no sweep directory {str(sweep)!r}")
     with tarfile.open(out, "w:gz") as tar:
-        for run in sorted(p for p in sweep.iterdir() if p.is_dir() and p.name != LOG_DIR and not p.name.startswith(".")):
+        runs = [p for p in sweep.iterdir() if p.is_dir() and p.name != LOG_DIR and not p.name.startswith(".")]
+        for run in sorted(runs):
             files = {f for pattern in PACKED for f in run.glob(pattern) if f.is_file()}
             ckpt = newest_checkpoint(run)
             finished = (run / "summary.json").is_file()
