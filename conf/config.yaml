@@ -5,6 +5,7 @@ defaults:
   - reward: lalo         # Table II
   - randomization: lalo  # Table III
   - agent: ppo           # Table IV (PPO + history estimator)
+  - recipe: omni         # omni (ours: every direction, stepping in place) | paper (the 2026-12-14 policy's)
   - _self_
   - variant: lalo        # ablation arm of §IV-B: lalo | fixed_offset_ref | fixed_offset_no_ref
   - experiment: null     # optional bundles of overrides (conf/experiment/*.yaml)
@@ -13,8 +14,10 @@ seed: 1
 device: auto             # auto = cuda if available, else cpu
 num_envs: 4096
 max_iterations: 1500
+max_wall_s: null         # stop after this many seconds of training (with a checkpoint), whatever max_iterations says
 save_interval: 50        # iterations between checkpoints (all kept)
-resume: null             # a run directory or a model_*.pt checkpoint to continue from
+resume: null             # a run directory or a model_*.pt checkpoint to continue from (max_iterations more);
+                         # auto: continue this run directory up to max_iterations in all, skip it if finished
 export: true             # write policy.pt / policy.onnx / policy.json at the end
 console: line            # line: one line per iteration | full: rsl-rl's block | none
 profile_iterations: 0    # > 0: torch.profiler over that many iterations -> profile.txt, profile_trace.json

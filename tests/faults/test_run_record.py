@@ -28,7 +28,7 @@ def lalo_train(*overrides: str) -> subprocess.CompletedProcess:
 
 
 def digests(run: Path) -> dict[str, str]:
-    files = [run / "config.yaml", run / "launch.json", run / "summary.json", *sorted((run / ".hydra").iterdir())]
+    files = [run / "config.yaml", *sorted((run / ".hydra").iterdir())]
     return {str(f.relative_to(run)): hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
 
 
@@ -45,14 +45,16 @@ def resumed_run(tmp_path_factory):
 
 def test_resume_into_the_same_directory_keeps_the_original_record(resumed_run):
     run, before = resumed_run
-    assert digests(run) == before, "the first run's config.yaml / launch.json / summary.json / .hydra/ changed"
-    # the resumed segment's own record, beside it
+    assert digests(run) == before, "the first run's config.yaml / .hydra/ changed"
+    # the resumed segment's own config, beside it
     overrides = (run / ".hydra.resume1" / "overrides.yaml").read_text()
     assert "resume=" in overrides and "max_iterations=1" in overrides
     assert "max_iterations: 1" in (run / "config.resume1.yaml").read_text()
-    launch = json.loads((run / "launch.resume1.json").read_text())
-    assert launch["segment"] == 1 and launch["resumed_from"] == str(run / "model_0.pt")
-    assert json.loads((run / "summary.resume1.json").read_text())["last_iteration"] == 1
+    # every start is in chunks.jsonl; launch.json and summary.json are the directory's latest state
+    starts = [json.loads(line) for line in (run / "chunks.jsonl").read_text().splitlines()]
+    assert [(c["segment"], c["resume"]) for c in starts] == [(0, None), (1, str(run / "model_0.pt"))]
+    assert json.loads((run / "launch.json").read_text())["segment"] == 1
+    assert json.loads((run / "summary.json").read_text())["last_iteration"] == 1
 
 
 def test_newest_checkpoint_is_the_newest_along_the_resumed_branch(resumed_run):

@@ -243,14 +243,20 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
 
 def _env_config_of_export(meta: dict, policy_path: str) -> dict:
     """The env settings an exported policy was trained with, from its (checked) policy.json."""
-    if not isinstance(meta["command"], dict) or "height_rate" not in meta["command"]:
+    command, phase = meta["command"], meta["phase"]
+    if not isinstance(command, dict) or "height_rate" not in command:
         raise MetadataError(f"{policy_path}/policy.json: command must state height_rate (m/s, or null for steps)")
+    if "training_distribution" in command:  # the commands as trained (exports since 2026-12-18)
+        commands = dict(command["training_distribution"])
+    else:  # older exports: the height commands as trained, slewing at command.height_rate or steps (null)
+        commands = {"height_rate": command["height_rate"]}
+    # stepping in place at a zero walk command, or standing there (exports before phase.in_stand_modes: standing)
+    commands["step_in_place"] = (phase.get("in_stand_modes", "clock") if isinstance(phase, dict) else "clock") == "zero"
     return {"robot": meta["robot"],
             "actions": {"offset": meta["offset"], "scale": meta["action_scale"], "clip": meta["action_clip"]},
             "observations": {"history_length": int(meta["history_length"])},
             "reference": {"cycle_time": float(meta["gait_cycle_time"])},
-            # the height commands as trained: slewing at command.height_rate, or steps (null)
-            "commands": {"height_rate": meta["command"]["height_rate"]}}
+            "commands": commands}
 
 
 def set_upper_body(env: Any, upper_body: str) -> None:

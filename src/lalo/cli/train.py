@@ -3,6 +3,7 @@
     lalo-train                                        # paper setup: variant=lalo, 4096 envs
     lalo-train variant=fixed_offset_ref seed=2
     lalo-train resume=runs/2026-12-13_17-00-00_lalo_s1
+    lalo-train resume=auto hydra.run.dir=runs/lalo_s1   # continue this run dir to max_iterations in all (or skip)
     lalo-train -m variant=lalo,fixed_offset_ref,fixed_offset_no_ref seed=1,2,3   # ablation sweep
     torchrun --nproc_per_node=4 -m lalo.cli.train num_envs=4096       # 4 GPUs x 4096 envs (docs/multi_gpu.md)
 
@@ -29,8 +30,8 @@ from typing import TYPE_CHECKING, Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
-from lalo.learning.run_record import (RunDirectoryError, append_start, claim_segment, hydra_subdir, newest_checkpoint,
-                                      record_name)
+from lalo.learning import run_record
+from lalo.learning.run_record import RunDirectoryError, append_start, claim_segment, hydra_subdir, record_name
 
 if TYPE_CHECKING:
     from lalo.learning.distributed import DistInfo
@@ -65,7 +66,7 @@ def resolve_checkpoint(resume: str) -> str:
     if p.is_file():
         return str(p)
     if p.is_dir():
-        newest = newest_checkpoint(str(p))
+        newest = run_record.newest_checkpoint(str(p))
         if newest is not None:
             return newest
         ckpts = sorted(glob.glob(str(p / "**" / "model_*.pt"), recursive=True),
@@ -83,6 +84,47 @@ def check_launch_values(cfg: DictConfig) -> None:
     n = cfg.num_envs
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise TrainConfigError(f"num_envs must be an integer >= 1, got {n!r}")
+
+
+AUTO_RESUME = "auto"
+"""``resume=auto``: continue the run in the run directory itself (its newest checkpoint) up to ``max_iterations``
+iterations *in all*, or start it there if it has none; a run that finished (``summary.json``) is not redone. A sweep
+rerun after an interruption (a time limit, a preempted SLURM job) so finishes what is left and nothing more."""
+
+
+def newest_checkpoint(run_dir: str | os.PathLike) -> str | None:
+    """The newest checkpoint of a run directory (as :func:`resolve_checkpoint`), None if it has none. A newest
+    checkpoint that its ledger names but that is gone raises ``FileNotFoundError`` (no silent fresh start)."""
+    if not Path(run_dir).is_dir():
+        return None
+    along_branch = run_record.newest_checkpoint(str(run_dir))
+    if along_branch is not None:
+        return along_branch
+    try:
+        return resolve_checkpoint(str(run_dir))
+    except FileNotFoundError:
+        return None
+
+
+def run_finished(run_dir: str | os.PathLike, max_iterations: int) -> bool:
+    """Whether ``run_dir`` holds a finished run of at least ``max_iterations`` iterations (its ``summary.json``)."""
+    path = Path(run_dir) / "summary.json"
+    if not path.is_file():
+        return False
+    try:
+        return int(json.loads(path.read_text())["iterations"]) >= int(max_iterations)
+    except (ValueError, KeyError, TypeError):
+        return False
+
+
+def _auto_checkpoint(run_dir: str) -> str | None:
+    """``resume=auto``: the newest checkpoint of ``run_dir``; None for a fresh directory; an error for a directory
+    that holds a run but no checkpoint (starting afresh would mix two runs' logs)."""
+    ckpt = newest_checkpoint(run_dir)
+    if ckpt is None and (Path(run_dir) / "summary.json").is_file():
+        raise FileNotFoundError(f"resume=auto: {run_dir!r} holds a finished run of fewer iterations than asked but "
+                                "no model_*.pt checkpoint to continue it from")
+    return ckpt
 
 
 def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
@@ -105,6 +147,7 @@ def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
             if k not in train[group]:
                 raise ValueError(f"unknown agent.{group} key {k!r}; known: {sorted(train[group])}")
             train[group][k] = v
+    train["max_wall_s"] = cfg.get("max_wall_s")  # lalo.learning.runner: stop (with a checkpoint) after this long
     validate_train_cfg(train)
     return train
 
@@ -147,6 +190,9 @@ def train(cfg: DictConfig, run_dir: str) -> str:
     from lalo.learning.distributed import dist_info_from_env, init_distributed, shutdown_distributed
 
     info = dist_info_from_env()
+    if cfg.get("resume") == AUTO_RESUME and run_finished(run_dir, cfg.max_iterations):
+        log.info("resume=auto: %s already finished %d iterations; nothing to do", run_dir, cfg.max_iterations)
+        return os.path.abspath(run_dir)
     device = resolve_device(cfg.device, info.local_rank)
     created = init_distributed(device, info)
     try:
@@ -178,7 +224,10 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     train_cfg = build_train_cfg(cfg)
     profile_n = _check_profile(cfg)
     run_dir = run_on_main(partial(os.path.abspath, run_dir), info)  # rank 0's directory is authoritative
-    ckpt = run_on_main(lambda: os.path.abspath(resolve_checkpoint(cfg.resume)), info) if cfg.resume else None
+    if cfg.resume == AUTO_RESUME:
+        ckpt = run_on_main(partial(_auto_checkpoint, run_dir), info)
+    else:
+        ckpt = run_on_main(lambda: os.path.abspath(resolve_checkpoint(cfg.resume)), info) if cfg.resume else None
     if info.is_distributed:
         log.info("rank %d/%d: device %s, seed %d, run dir %s", info.rank, info.world_size, device, seed, run_dir)
     torch.manual_seed(seed)
@@ -187,19 +236,27 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     env_cfg["seed"] = seed
     env_cfg["reward"] = OmegaConf.to_container(cfg.reward, resolve=True)
     env_cfg["randomization"] = OmegaConf.to_container(cfg.randomization, resolve=True)
-    segment = run_on_main(lambda: _start_segment(run_dir, ckpt), info)  # 0, or k for the k-th resume into run_dir
+    segment = run_on_main(lambda: _start_segment(run_dir, ckpt, cfg.resume == AUTO_RESUME), info)  # 0, or k
     if info.is_main:
         with open(os.path.join(run_dir, record_name("config.yaml", segment)), "x") as f:
             f.write(OmegaConf.to_yaml(cfg, resolve=True))
-        with open(os.path.join(run_dir, record_name("launch.json", segment)), "x") as f:  # ranks sharing the env steps
-            json.dump({"world_size": info.world_size, "device": device, "torch": torch.__version__,
-                       "segment": segment, "resumed_from": ckpt}, f)
+        launch = {"world_size": info.world_size, "device": device, "torch": torch.__version__,
+                  "card": torch.cuda.get_device_name(device) if device.startswith("cuda") else "cpu",
+                  "start_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "resume": ckpt, "segment": segment}
+        with open(os.path.join(run_dir, "launch.json"), "w") as f:  # the latest start: ranks sharing the env steps
+            json.dump(launch, f)
+        with open(os.path.join(run_dir, "chunks.jsonl"), "a") as f:  # one line per start of this run directory
+            f.write(json.dumps(launch) + "\n")
     env = lalo.make_env(env_cfg)
     log.info("env ready: %d worlds on %s in %.1f s", env.num_envs, device, time.time() - t0)
     runner = LaloRunner(env, train_cfg, log_dir=run_dir if info.is_main else None, device=device)
+    iterations = int(cfg.max_iterations)
     if ckpt is not None:
         runner.load(ckpt)
         log.info("resumed from %s at iteration %d", ckpt, runner.current_learning_iteration)
+        if cfg.resume == AUTO_RESUME:  # max_iterations in all: what is left of them
+            iterations = max(0, iterations - (runner.current_learning_iteration + 1))
+            log.info("resume=auto: %d of %d iterations left", iterations, cfg.max_iterations)
     profiler = contextlib.nullcontext()
     if profile_n and info.is_main:
         from lalo.learning.profiling import IterationProfiler
@@ -209,29 +266,29 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     with profiler:
         # Random initial episode lengths, also when resuming: a resumed run starts a fresh env, whose worlds would
         # otherwise all time out together every 20 s (and the episode statistics restart from short episodes only).
-        runner.learn(int(cfg.max_iterations), init_at_random_ep_len=True)
+        runner.learn(iterations, init_at_random_ep_len=True)
     if info.is_main:
         if cfg.export:
-            out_dir = os.path.join(run_dir, record_name("exported", segment))
-            out = export_policy(runner, out_dir, metadata=env.metadata())
+            out = export_policy(runner, os.path.join(run_dir, "exported"), metadata=env.metadata())  # atomic
             log.info("exported deployable policy to %s", out)
         iterations = runner.current_learning_iteration + 1
-        with open(os.path.join(run_dir, record_name("summary.json", segment)), "x") as f:
+        with open(os.path.join(run_dir, "summary.json"), "w") as f:  # the run's totals, resumed iterations included
             json.dump({"iterations": iterations, "last_iteration": runner.current_learning_iteration,
                        "wall_s": time.time() - t0, "world_size": info.world_size,
                        "env_steps": iterations * env.num_envs * train_cfg["num_steps_per_env"] * info.world_size}, f)
     return TrainResult(run_dir=run_dir, runner=runner, env=env, dist=info, seed=seed, device=device, checkpoint=ckpt)
 
 
-def _start_segment(run_dir: str, ckpt: str | None) -> int:
+def _start_segment(run_dir: str, ckpt: str | None, auto: bool = False) -> int:
     """Claim this launch's segment of ``run_dir`` (:mod:`lalo.learning.run_record`) and write its ledger entry.
 
     Raises:
         RunDirectoryError: ``run_dir`` holds another run's record and this launch does not resume (it would mix
-            two runs' checkpoints in one directory).
+            two runs' checkpoints in one directory). ``resume=auto`` (``auto``) continues the directory's run, also
+            one stopped before its first checkpoint.
     """
     segment, hydra_wrote = claim_segment(run_dir)
-    if segment > 0 and ckpt is None:
+    if segment > 0 and ckpt is None and not auto:
         if hydra_wrote:  # Hydra's files of this refused launch, written a moment ago
             shutil.rmtree(os.path.join(run_dir, record_name(".hydra", segment)), ignore_errors=True)
         raise RunDirectoryError(
@@ -240,8 +297,8 @@ def _start_segment(run_dir: str, ckpt: str | None) -> int:
     os.makedirs(run_dir, exist_ok=True)
     append_start(run_dir, segment, ckpt)
     if segment:
-        log.info("run directory %s already holds a run: this resume writes config.resume%d.yaml, .hydra.resume%d/ ... "
-                 "beside its record", run_dir, segment, segment)
+        log.info("run directory %s already holds a run: this resume writes config.resume%d.yaml and .hydra.resume%d/ "
+                 "beside its config", run_dir, segment, segment)
     return segment
 
 

@@ -35,6 +35,7 @@ from lalo.env.reward_state import RewardState
 
 __all__ = [
     "DEFAULT_CONFIG_PATH",
+    "REFERENCE_TERMS",
     "REGISTRY",
     "Joints",
     "RewardConfigError",
@@ -48,6 +49,10 @@ __all__ = [
 RewardFn = Callable[..., Tensor]
 REGISTRY: dict[str, RewardFn] = {}
 """Every reward term by name, in definition order (= Table II order)."""
+
+REFERENCE_TERMS = ("feet_contact_consistency", "joint_imitation", "foot_height_tracking")
+"""The terms that read the kinematic reference of §III-B (``leg_ref``, ``stance_mask``, ``foot_height_ref``):
+off in the variant without a reference (§IV-B baseline; ``conf/variant/fixed_offset_no_ref.yaml``)."""
 
 Joints = Literal["legs", "all"]
 """Joint set of a regulariser: the 12 leg joints the policy drives, or all 27."""
@@ -352,7 +357,8 @@ def stand_still(s: RewardState, height_tolerance: float | None = 0.01) -> Tensor
     Interpretation: as printed, the indicator would be *added* and, with the negative weight,
     penalise good height tracking. We read it as a gate:
         r = I[stand-still mode] * I(|h_b,rel - z_b*| < tol) * sum_legs |q_j - q_j^stand|,
-    with q^stand = ``leg_stand`` (q_off(z*) for the commanded height). In stand-still mode
+    with q^stand = ``leg_stand``: the variant's q_off (IK(z*) for the commanded height; the
+    default pose in the fixed-offset variants of §IV-B). In stand-still mode
     the robot may first move to the commanded height unpenalised; once there it is pulled to
     the stand pose and kept still. ``height_tolerance=None`` drops the height gate (penalty
     whenever the command is stand-still). Range [0, inf) (rad).
@@ -371,6 +377,22 @@ def collision(s: RewardState) -> Tensor:
     Count of non-foot bodies in contact (``undesired_contacts``, filled by the env).
     """
     return s.undesired_contacts.to(s.base_lin_vel.dtype)
+
+
+# ------------------------------------------------------------------------------------------
+# ours: beyond Table II (off in conf/reward/lalo.yaml; the omnidirectional recipe turns them on)
+# ------------------------------------------------------------------------------------------
+@reward_term
+def vel_tracking_hard(s: RewardState, sigma: float = 10.0, linear: float = 0.2) -> Tensor:
+    """Sharp velocity tracking (humanoid-gym's ``track_vel_hard``), not in Table II:
+    ½ (exp(-σ ||e_xy||) + exp(-σ |e_wz|)) - linear (||e_xy|| + |e_wz|), e = achieved - commanded.
+
+    Table II's kernels exp(-4 e²) are flat near zero error: a robot that stands under a 0.15 m/s command
+    keeps 91 % of the lin-vel term. This one pays for the last few cm/s and charges a slope for any error.
+    Range (-inf, 1]."""
+    e_xy = (s.base_lin_vel[:, :2] - s.command[:, :2]).norm(dim=-1)
+    e_wz = (s.base_ang_vel[:, 2] - s.command[:, 2]).abs()
+    return 0.5 * (torch.exp(-sigma * e_xy) + torch.exp(-sigma * e_wz)) - linear * (e_xy + e_wz)
 
 
 # ------------------------------------------------------------------------------------------

@@ -1,10 +1,11 @@
-"""A run directory's record: never rewritten, and "newest checkpoint" along the branch that was trained last.
+"""A run directory's record: its config never rewritten, and "newest checkpoint" along the branch trained last.
 
-A run directory may hold several *segments*: the first training and every ``resume=...`` that wrote into the
-same directory (``hydra.run.dir=<same dir>``). Segment 0 writes ``config.yaml``, ``launch.json``,
-``summary.json`` and Hydra's ``.hydra/``; segment ``k >= 1`` writes ``config.resume<k>.yaml``,
-``launch.resume<k>.json``, ``summary.resume<k>.json`` and ``.hydra.resume<k>/`` beside them, so the original
-record is never touched (docs/training.md, docs/reliability.md).
+A run directory may hold several *segments*: the first start and every resume that wrote into the same directory
+(``resume=<ckpt> hydra.run.dir=<same dir>``, ``resume=auto``). Segment 0 writes ``config.yaml`` and Hydra's
+``.hydra/``; segment ``k >= 1`` writes ``config.resume<k>.yaml`` and ``.hydra.resume<k>/`` beside them, so the
+original config is never touched (docs/training.md, docs/reliability.md). ``launch.json``, ``summary.json`` and
+``exported/`` describe the directory's current state (the latest start, the totals, the latest policy);
+``chunks.jsonl`` keeps every start.
 
 ``checkpoints.jsonl`` is the directory's ledger, one JSON object a line, appended only:
 
