@@ -78,7 +78,7 @@ class TerminationConfig:
     # Non-physical states: finite, but no robot reaches them (a blown-up solve, a bad push). Such a world
     # ends as a numerical failure before its values reach the observation normalisers; it is counted
     # in extras["log"]["Sim/nonphysical_resets_total"] (docs/environment.md, docs/reliability.md).
-    max_base_speed: float = 10.0         # m/s, |pelvis linear velocity| (the fastest humans sprint ~12 m/s)
+    max_base_speed: float = 10.0         # m/s, |pelvis linear velocity| (commands reach 1 m/s, pushes 0.5 m/s)
     max_base_ang_speed: float = 50.0     # rad/s, |pelvis angular velocity|
     max_base_height: float = 3.0         # m, pelvis z above the world origin (the floor)
 
