@@ -1,0 +1,450 @@
+"""Geometric box detection and 6D pose from one depth image (no learned weights; paper §III-E's role).
+
+:class:`DepthBoxEstimator` (a :class:`~lalo.task.perception.BoxPoseEstimator`):
+
+1. back-project the depth image to world points (``obs.T_world_camera``, ``obs.intrinsics``) and estimate
+   per-pixel normals from the organized cloud (smoothed, invalid across depth jumps);
+2. extract planes by normal-guided RANSAC (hypothesis = a pixel's point and normal, inliers = near the
+   plane with an agreeing normal, least-squares refit), split each into image-connected segments;
+3. test every segment against the faces of the known box: its bounding rectangle (rotating calipers;
+   vertical faces keep one edge vertical) must be a ``k1 x k2`` tiling of a box face (identical boxes
+   touching on a pallet merge into one planar segment) and fill that rectangle. Horizontal planes that
+   fail - the floor, the rack shelf, the pallet top - are the support planes and are dropped;
+4. each face tile proposes a box (centre = tile centre - normal x half the box edge along it); proposals
+   of the same box (its top and front faces) merge; point-to-plane ICP against the box model refines it;
+5. score = ICP inlier fraction x visibility (of the box's camera-facing faces, projected into the depth
+   image, the part the image confirms among the parts it can judge: not occluded by something nearer);
+   detections at or above ``min_score`` are ordered by the target rule (:func:`~lalo.task.perception.order_by_rule`),
+   or, with ``track=True``, the one nearest the previous target first (re-estimation as the box moves).
+
+Poses are returned in the canonical frame of :func:`~lalo.task.boxes.canonical_box_pose` (z up, x away
+from the camera, the nominal edge order kept when the box allows it).
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import ConvexHull, QhullError
+from scipy.spatial.transform import Rotation
+
+from lalo.task.boxes import BOX_SIZE, canonical_box_pose
+from lalo.task.perception import BoxDetection, CameraObservation, TARGET_RULES, order_by_rule, validate_observation
+
+__all__ = ["DepthBoxEstimatorConfig", "DepthBoxEstimator", "BoxFit"]
+
+_UP = np.array([0.0, 0.0, 1.0])
+_EDGE_Q = 0.003  # face extents from these quantiles of the points (a few stray edge pixels do not count)
+
+
+@dataclasses.dataclass(frozen=True)
+class DepthBoxEstimatorConfig:
+    box_size: tuple[float, float, float] = BOX_SIZE  # full edge lengths (m) of the (identical) boxes
+    target: str = "nearest"            # nearest | leftmost | rightmost | topmost | score
+    min_range: float = 0.25            # m; depth outside [min_range, max_range] is ignored
+    max_range: float = 4.0
+    normal_window: int = 3             # px; box filter of the cloud before normals (noise)
+    jump_rel: float = 0.02             # |second difference of 1/z over +-2 px| > jump_rel / z = an edge
+    plane_tol: float = 0.012           # m; RANSAC inlier distance
+    normal_tol_deg: float = 25.0       # RANSAC inlier normal agreement
+    ransac_hypotheses: int = 80
+    ransac_sample: int = 4000          # points scored per hypothesis
+    max_planes: int = 24
+    min_face_pixels: int = 30          # smallest face segment (pixels) considered
+    size_tol: float = 0.04             # m; |measured edge - k x box edge| allowed
+    max_tiles: int = 4                 # boxes merged along one edge of a planar segment
+    min_fill: float = 0.7              # segment area / its bounding rectangle
+    icp_iters: int = 12
+    icp_inlier: float = 0.01           # m; residual counted as inlier (score)
+    min_score: float = 0.5
+    track: bool = False                # keep the previous target (nearest detection within track_gate)
+    track_gate: float = 0.2            # m
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.target not in TARGET_RULES:
+            raise ValueError(f"unknown target rule {self.target!r}; known: {TARGET_RULES}")
+        if len(self.box_size) != 3 or min(self.box_size) <= 0:
+            raise ValueError(f"box_size must be 3 positive edge lengths, got {self.box_size}")
+        if not 0 < self.min_range < self.max_range:
+            raise ValueError(f"need 0 < min_range < max_range, got {self.min_range}, {self.max_range}")
+        if self.normal_window < 1 or self.normal_window % 2 == 0:
+            raise ValueError(f"normal_window must be an odd number >= 1, got {self.normal_window}")
+
+
+@dataclasses.dataclass
+class _Face:
+    """One planar segment: pixels (flat indices), its plane and rectangle."""
+
+    idx: np.ndarray
+    normal: np.ndarray       # unit, towards the camera
+    centre: np.ndarray       # rectangle centre (world)
+    axes: np.ndarray         # [2, 3] rectangle edge directions
+    lengths: np.ndarray      # [2] edge lengths (m)
+    area: float
+    support: bool = False
+
+
+@dataclasses.dataclass
+class BoxFit:
+    """One fitted box (diagnostics; :meth:`DepthBoxEstimator.fit` returns them)."""
+
+    T_world_box: np.ndarray
+    size: tuple[float, float, float]
+    score: float
+    inlier_fraction: float
+    coverage: float
+    num_points: int
+    num_faces: int
+
+
+def _rotation_to_matrix(w: np.ndarray) -> np.ndarray:
+    return Rotation.from_rotvec(w).as_matrix()
+
+
+class DepthBoxEstimator:
+    """Identical boxes from a depth image: planes -> box faces -> box poses (see the module docstring)."""
+
+    def __init__(self, cfg: DepthBoxEstimatorConfig = DepthBoxEstimatorConfig()):
+        self.cfg = cfg
+        self._rng = np.random.default_rng(cfg.seed)
+        self._last_target: np.ndarray | None = None
+        self.last_faces: list[_Face] = []   # the planar segments of the last call (diagnostics)
+        self.last_fits: list[BoxFit] = []
+        self.debug = False
+
+    def reset(self) -> None:
+        """Forget the tracked target."""
+        self._last_target = None
+
+    # ------------------------------------------------------------------ interface
+    def estimate(self, obs: CameraObservation) -> list[BoxDetection]:
+        fits = [f for f in self.fit(obs) if f.score >= self.cfg.min_score]
+        dets = [BoxDetection(T_world_box=f.T_world_box, score=f.score, size=f.size) for f in fits]
+        dets = order_by_rule(dets, self.cfg.target, obs.T_world_camera)
+        if self.cfg.track and self._last_target is not None and dets:
+            d = [np.linalg.norm(x.T_world_box[:3, 3] - self._last_target) for x in dets]
+            i = int(np.argmin(d))
+            if d[i] <= self.cfg.track_gate:
+                dets.insert(0, dets.pop(i))
+        if dets:
+            self._last_target = dets[0].T_world_box[:3, 3].copy()
+        return dets
+
+    # ------------------------------------------------------------------ pipeline
+    def fit(self, obs: CameraObservation) -> list[BoxFit]:
+        """All box fits of one frame (unordered, unthresholded)."""
+        validate_observation(obs, need_depth=True)
+        cfg = self.cfg
+        depth = np.asarray(obs.depth, dtype=np.float64)
+        self._depth = np.where((depth >= cfg.min_range) & (depth <= cfg.max_range), depth, 0.0)
+        H, W = depth.shape
+        K = np.asarray(obs.intrinsics, dtype=np.float64)
+        T = np.asarray(obs.T_world_camera, dtype=np.float64)
+        valid = (depth >= cfg.min_range) & (depth <= cfg.max_range)
+        self.last_faces, self.last_fits = [], []
+        if valid.sum() < cfg.min_face_pixels:
+            return []
+        u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+        pc = np.stack([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth], -1)
+        pw = pc @ T[:3, :3].T + T[:3, 3]
+        normals, nvalid = self._normals(pw, depth, valid, T[:3, 3])
+        cam = T[:3, 3]
+        # pixel footprint area on a plane facing the ray: (z / f)^2
+        pix_area = (depth / K[0, 0]) * (depth / K[1, 1])
+        step = np.zeros((H, W, 2, 3))  # world step to the next pixel along u and along v
+        step[:, :-1, 0] = pw[:, 1:] - pw[:, :-1]
+        step[:-1, :, 1] = pw[1:] - pw[:-1]
+        self._step = step.reshape(-1, 2, 3)
+        faces = self._planes(pw.reshape(-1, 3), normals.reshape(-1, 3), nvalid.reshape(-1), valid.reshape(-1),
+                             pix_area.reshape(-1), cam, (H, W))
+        self.last_faces = faces
+        proposals = []
+        for f in faces:
+            proposals += self._proposals(f, pw.reshape(-1, 3))
+        fits = []
+        for group in _merge(proposals, 0.5 * min(cfg.box_size)):
+            fit = self._refine(group, pw.reshape(-1, 3), cam, K, T)
+            if fit is not None:
+                fits.append(fit)
+        fits = _suppress(fits, 0.5 * min(cfg.box_size))
+        self.last_fits = fits
+        return fits
+
+    def _normals(self, pw: np.ndarray, depth: np.ndarray, valid: np.ndarray, cam: np.ndarray):
+        w = self.cfg.normal_window
+        vf = valid.astype(np.float64)
+        cnt = ndimage.uniform_filter(vf, w, mode="constant")
+        sm = np.stack([ndimage.uniform_filter(pw[..., i] * vf, w, mode="constant") for i in range(3)], -1)
+        sm = sm / np.maximum(cnt, 1e-9)[..., None]
+        # 1/z is affine in (u, v) on a plane: a large second difference of 1/z marks a depth edge
+        inv = np.where(valid, 1.0 / np.maximum(depth, 1e-9), 0.0)
+        smooth = valid & (cnt > 0.99)
+        for axis in (0, 1):
+            a, b = np.roll(inv, 2, axis), np.roll(inv, -2, axis)
+            va, vb = np.roll(valid, 2, axis), np.roll(valid, -2, axis)
+            smooth &= va & vb & (np.abs(a - 2 * inv + b) < self.cfg.jump_rel * inv)
+        r = 2  # central differences over +-2 px
+        dx = np.zeros_like(sm)
+        dy = np.zeros_like(sm)
+        dx[:, r:-r] = sm[:, 2 * r:] - sm[:, :-2 * r]
+        dy[r:-r, :] = sm[2 * r:, :] - sm[:-2 * r, :]
+        ok = np.zeros_like(valid)
+        ok[r:-r, r:-r] = (smooth[r:-r, 2 * r:] & smooth[r:-r, :-2 * r] & smooth[2 * r:, r:-r] & smooth[:-2 * r, r:-r]
+                          & smooth[r:-r, r:-r])
+        n = np.cross(dx, dy)
+        nn = np.linalg.norm(n, axis=-1)
+        ok &= nn > 1e-12
+        n = n / np.maximum(nn, 1e-12)[..., None]
+        flip = np.einsum("hwi,hwi->hw", n, cam - pw) < 0
+        n[flip] *= -1
+        return n, ok
+
+    def _planes(self, P, N, nvalid, valid, pix_area, cam, shape) -> list[_Face]:
+        cfg = self.cfg
+        H, W = shape
+        cos_n = math.cos(math.radians(cfg.normal_tol_deg))
+        free = nvalid.copy()
+        claimed = ~valid
+        faces: list[_Face] = []
+        struct = np.ones((3, 3), bool)
+        grow_px = cfg.normal_window // 2 + 4
+        for _ in range(cfg.max_planes):
+            cand = np.flatnonzero(free)
+            if cand.size < cfg.min_face_pixels:
+                break
+            sample = cand if cand.size <= cfg.ransac_sample else self._rng.choice(cand, cfg.ransac_sample, replace=False)
+            hyp = self._rng.choice(cand, min(cfg.ransac_hypotheses, cand.size), replace=False)
+            hn, hp = N[hyp], P[hyp]
+            dist = np.abs((P[sample][None] - hp[:, None]) @ hn[..., None])[..., 0]  # [h, s]
+            agree = N[sample] @ hn.T > cos_n                                       # [s, h]
+            counts = ((dist < cfg.plane_tol) & agree.T).sum(1)
+            best = int(np.argmax(counts))
+            if counts[best] * cand.size / sample.size < cfg.min_face_pixels:
+                break
+            if self.debug:
+                print(f"plane hyp: cand={cand.size} best={counts[best]} n={hn[best].round(2)}")
+            n, p0 = hn[best], hp[best]
+            inl = free & (np.abs((P - p0) @ n) < cfg.plane_tol) & (N @ n > cos_n)
+            free &= ~inl
+            for _refit in range(2):  # least-squares refit on the inliers
+                if inl.sum() < 3:
+                    break
+                q = P[inl]
+                c = q.mean(0)
+                n_new = np.linalg.svd(q - c, full_matrices=False)[2][2]
+                n = n_new if n_new @ n > 0 else -n_new
+                p0 = c
+                inl = (free | inl) & (np.abs((P - p0) @ n) < cfg.plane_tol) & (N @ n > cos_n)
+            if n @ (cam - p0) < 0:
+                n = -n
+            labels, k = ndimage.label(inl.reshape(H, W), structure=struct)
+            free &= ~inl
+            if k == 0:
+                continue
+            sizes = np.bincount(labels.ravel(), minlength=k + 1)
+            for lab in np.flatnonzero(sizes >= cfg.min_face_pixels):
+                if lab == 0:
+                    continue
+                seg = labels == lab
+                # grow into unclaimed pixels on the plane: edge pixels have no normal (smoothing window)
+                grow = ndimage.binary_dilation(seg, struct, iterations=grow_px).ravel() & ~claimed
+                grow &= (np.abs((P - p0) @ n) < 0.5 * cfg.plane_tol) & (~nvalid | (N @ n > cos_n))
+                idx = np.flatnonzero(grow | seg.ravel())
+                claimed[idx] = True
+                free[idx] = False
+                face = self._rectangle(idx, P, n, pix_area, cam)
+                if face is not None:
+                    faces.append(face)
+        return faces
+
+    def _rectangle(self, idx, P, n, pix_area, cam) -> _Face | None:
+        q = P[idx]
+        c = q.mean(0)
+        vertical_face = abs(n @ _UP) < math.sin(math.radians(25))
+        if vertical_face:
+            e2 = _UP - (_UP @ n) * n
+            e2 /= np.linalg.norm(e2)
+            e1 = np.cross(e2, n)
+            cands = [(e1, e2)]
+        else:
+            a = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+            a /= np.linalg.norm(a)
+            b = np.cross(n, a)
+            xy = np.stack([(q - c) @ a, (q - c) @ b], 1)
+            try:
+                hull = xy[ConvexHull(xy).vertices]
+            except (QhullError, ValueError):
+                return None
+            edges = np.roll(hull, -1, 0) - hull
+            angles = np.unique(np.mod(np.arctan2(edges[:, 1], edges[:, 0]), np.pi / 2))
+            cands = [(math.cos(t) * a + math.sin(t) * b, -math.sin(t) * a + math.cos(t) * b) for t in angles]
+        best = None
+        for e1, e2 in cands:
+            s0, s1 = np.quantile((q - c) @ e1, [_EDGE_Q, 1 - _EDGE_Q])
+            t0, t1 = np.quantile((q - c) @ e2, [_EDGE_Q, 1 - _EDGE_Q])
+            ext = np.array([s1 - s0, t1 - t0])
+            if best is None or ext.prod() < best[0]:
+                mid = c + 0.5 * (s0 + s1) * e1 + 0.5 * (t0 + t1) * e2
+                best = (ext.prod(), e1, e2, ext, mid)
+        _, e1, e2, ext, mid = best
+        rays = P[idx] - cam
+        cos_inc = np.abs(rays @ n) / np.linalg.norm(rays, axis=1)
+        areas = pix_area[idx] / np.maximum(cos_inc, 0.2)
+        # the outermost pixel centres sit half a pixel inside the true edges: add one pixel pitch per axis
+        st = self._step[idx]                                      # [n, 2, 3]
+        st = st[np.linalg.norm(st, axis=2).max(1) < 0.1]          # steps within the face
+        pitch = np.median(np.abs(st @ np.stack([e1, e2]).T).max(1), axis=0) if len(st) else np.zeros(2)
+        lengths = ext + pitch
+        return _Face(idx=idx, normal=n, centre=mid, axes=np.stack([e1, e2]), lengths=lengths, area=float(areas.sum()))
+
+    def _proposals(self, f: _Face, P: np.ndarray) -> list[dict]:
+        """Box proposals (centre, R, pixel indices) from one face; none if it matches no box-face tiling."""
+        cfg = self.cfg
+        s = np.asarray(cfg.box_size)
+        fill = f.area / max(f.lengths.prod(), 1e-9)
+        if fill < cfg.min_fill:
+            f.support = bool(abs(f.normal @ _UP) > 0.9)
+            return []
+        upright = abs(f.normal @ _UP) > math.cos(math.radians(25)) or abs(f.normal @ _UP) < math.sin(math.radians(25))
+        max_k = cfg.max_tiles if upright else 1
+        best = None
+        for j_n in range(3):                       # box axis along the face normal
+            j1, j2 = [j for j in range(3) if j != j_n]
+            for a1, a2 in ((j1, j2), (j2, j1)):    # box axes along the rectangle's e1, e2
+                k1 = int(round(f.lengths[0] / s[a1]))
+                k2 = int(round(f.lengths[1] / s[a2]))
+                if not (1 <= k1 <= max_k and 1 <= k2 <= max_k):
+                    continue
+                err = max(abs(f.lengths[0] - k1 * s[a1]) / k1, abs(f.lengths[1] - k2 * s[a2]) / k2)
+                key = (err > cfg.size_tol, k1 * k2, err)
+                if err <= cfg.size_tol and (best is None or key < best[0]):
+                    best = (key, j_n, a1, a2, k1, k2)
+        if best is None:
+            f.support = bool(abs(f.normal @ _UP) > 0.9)
+            return []
+        _, j_n, a1, a2, k1, k2 = best
+        R = np.zeros((3, 3))
+        R[:, j_n] = f.normal
+        R[:, a1] = f.axes[0]
+        R[:, a2] = f.axes[1]
+        if np.linalg.det(R) < 0:
+            R[:, a2] *= -1
+        q = P[f.idx] - f.centre
+        s1, s2 = q @ f.axes[0], q @ f.axes[1]
+        out = []
+        for i1 in range(k1):
+            for i2 in range(k2):
+                o1 = (i1 - (k1 - 1) / 2) * s[a1]
+                o2 = (i2 - (k2 - 1) / 2) * s[a2]
+                sel = (np.abs(s1 - o1) <= s[a1] / 2) & (np.abs(s2 - o2) <= s[a2] / 2)
+                if sel.sum() < cfg.min_face_pixels / (k1 * k2):
+                    continue
+                tile_c = f.centre + o1 * f.axes[0] + o2 * f.axes[1]
+                out.append({"centre": tile_c - f.normal * s[j_n] / 2, "R": R.copy(), "idx": f.idx[sel],
+                            "weight": float(sel.sum())})
+        return out
+
+    def _refine(self, group: list[dict], P: np.ndarray, cam: np.ndarray, K: np.ndarray, T_wc: np.ndarray):
+        cfg = self.cfg
+        h = np.asarray(cfg.box_size) / 2
+        main = max(group, key=lambda g: g["weight"])
+        R = main["R"].copy()
+        w = np.array([g["weight"] for g in group])
+        t = (np.stack([g["centre"] for g in group]) * w[:, None]).sum(0) / w.sum()
+        idx = np.unique(np.concatenate([g["idx"] for g in group]))
+        p = P[idx]
+        if p.shape[0] < cfg.min_face_pixels:
+            return None
+        for _ in range(cfg.icp_iters):
+            r, nw, sw = _box_residuals(p, R, t, h)
+            keep = np.abs(r) < 0.05
+            if keep.sum() < 6:
+                return None
+            wt = np.where(np.abs(r) < cfg.icp_inlier, 1.0, cfg.icp_inlier / np.maximum(np.abs(r), 1e-9))[keep]
+            J = np.concatenate([-nw[keep], np.cross(nw[keep], sw[keep] - t)], 1)  # d r / d (t, w)
+            A = J.T @ (J * wt[:, None]) + 1e-6 * np.eye(6)
+            b = -J.T @ (wt * r[keep])
+            dx = np.linalg.solve(A, b)
+            t = t + dx[:3]
+            R = _rotation_to_matrix(dx[3:]) @ R
+            if np.linalg.norm(dx) < 1e-6:
+                break
+        r, _, _ = _box_residuals(p, R, t, h)
+        inlier = float(np.mean(np.abs(r) < cfg.icp_inlier))
+        Tb = np.eye(4)
+        Tb[:3, :3], Tb[:3, 3] = R, t
+        coverage = _visibility(Tb, np.asarray(cfg.box_size), K, T_wc, self._depth, 2 * cfg.plane_tol)
+        Tc, size = canonical_box_pose(Tb, cfg.box_size, view_from=cam)
+        score = inlier * coverage
+        return BoxFit(T_world_box=Tc, size=size, score=score, inlier_fraction=inlier, coverage=float(coverage),
+                      num_points=int(p.shape[0]), num_faces=len(group))
+
+
+def _box_residuals(p: np.ndarray, R: np.ndarray, t: np.ndarray, h: np.ndarray):
+    """Signed distance of world points to the box surface via their face (the most-outside box axis)."""
+    q = (p - t) @ R
+    out = np.abs(q) - h
+    j = np.argmax(out, 1)
+    r = out[np.arange(len(q)), j]
+    nb = np.zeros_like(q)
+    nb[np.arange(len(q)), j] = np.sign(q[np.arange(len(q)), j])
+    sb = q - nb * r[:, None]
+    return r, nb @ R.T, sb @ R.T + t
+
+
+def _visibility(T: np.ndarray, size: np.ndarray, K: np.ndarray, T_wc: np.ndarray, depth: np.ndarray,
+                tol: float, n: int = 7) -> float:
+    """Fraction of a box's camera-facing surface the depth image agrees with, among the parts it can judge.
+
+    Samples an n x n grid on each camera-facing face and projects it: observed depth within ``tol`` of
+    the face = seen; observed depth farther (or no return) = the image sees through where the box would
+    be (evidence against it); nearer = occluded (no evidence). Returns seen / (seen + seen-through)."""
+    H, W = depth.shape
+    g = (np.arange(n) + 0.5) / n - 0.5
+    a, b = np.meshgrid(g, g)
+    cam = T_wc[:3, 3]
+    seen = through = 0
+    for j in range(3):
+        k1, k2 = [k for k in range(3) if k != j]
+        for sgn in (1.0, -1.0):
+            nrm = sgn * T[:3, j]
+            c = T[:3, 3] + nrm * size[j] / 2
+            if nrm @ (cam - c) <= 0:
+                continue
+            pts = c + (a.reshape(-1, 1) * size[k1]) * T[:3, k1] + (b.reshape(-1, 1) * size[k2]) * T[:3, k2]
+            pc = (pts - cam) @ T_wc[:3, :3]
+            front = pc[:, 2] > 1e-3
+            u = np.round(K[0, 0] * pc[:, 0] / np.where(front, pc[:, 2], 1) + K[0, 2]).astype(int)
+            v = np.round(K[1, 1] * pc[:, 1] / np.where(front, pc[:, 2], 1) + K[1, 2]).astype(int)
+            inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+            z_obs = depth[v[inside], u[inside]]
+            z_box = pc[inside, 2]
+            seen += int(np.sum(np.abs(z_obs - z_box) < tol))
+            through += int(np.sum((z_obs == 0) | (z_obs > z_box + tol)))
+    return seen / (seen + through) if seen + through else 0.0
+
+
+def _merge(props: list[dict], radius: float) -> list[list[dict]]:
+    """Greedy grouping of proposals whose centres lie within ``radius`` of the group's first (heaviest) one."""
+    props = sorted(props, key=lambda g: -g["weight"])
+    groups: list[list[dict]] = []
+    for g in props:
+        for grp in groups:
+            if np.linalg.norm(grp[0]["centre"] - g["centre"]) < radius:
+                grp.append(g)
+                break
+        else:
+            groups.append([g])
+    return groups
+
+
+def _suppress(fits: list[BoxFit], radius: float) -> list[BoxFit]:
+    """Keep the best-scoring fit among fits whose centres converged within ``radius``."""
+    out: list[BoxFit] = []
+    for f in sorted(fits, key=lambda f: -f.score):
+        if all(np.linalg.norm(f.T_world_box[:3, 3] - o.T_world_box[:3, 3]) >= radius for o in out):
+            out.append(f)
+    return out
