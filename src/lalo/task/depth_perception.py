@@ -46,8 +46,10 @@ class DepthBoxEstimatorConfig:
     min_range: float = 0.25            # m; depth outside [min_range, max_range] is ignored
     max_range: float = 4.0
     normal_window: int = 3             # px; box filter of the cloud before normals (noise)
-    jump_rel: float = 0.02             # |second difference of 1/z over +-2 px| > jump_rel / z = an edge
-    plane_tol: float = 0.012           # m; RANSAC inlier distance
+    normal_step: int = 2               # px; normals from central differences over +-normal_step
+    jump_rel: float = 0.02             # |second difference of 1/z over +-normal_step| > jump_rel / z = an edge
+    plane_tol: float = 0.008           # m; RANSAC inlier distance at the camera ...
+    plane_tol_z2: float = 0.003        # ... plus this x depth^2 (stereo depth noise grows as z^2)
     normal_tol_deg: float = 25.0       # RANSAC inlier normal agreement
     ransac_hypotheses: int = 80
     ransac_sample: int = 4000          # points scored per hypothesis
@@ -113,7 +115,6 @@ class DepthBoxEstimator:
         self._last_target: np.ndarray | None = None
         self.last_faces: list[_Face] = []   # the planar segments of the last call (diagnostics)
         self.last_fits: list[BoxFit] = []
-        self.debug = False
 
     def reset(self) -> None:
         """Forget the tracked target."""
@@ -159,7 +160,7 @@ class DepthBoxEstimator:
         step[:-1, :, 1] = pw[1:] - pw[:-1]
         self._step = step.reshape(-1, 2, 3)
         faces = self._planes(pw.reshape(-1, 3), normals.reshape(-1, 3), nvalid.reshape(-1), valid.reshape(-1),
-                             pix_area.reshape(-1), cam, (H, W))
+                             pix_area.reshape(-1), cam, (H, W), depth.reshape(-1))
         self.last_faces = faces
         proposals = []
         for f in faces:
@@ -181,12 +182,13 @@ class DepthBoxEstimator:
         sm = sm / np.maximum(cnt, 1e-9)[..., None]
         # 1/z is affine in (u, v) on a plane: a large second difference of 1/z marks a depth edge
         inv = np.where(valid, 1.0 / np.maximum(depth, 1e-9), 0.0)
+        inv = ndimage.uniform_filter(inv, w, mode="constant") / np.maximum(cnt, 1e-9)
         smooth = valid & (cnt > 0.99)
+        r = self.cfg.normal_step
         for axis in (0, 1):
-            a, b = np.roll(inv, 2, axis), np.roll(inv, -2, axis)
-            va, vb = np.roll(valid, 2, axis), np.roll(valid, -2, axis)
+            a, b = np.roll(inv, r, axis), np.roll(inv, -r, axis)
+            va, vb = np.roll(valid, r, axis), np.roll(valid, -r, axis)
             smooth &= va & vb & (np.abs(a - 2 * inv + b) < self.cfg.jump_rel * inv)
-        r = 2  # central differences over +-2 px
         dx = np.zeros_like(sm)
         dy = np.zeros_like(sm)
         dx[:, r:-r] = sm[:, 2 * r:] - sm[:, :-2 * r]
@@ -202,15 +204,16 @@ class DepthBoxEstimator:
         n[flip] *= -1
         return n, ok
 
-    def _planes(self, P, N, nvalid, valid, pix_area, cam, shape) -> list[_Face]:
+    def _planes(self, P, N, nvalid, valid, pix_area, cam, shape, Z) -> list[_Face]:
         cfg = self.cfg
         H, W = shape
         cos_n = math.cos(math.radians(cfg.normal_tol_deg))
+        tol = cfg.plane_tol + cfg.plane_tol_z2 * Z**2          # per pixel
         free = nvalid.copy()
         claimed = ~valid
         faces: list[_Face] = []
         struct = np.ones((3, 3), bool)
-        grow_px = cfg.normal_window // 2 + 4
+        grow_px = cfg.normal_window // 2 + cfg.normal_step + 2
         for _ in range(cfg.max_planes):
             cand = np.flatnonzero(free)
             if cand.size < cfg.min_face_pixels:
@@ -218,43 +221,49 @@ class DepthBoxEstimator:
             sample = cand if cand.size <= cfg.ransac_sample else self._rng.choice(cand, cfg.ransac_sample, replace=False)
             hyp = self._rng.choice(cand, min(cfg.ransac_hypotheses, cand.size), replace=False)
             hn, hp = N[hyp], P[hyp]
-            dist = np.abs((P[sample][None] - hp[:, None]) @ hn[..., None])[..., 0]  # [h, s]
+            dist = np.abs(P[sample] @ hn.T - np.einsum("hi,hi->h", hp, hn))        # [s, h]
             agree = N[sample] @ hn.T > cos_n                                       # [s, h]
-            counts = ((dist < cfg.plane_tol) & agree.T).sum(1)
+            counts = ((dist < tol[sample, None]) & agree).sum(0)
             best = int(np.argmax(counts))
             if counts[best] * cand.size / sample.size < cfg.min_face_pixels:
                 break
-            if self.debug:
-                print(f"plane hyp: cand={cand.size} best={counts[best]} n={hn[best].round(2)}")
             n, p0 = hn[best], hp[best]
-            inl = free & (np.abs((P - p0) @ n) < cfg.plane_tol) & (N @ n > cos_n)
+            inl = free & (np.abs(P @ n - p0 @ n) < tol) & (N @ n > cos_n)
             free &= ~inl
             for _refit in range(2):  # least-squares refit on the inliers
                 if inl.sum() < 3:
                     break
                 q = P[inl]
                 c = q.mean(0)
-                n_new = np.linalg.svd(q - c, full_matrices=False)[2][2]
+                n_new = np.linalg.eigh((q - c).T @ (q - c))[1][:, 0]  # smallest-variance direction
                 n = n_new if n_new @ n > 0 else -n_new
                 p0 = c
-                inl = (free | inl) & (np.abs((P - p0) @ n) < cfg.plane_tol) & (N @ n > cos_n)
+                inl = (free | inl) & (np.abs(P @ n - p0 @ n) < tol) & (N @ n > cos_n)
             if n @ (cam - p0) < 0:
                 n = -n
-            labels, k = ndimage.label(inl.reshape(H, W), structure=struct)
             free &= ~inl
+            labels, k = ndimage.label(inl.reshape(H, W), structure=struct)
             if k == 0:
                 continue
             sizes = np.bincount(labels.ravel(), minlength=k + 1)
+            slices = ndimage.find_objects(labels)
+            on_plane = (np.abs(P @ n - p0 @ n) < 0.5 * tol) & (~nvalid | (N @ n > cos_n)) & ~claimed
+            on_plane = on_plane.reshape(H, W)
             for lab in np.flatnonzero(sizes >= cfg.min_face_pixels):
                 if lab == 0:
                     continue
-                seg = labels == lab
                 # grow into unclaimed pixels on the plane: edge pixels have no normal (smoothing window)
-                grow = ndimage.binary_dilation(seg, struct, iterations=grow_px).ravel() & ~claimed
-                grow &= (np.abs((P - p0) @ n) < 0.5 * cfg.plane_tol) & (~nvalid | (N @ n > cos_n))
-                idx = np.flatnonzero(grow | seg.ravel())
+                sl = slices[lab - 1]
+                r0, r1 = max(sl[0].start - grow_px, 0), min(sl[0].stop + grow_px, H)
+                c0, c1 = max(sl[1].start - grow_px, 0), min(sl[1].stop + grow_px, W)
+                seg = labels[r0:r1, c0:c1] == lab
+                grown = ndimage.binary_dilation(seg, struct, iterations=grow_px) & on_plane[r0:r1, c0:c1] | seg
+                rr, cc = np.nonzero(grown)
+                idx = (rr + r0) * W + (cc + c0)
+                idx = idx[~claimed[idx] | inl[idx]]
                 claimed[idx] = True
                 free[idx] = False
+                on_plane.reshape(-1)[idx] = False
                 face = self._rectangle(idx, P, n, pix_area, cam)
                 if face is not None:
                     faces.append(face)
@@ -263,6 +272,13 @@ class DepthBoxEstimator:
     def _rectangle(self, idx, P, n, pix_area, cam) -> _Face | None:
         q = P[idx]
         c = q.mean(0)
+        rays = q - cam
+        cos_inc = np.abs(rays @ n) / np.linalg.norm(rays, axis=1)
+        areas = pix_area[idx] / np.maximum(cos_inc, 0.2)
+        s_box = sorted(self.cfg.box_size)
+        if areas.sum() > 1.2 * (self.cfg.max_tiles * s_box[2]) ** 2:  # larger than any tiling: a support
+            return _Face(idx=idx, normal=n, centre=c, axes=np.zeros((2, 3)), lengths=np.full(2, np.inf),
+                         area=float(areas.sum()), support=bool(abs(n @ _UP) > 0.9))
         vertical_face = abs(n @ _UP) < math.sin(math.radians(25))
         if vertical_face:
             e2 = _UP - (_UP @ n) * n
@@ -281,18 +297,15 @@ class DepthBoxEstimator:
             edges = np.roll(hull, -1, 0) - hull
             angles = np.unique(np.mod(np.arctan2(edges[:, 1], edges[:, 0]), np.pi / 2))
             cands = [(math.cos(t) * a + math.sin(t) * b, -math.sin(t) * a + math.cos(t) * b) for t in angles]
-        best = None
-        for e1, e2 in cands:
-            s0, s1 = np.quantile((q - c) @ e1, [_EDGE_Q, 1 - _EDGE_Q])
-            t0, t1 = np.quantile((q - c) @ e2, [_EDGE_Q, 1 - _EDGE_Q])
-            ext = np.array([s1 - s0, t1 - t0])
-            if best is None or ext.prod() < best[0]:
-                mid = c + 0.5 * (s0 + s1) * e1 + 0.5 * (t0 + t1) * e2
-                best = (ext.prod(), e1, e2, ext, mid)
-        _, e1, e2, ext, mid = best
-        rays = P[idx] - cam
-        cos_inc = np.abs(rays @ n) / np.linalg.norm(rays, axis=1)
-        areas = pix_area[idx] / np.maximum(cos_inc, 0.2)
+        if len(cands) > 1:  # rotating calipers on the hull: the smallest-area bounding rectangle
+            hull3 = c + hull[:, :1] * a + hull[:, 1:] * b
+            areas_r = [np.ptp((hull3 - c) @ e1) * np.ptp((hull3 - c) @ e2) for e1, e2 in cands]
+            cands = [cands[int(np.argmin(areas_r))]]
+        e1, e2 = cands[0]
+        s0, s1 = np.quantile((q - c) @ e1, [_EDGE_Q, 1 - _EDGE_Q])
+        t0, t1 = np.quantile((q - c) @ e2, [_EDGE_Q, 1 - _EDGE_Q])
+        ext = np.array([s1 - s0, t1 - t0])
+        mid = c + 0.5 * (s0 + s1) * e1 + 0.5 * (t0 + t1) * e2
         # the outermost pixel centres sit half a pixel inside the true edges: add one pixel pitch per axis
         st = self._step[idx]                                      # [n, 2, 3]
         st = st[np.linalg.norm(st, axis=2).max(1) < 0.1]          # steps within the face
@@ -305,7 +318,7 @@ class DepthBoxEstimator:
         cfg = self.cfg
         s = np.asarray(cfg.box_size)
         fill = f.area / max(f.lengths.prod(), 1e-9)
-        if fill < cfg.min_fill:
+        if f.support or fill < cfg.min_fill:
             f.support = bool(abs(f.normal @ _UP) > 0.9)
             return []
         upright = abs(f.normal @ _UP) > math.cos(math.radians(25)) or abs(f.normal @ _UP) < math.sin(math.radians(25))
@@ -376,7 +389,7 @@ class DepthBoxEstimator:
         inlier = float(np.mean(np.abs(r) < cfg.icp_inlier))
         Tb = np.eye(4)
         Tb[:3, :3], Tb[:3, 3] = R, t
-        coverage = _visibility(Tb, np.asarray(cfg.box_size), K, T_wc, self._depth, 2 * cfg.plane_tol)
+        coverage = _visibility(Tb, np.asarray(cfg.box_size), K, T_wc, self._depth, cfg.plane_tol, cfg.plane_tol_z2)
         Tc, size = canonical_box_pose(Tb, cfg.box_size, view_from=cam)
         score = inlier * coverage
         return BoxFit(T_world_box=Tc, size=size, score=score, inlier_fraction=inlier, coverage=float(coverage),
@@ -396,11 +409,11 @@ def _box_residuals(p: np.ndarray, R: np.ndarray, t: np.ndarray, h: np.ndarray):
 
 
 def _visibility(T: np.ndarray, size: np.ndarray, K: np.ndarray, T_wc: np.ndarray, depth: np.ndarray,
-                tol: float, n: int = 7) -> float:
+                tol0: float, tol_z2: float, n: int = 7) -> float:
     """Fraction of a box's camera-facing surface the depth image agrees with, among the parts it can judge.
 
     Samples an n x n grid on each camera-facing face and projects it: observed depth within ``tol`` of
-    the face = seen; observed depth farther (or no return) = the image sees through where the box would
+    the face (2 x the plane tolerance) = seen; observed depth farther (or no return) = the image sees through where the box would
     be (evidence against it); nearer = occluded (no evidence). Returns seen / (seen + seen-through)."""
     H, W = depth.shape
     g = (np.arange(n) + 0.5) / n - 0.5
@@ -422,6 +435,7 @@ def _visibility(T: np.ndarray, size: np.ndarray, K: np.ndarray, T_wc: np.ndarray
             inside = front & (u >= 0) & (u < W) & (v >= 0) & (v < H)
             z_obs = depth[v[inside], u[inside]]
             z_box = pc[inside, 2]
+            tol = 2 * (tol0 + tol_z2 * z_box**2)
             seen += int(np.sum(np.abs(z_obs - z_box) < tol))
             through += int(np.sum((z_obs == 0) | (z_obs > z_box + tol)))
     return seen / (seen + through) if seen + through else 0.0
