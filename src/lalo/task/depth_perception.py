@@ -59,7 +59,6 @@ class DepthBoxEstimatorConfig:
     max_tiles: int = 4                 # boxes merged along one edge of a planar segment
     min_fill: float = 0.7              # segment area / its bounding rectangle
     icp_iters: int = 12
-    icp_inlier: float = 0.01           # m; residual counted as inlier (score)
     min_score: float = 0.5
     track: bool = False                # keep the previous target (nearest detection within track_gate)
     track_gate: float = 0.2            # m
@@ -209,8 +208,8 @@ class DepthBoxEstimator:
         H, W = shape
         cos_n = math.cos(math.radians(cfg.normal_tol_deg))
         tol = cfg.plane_tol + cfg.plane_tol_z2 * Z**2          # per pixel
-        free = nvalid.copy()
-        claimed = ~valid
+        free = nvalid.copy()   # RANSAC candidates: pixels with a normal, not yet spent on a plane
+        claimed = ~valid       # pixels of a face (or without depth)
         faces: list[_Face] = []
         struct = np.ones((3, 3), bool)
         grow_px = cfg.normal_window // 2 + cfg.normal_step + 2
@@ -246,25 +245,35 @@ class DepthBoxEstimator:
             if k == 0:
                 continue
             sizes = np.bincount(labels.ravel(), minlength=k + 1)
-            slices = ndimage.find_objects(labels)
-            on_plane = (np.abs(P @ n - p0 @ n) < 0.5 * tol) & (~nvalid | (N @ n > cos_n)) & ~claimed
-            on_plane = on_plane.reshape(H, W)
+            # a face may grow over pixels spent as RANSAC inliers of another plane (a band where two
+            # nearly coplanar faces cross) as long as no face claimed them
+            avail = nvalid & ~claimed
             for lab in np.flatnonzero(sizes >= cfg.min_face_pixels):
                 if lab == 0:
                     continue
-                # grow into unclaimed pixels on the plane: edge pixels have no normal (smoothing window)
-                sl = slices[lab - 1]
-                r0, r1 = max(sl[0].start - grow_px, 0), min(sl[0].stop + grow_px, H)
-                c0, c1 = max(sl[1].start - grow_px, 0), min(sl[1].stop + grow_px, W)
-                seg = labels[r0:r1, c0:c1] == lab
-                grown = ndimage.binary_dilation(seg, struct, iterations=grow_px) & on_plane[r0:r1, c0:c1] | seg
-                rr, cc = np.nonzero(grown)
-                idx = (rr + r0) * W + (cc + c0)
-                idx = idx[~claimed[idx] | inl[idx]]
+                seg = (labels == lab).ravel() & avail
+                if seg.sum() < cfg.min_face_pixels:
+                    continue
+                # the segment's own plane (nearly coplanar faces of neighbouring boxes share a RANSAC plane),
+                # then region-grow on it: the connected pixels on that plane with an agreeing normal ...
+                q = P[seg]
+                c = q.mean(0)
+                n_c = np.linalg.eigh((q - c).T @ (q - c))[1][:, 0]
+                n_c = n_c if n_c @ (cam - c) > 0 else -n_c
+                d_c = np.abs(P @ n_c - c @ n_c)
+                region = avail & (d_c < tol) & (N @ n_c > cos_n)
+                rl, _ = ndimage.label(region.reshape(H, W), structure=struct)
+                rl = rl.ravel()
+                hit = np.unique(rl[seg & region])
+                region = np.isin(rl, hit[hit > 0]) | seg
+                # ... plus the edge pixels (no normal within the smoothing window) next to it on the plane
+                on_plane = ((d_c < 0.5 * tol) & (~nvalid | (N @ n_c > cos_n)) & ~claimed).reshape(H, W)
+                grown = (ndimage.binary_dilation(region.reshape(H, W), struct, iterations=grow_px) & on_plane).ravel()
+                idx = np.flatnonzero(grown | region)
                 claimed[idx] = True
                 free[idx] = False
-                on_plane.reshape(-1)[idx] = False
-                face = self._rectangle(idx, P, n, pix_area, cam)
+                avail[idx] = False
+                face = self._rectangle(idx, P, n_c, pix_area, cam)
                 if face is not None:
                     faces.append(face)
         return faces
@@ -302,14 +311,18 @@ class DepthBoxEstimator:
             areas_r = [np.ptp((hull3 - c) @ e1) * np.ptp((hull3 - c) @ e2) for e1, e2 in cands]
             cands = [cands[int(np.argmin(areas_r))]]
         e1, e2 = cands[0]
-        s0, s1 = np.quantile((q - c) @ e1, [_EDGE_Q, 1 - _EDGE_Q])
-        t0, t1 = np.quantile((q - c) @ e2, [_EDGE_Q, 1 - _EDGE_Q])
-        ext = np.array([s1 - s0, t1 - t0])
-        mid = c + 0.5 * (s0 + s1) * e1 + 0.5 * (t0 + t1) * e2
-        # the outermost pixel centres sit half a pixel inside the true edges: add one pixel pitch per axis
+        # pixel pitch along each edge: the outermost pixel centres sit half a pixel inside the true edges
         st = self._step[idx]                                      # [n, 2, 3]
         st = st[np.linalg.norm(st, axis=2).max(1) < 0.1]          # steps within the face
-        pitch = np.median(np.abs(st @ np.stack([e1, e2]).T).max(1), axis=0) if len(st) else np.zeros(2)
+        pitch = np.median(np.abs(st @ np.stack([e1, e2]).T).max(1), axis=0) if len(st) else np.full(2, 0.005)
+        xy = np.stack([(q - c) @ e1, (q - c) @ e2], 1)
+        keep = _trim_strips(xy, np.maximum(1.5 * pitch, 0.005))
+        if keep.sum() < self.cfg.min_face_pixels:
+            return None
+        idx, xy, areas = idx[keep], xy[keep], areas[keep]
+        (s0, t0), (s1, t1) = np.quantile(xy, [_EDGE_Q, 1 - _EDGE_Q], axis=0)
+        ext = np.array([s1 - s0, t1 - t0])
+        mid = c + 0.5 * (s0 + s1) * e1 + 0.5 * (t0 + t1) * e2
         lengths = ext + pitch
         return _Face(idx=idx, normal=n, centre=mid, axes=np.stack([e1, e2]), lengths=lengths, area=float(areas.sum()))
 
@@ -371,12 +384,13 @@ class DepthBoxEstimator:
         p = P[idx]
         if p.shape[0] < cfg.min_face_pixels:
             return None
+        huber = cfg.plane_tol + cfg.plane_tol_z2 * np.sum((p - cam) ** 2, 1)  # per point, grows with range
         for _ in range(cfg.icp_iters):
             r, nw, sw = _box_residuals(p, R, t, h)
             keep = np.abs(r) < 0.05
             if keep.sum() < 6:
                 return None
-            wt = np.where(np.abs(r) < cfg.icp_inlier, 1.0, cfg.icp_inlier / np.maximum(np.abs(r), 1e-9))[keep]
+            wt = np.where(np.abs(r) < huber, 1.0, huber / np.maximum(np.abs(r), 1e-9))[keep]  # Huber
             J = np.concatenate([-nw[keep], np.cross(nw[keep], sw[keep] - t)], 1)  # d r / d (t, w)
             A = J.T @ (J * wt[:, None]) + 1e-6 * np.eye(6)
             b = -J.T @ (wt * r[keep])
@@ -386,7 +400,7 @@ class DepthBoxEstimator:
             if np.linalg.norm(dx) < 1e-6:
                 break
         r, _, _ = _box_residuals(p, R, t, h)
-        inlier = float(np.mean(np.abs(r) < cfg.icp_inlier))
+        inlier = float(np.mean(np.abs(r) < 2 * huber))
         Tb = np.eye(4)
         Tb[:3, :3], Tb[:3, 3] = R, t
         coverage = _visibility(Tb, np.asarray(cfg.box_size), K, T_wc, self._depth, cfg.plane_tol, cfg.plane_tol_z2)
@@ -394,6 +408,27 @@ class DepthBoxEstimator:
         score = inlier * coverage
         return BoxFit(T_world_box=Tc, size=size, score=score, inlier_fraction=inlier, coverage=float(coverage),
                       num_points=int(p.shape[0]), num_faces=len(group))
+
+
+def _trim_strips(xy: np.ndarray, bins: np.ndarray, frac: float = 0.5) -> np.ndarray:
+    """Mask of the points of a planar segment left after cutting thin strips off it (e.g. the band of a
+    crossing plane within the inlier distance): along each axis, bins where the segment is narrower than
+    ``frac`` of its typical width are dropped from the ends."""
+    keep = np.ones(len(xy), bool)
+    for ax in (0, 1):
+        x, y = xy[keep, ax], xy[keep, 1 - ax]
+        b = np.floor((x - x.min()) / bins[ax]).astype(int)
+        nb = b.max() + 1
+        lo = np.full(nb, np.inf)
+        hi = np.full(nb, -np.inf)
+        np.minimum.at(lo, b, y)
+        np.maximum.at(hi, b, y)
+        width = np.where(np.isfinite(lo), hi - lo, 0.0)
+        full = width >= frac * np.percentile(width[width > 0], 75)
+        first, last = np.flatnonzero(full)[[0, -1]]
+        sub = np.flatnonzero(keep)
+        keep[sub[(b < first) | (b > last)]] = False
+    return keep
 
 
 def _box_residuals(p: np.ndarray, R: np.ndarray, t: np.ndarray, h: np.ndarray):
