@@ -14,6 +14,7 @@
    of the same box (its top and front faces) merge; point-to-plane ICP against the box model refines it;
 5. score = ICP inlier fraction x visibility (of the box's camera-facing faces, projected into the depth
    image, the part the image confirms among the parts it can judge: not occluded by something nearer);
+   boxes reaching below the floor (the lowest large horizontal support plane) are dropped;
    detections at or above ``min_score`` are ordered by the target rule (:func:`~lalo.task.perception.order_by_rule`),
    or, with ``track=True``, the one nearest the previous target first (re-estimation as the box moves).
 
@@ -55,7 +56,7 @@ class DepthBoxEstimatorConfig:
     ransac_sample: int = 4000          # points scored per hypothesis
     max_planes: int = 24
     min_face_pixels: int = 30          # smallest face segment (pixels) considered
-    size_tol: float = 0.04             # m; |measured edge - k x box edge| allowed
+    size_tol: float = 0.04             # m; |measured edge - k x box edge| allowed (a whole k-box edge)
     max_tiles: int = 4                 # boxes merged along one edge of a planar segment
     min_fill: float = 0.7              # segment area / its bounding rectangle
     icp_iters: int = 12
@@ -164,10 +165,13 @@ class DepthBoxEstimator:
         proposals = []
         for f in faces:
             proposals += self._proposals(f, pw.reshape(-1, 3))
+        # the floor: the lowest large horizontal support plane; no box reaches below it
+        floors = [f.centre[2] for f in faces if f.support and f.normal @ _UP > 0.95 and f.area > 1.0]
+        floor_z = min(floors) if floors else -np.inf
         fits = []
         for group in _merge(proposals, 0.5 * min(cfg.box_size)):
             fit = self._refine(group, pw.reshape(-1, 3), cam, K, T)
-            if fit is not None:
+            if fit is not None and fit.T_world_box[2, 3] - fit.size[2] / 2 > floor_z - 0.03:
                 fits.append(fit)
         fits = _suppress(fits, 0.5 * min(cfg.box_size))
         self.last_fits = fits
@@ -344,7 +348,7 @@ class DepthBoxEstimator:
                 k2 = int(round(f.lengths[1] / s[a2]))
                 if not (1 <= k1 <= max_k and 1 <= k2 <= max_k):
                     continue
-                err = max(abs(f.lengths[0] - k1 * s[a1]) / k1, abs(f.lengths[1] - k2 * s[a2]) / k2)
+                err = max(abs(f.lengths[0] - k1 * s[a1]), abs(f.lengths[1] - k2 * s[a2]))
                 key = (err > cfg.size_tol, k1 * k2, err)
                 if err <= cfg.size_tol and (best is None or key < best[0]):
                     best = (key, j_n, a1, a2, k1, k2)
@@ -444,17 +448,18 @@ def _box_residuals(p: np.ndarray, R: np.ndarray, t: np.ndarray, h: np.ndarray):
 
 
 def _visibility(T: np.ndarray, size: np.ndarray, K: np.ndarray, T_wc: np.ndarray, depth: np.ndarray,
-                tol0: float, tol_z2: float, n: int = 7) -> float:
+                tol0: float, tol_z2: float, min_seen: float = 0.25, n: int = 7) -> float:
     """Fraction of a box's camera-facing surface the depth image agrees with, among the parts it can judge.
 
     Samples an n x n grid on each camera-facing face and projects it: observed depth within ``tol`` of
     the face (2 x the plane tolerance) = seen; observed depth farther (or no return) = the image sees through where the box would
-    be (evidence against it); nearer = occluded (no evidence). Returns seen / (seen + seen-through)."""
+    be (evidence against it); nearer = occluded (no evidence). Returns seen / (seen + seen-through), or 0
+    when less than ``min_seen`` of the samples in the image are seen (a box hidden behind the floor, say)."""
     H, W = depth.shape
     g = (np.arange(n) + 0.5) / n - 0.5
     a, b = np.meshgrid(g, g)
     cam = T_wc[:3, 3]
-    seen = through = 0
+    seen = through = judged = 0
     for j in range(3):
         k1, k2 = [k for k in range(3) if k != j]
         for sgn in (1.0, -1.0):
@@ -473,7 +478,10 @@ def _visibility(T: np.ndarray, size: np.ndarray, K: np.ndarray, T_wc: np.ndarray
             tol = 2 * (tol0 + tol_z2 * z_box**2)
             seen += int(np.sum(np.abs(z_obs - z_box) < tol))
             through += int(np.sum((z_obs == 0) | (z_obs > z_box + tol)))
-    return seen / (seen + through) if seen + through else 0.0
+            judged += int(inside.sum())
+    if seen < min_seen * judged or seen == 0:  # mostly hidden behind nearer surfaces: no evidence for it
+        return 0.0
+    return seen / (seen + through)
 
 
 def _merge(props: list[dict], radius: float) -> list[list[dict]]:

@@ -137,7 +137,7 @@ class GroundTruthEstimatorConfig:
     latency: float = 0.0               # s; poses are those of `latency` seconds before obs.time
     dropout: float = 0.0               # probability a frame gives no detection at all
     target: str = "nearest"
-    box_size: tuple[float, float, float] = (0.30, 0.40, 0.30)
+    box_size: tuple[float, float, float] = (0.30, 0.40, 0.30)  # = lalo.task.boxes.BOX_SIZE
     canonical: bool = True             # report poses in the canonical frame (as the depth estimator does)
     seed: int = 0
 
@@ -207,3 +207,83 @@ def _rotvec_to_matrix(w: np.ndarray) -> np.ndarray:
     k = w / th
     Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
     return np.eye(3) + math.sin(th) * Kx + (1 - math.cos(th)) * Kx @ Kx
+
+
+class BatchedGroundTruthBoxEstimator:
+    """:class:`GroundTruthBoxEstimator` for ``num_worlds`` x ``num_boxes`` at once, in torch (MuJoCo Warp trials).
+
+    ``update(pos, quat)`` takes the true box positions ``[B, N, 3]`` and quaternions ``[B, N, 4]`` (w, x, y, z;
+    MuJoCo's order) of this control step and returns ``(pos, quat, valid)``: the poses of
+    ``round(latency / dt)`` steps ago with noise, and ``valid [B, N]`` (False while a world's history is
+    shorter than the latency, or the frame dropped out; a dropout takes the whole frame of a world).
+    Tensor ops only: no host sync, no loop over worlds. ``reset(ids)`` restarts the history of some worlds.
+    No target selection or canonical frame here (batched consumers index boxes directly)."""
+
+    def __init__(self, num_worlds: int, num_boxes: int, dt: float,
+                 cfg: GroundTruthEstimatorConfig = GroundTruthEstimatorConfig(), device="cpu"):
+        import torch
+
+        if num_worlds < 1 or num_boxes < 1:
+            raise ValueError(f"need num_worlds, num_boxes >= 1, got {num_worlds}, {num_boxes}")
+        if dt <= 0:
+            raise ValueError(f"dt must be > 0, got {dt}")
+        self.cfg = cfg
+        self.delay = int(round(cfg.latency / dt))
+        self.shape = (num_worlds, num_boxes)
+        L = self.delay + 1
+        self._pos = torch.zeros(L, num_worlds, num_boxes, 3, device=device)
+        self._quat = torch.zeros(L, num_worlds, num_boxes, 4, device=device)
+        self._age = torch.zeros(num_worlds, dtype=torch.long, device=device)  # frames stored since reset
+        self._step = 0
+        self._gen = torch.Generator(device=device)
+        self._gen.manual_seed(cfg.seed)
+
+    def reset(self, env_ids=None) -> None:
+        if env_ids is None:
+            self._age.zero_()
+        else:
+            self._age[env_ids] = 0
+
+    def update(self, pos, quat):
+        import torch
+
+        B, N = self.shape
+        if tuple(pos.shape) != (B, N, 3) or tuple(quat.shape) != (B, N, 4):
+            raise ValueError(f"expected pos [{B}, {N}, 3] and quat [{B}, {N}, 4], got {tuple(pos.shape)}, "
+                             f"{tuple(quat.shape)}")
+        L = self.delay + 1
+        w = self._step % L
+        self._pos[w] = pos
+        self._quat[w] = quat
+        self._step += 1
+        self._age += 1
+        r = (self._step - 1 - self.delay) % L
+        out_pos = self._pos[r].clone()
+        out_quat = self._quat[r].clone()
+        dev = pos.device
+        if self.cfg.translation_std > 0:
+            out_pos += torch.randn(B, N, 3, generator=self._gen, device=dev) * self.cfg.translation_std
+        if self.cfg.rotation_std_deg > 0:
+            rv = torch.randn(B, N, 3, generator=self._gen, device=dev) * math.radians(self.cfg.rotation_std_deg)
+            out_quat = _quat_mul(out_quat, _quat_from_rotvec(rv))
+        drop = torch.rand(B, generator=self._gen, device=dev) < self.cfg.dropout
+        valid = ((self._age > self.delay) & ~drop)[:, None].expand(B, N)
+        return out_pos, out_quat, valid
+
+
+def _quat_from_rotvec(rv):
+    import torch
+
+    th = torch.linalg.norm(rv, dim=-1, keepdim=True)
+    half = 0.5 * th
+    k = torch.where(th > 1e-9, torch.sin(half) / th.clamp_min(1e-9), 0.5 * torch.ones_like(th))
+    return torch.cat([torch.cos(half), rv * k], -1)
+
+
+def _quat_mul(a, b):
+    import torch
+
+    aw, ax, ay, az = a.unbind(-1)
+    bw, bx, by, bz = b.unbind(-1)
+    return torch.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                        aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], -1)
