@@ -69,7 +69,7 @@ def _match(dets, truth):
     """For each true box, the error (m, deg) of the nearest detection."""
     out = []
     for T in truth:
-        errs = [box_pose_error(d.T_world_box, T, BOX_SIZE) for d in dets]
+        errs = [box_pose_error(d.T_world_box, T, BOX_SIZE, size_est=d.size) for d in dets]
         out.append(min(errs, key=lambda e: e[0]) if errs else (np.inf, np.inf))
     return out
 
@@ -236,7 +236,8 @@ def test_canonical_pose_is_z_up_x_away_from_the_viewer():
     Tc, size = canonical_box_pose(T, (0.3, 0.4, 0.3), view_from=np.zeros(3))
     assert Tc[:3, 2] @ [0, 0, 1] == pytest.approx(1.0) and Tc[:3, 0] @ [1, 0, 0] == pytest.approx(1.0)
     assert size == pytest.approx((0.3, 0.3, 0.4))      # the 0.4 edge is now vertical
-    assert box_pose_error(Tc, T, (0.3, 0.4, 0.3)) == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert box_pose_error(Tc, T, (0.3, 0.4, 0.3), size_est=size) == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert box_pose_error(Tc, T, (0.3, 0.4, 0.3))[1] == pytest.approx(90.0)   # as if the 0.4 edge were x
 
 
 def test_order_by_rule_on_synthetic_detections():

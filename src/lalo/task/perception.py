@@ -118,12 +118,19 @@ def order_by_rule(dets: list[BoxDetection], rule: str, T_world_camera: np.ndarra
     return [dets[i] for i in sorted(range(len(dets)), key=lambda i: key[i])]
 
 
-def box_pose_error(T_est: np.ndarray, T_true: np.ndarray, size) -> tuple[float, float]:
-    """(translation error m, rotation error deg) of a box pose, the rotation modulo the box's symmetries."""
-    from lalo.task.boxes import box_symmetries
+def box_pose_error(T_est: np.ndarray, T_true: np.ndarray, size, size_est=None) -> tuple[float, float]:
+    """(translation error m, rotation error deg) of a box pose; the rotation error is the smallest over the
+    relabellings of the true box's axes that give the estimate's edge lengths ``size_est`` (default ``size``:
+    the box's symmetries), so two frames of the same physical box have error 0."""
+    from lalo.task.boxes import _CUBE_GROUP
 
+    s = np.asarray(size, dtype=float)
+    se = s if size_est is None else np.asarray(size_est, dtype=float)
+    Ps = np.array([P for P in _CUBE_GROUP if np.allclose(np.abs(P.T) @ s, se, atol=1e-3)])
+    if len(Ps) == 0:
+        raise ValueError(f"estimated size {tuple(se)} is no relabelling of the true size {tuple(s)}")
     dt = float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]))
-    Rs = T_true[:3, :3] @ box_symmetries(size)                      # [k, 3, 3] equivalent true rotations
+    Rs = T_true[:3, :3] @ Ps                                        # [k, 3, 3] equivalent true rotations
     cos = (np.einsum("kij,ij->k", Rs, T_est[:3, :3]) - 1.0) / 2.0   # trace(Rs^T R_est)
     return dt, float(np.degrees(np.arccos(np.clip(cos.max(), -1.0, 1.0))))
 

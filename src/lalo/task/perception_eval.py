@@ -142,7 +142,7 @@ def evaluate(scenes=("rack", "pallet"), distances=(1.0, 1.5, 2.0, 2.5), yaws_deg
                                 cell.false_pos += 1
                                 continue
                             used.add(vis[j])
-                            te, re = box_pose_error(det.T_world_box, poses[vis[j]], box.size)
+                            te, re = box_pose_error(det.T_world_box, poses[vis[j]], box.size, size_est=det.size)
                             cell.t_err.append(te)
                             cell.r_err.append(re)
                         cell.matched += len(used)
