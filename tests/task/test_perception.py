@@ -179,6 +179,12 @@ def test_tracking_keeps_the_target_while_the_robot_moves(rack_scene):
     assert np.linalg.norm(DepthBoxEstimator().estimate(obs)[0].T_world_box[:3, 3] - obs.ground_truth[0][:3, 3]) < 0.05
     tracked = est.estimate(obs)[0].T_world_box[:3, 3]        # ... but the tracker keeps the middle one
     assert np.linalg.norm(tracked - first) < 0.03
+    moved = box_poses(rack_scene.model, rack_scene.data)       # the middle box slides 8 cm and turns 10 deg
+    moved[1] = moved[1] @ pose_from_xyz_yaw(0.0, 0.08, 0.0, math.radians(10))
+    rack_scene.reset(robot_x=SUPPORT_X - 1.6, robot_y=-0.45, poses=moved)
+    obs = rack_scene.observe()
+    te, re = box_pose_error(est.estimate(obs)[0].T_world_box, obs.ground_truth[1], BOX_SIZE)
+    assert te < 0.02 and re < 5.0                              # re-estimated where it went
     est.reset()
     assert np.linalg.norm(est.estimate(obs)[0].T_world_box[:3, 3] - obs.ground_truth[0][:3, 3]) < 0.05
     rack_scene.reset()

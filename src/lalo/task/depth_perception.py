@@ -96,14 +96,10 @@ class BoxFit:
     T_world_box: np.ndarray
     size: tuple[float, float, float]
     score: float
-    inlier_fraction: float
-    coverage: float
+    inlier_fraction: float   # of its points within 2 x the plane tolerance of the fitted box's surface
+    visibility: float        # of its camera-facing surface, the part the depth image confirms (see _visibility)
     num_points: int
     num_faces: int
-
-
-def _rotation_to_matrix(w: np.ndarray) -> np.ndarray:
-    return Rotation.from_rotvec(w).as_matrix()
 
 
 class DepthBoxEstimator:
@@ -221,7 +217,8 @@ class DepthBoxEstimator:
             cand = np.flatnonzero(free)
             if cand.size < cfg.min_face_pixels:
                 break
-            sample = cand if cand.size <= cfg.ransac_sample else self._rng.choice(cand, cfg.ransac_sample, replace=False)
+            sample = cand if cand.size <= cfg.ransac_sample else self._rng.choice(cand, cfg.ransac_sample,
+                                                                                  replace=False)
             hyp = self._rng.choice(cand, min(cfg.ransac_hypotheses, cand.size), replace=False)
             hn, hp = N[hyp], P[hyp]
             dist = np.abs(P[sample] @ hn.T - np.einsum("hi,hi->h", hp, hn))        # [s, h]
@@ -378,40 +375,55 @@ class DepthBoxEstimator:
         return out
 
     def _refine(self, group: list[dict], P: np.ndarray, cam: np.ndarray, K: np.ndarray, T_wc: np.ndarray):
+        """Point-to-plane ICP of the group's points against the box model, from each face's proposal; the
+        start that ends with the most inliers (then the smallest residual) wins."""
         cfg = self.cfg
         h = np.asarray(cfg.box_size) / 2
-        main = max(group, key=lambda g: g["weight"])
-        R = main["R"].copy()
-        w = np.array([g["weight"] for g in group])
-        t = (np.stack([g["centre"] for g in group]) * w[:, None]).sum(0) / w.sum()
         idx = np.unique(np.concatenate([g["idx"] for g in group]))
         p = P[idx]
         if p.shape[0] < cfg.min_face_pixels:
             return None
         huber = cfg.plane_tol + cfg.plane_tol_z2 * np.sum((p - cam) ** 2, 1)  # per point, grows with range
-        for _ in range(cfg.icp_iters):
-            r, nw, sw = _box_residuals(p, R, t, h)
-            keep = np.abs(r) < 0.05
-            if keep.sum() < 6:
-                return None
-            wt = np.where(np.abs(r) < huber, 1.0, huber / np.maximum(np.abs(r), 1e-9))[keep]  # Huber
-            J = np.concatenate([-nw[keep], np.cross(nw[keep], sw[keep] - t)], 1)  # d r / d (t, w)
-            A = J.T @ (J * wt[:, None]) + 1e-6 * np.eye(6)
-            b = -J.T @ (wt * r[keep])
-            dx = np.linalg.solve(A, b)
-            t = t + dx[:3]
-            R = _rotation_to_matrix(dx[3:]) @ R
-            if np.linalg.norm(dx) < 1e-6:
-                break
-        r, _, _ = _box_residuals(p, R, t, h)
-        inlier = float(np.mean(np.abs(r) < 2 * huber))
+        w = np.array([g["weight"] for g in group])
+        t_mean = (np.stack([g["centre"] for g in group]) * w[:, None]).sum(0) / w.sum()
+        best = None
+        for g in sorted(group, key=lambda g: -g["weight"])[:3]:
+            res = _icp(p, g["R"].copy(), t_mean if len(group) > 1 else g["centre"].copy(), h, huber, cfg.icp_iters)
+            if res is None:
+                continue
+            R, t = res
+            r = np.abs(_box_residuals(p, R, t, h)[0])
+            key = (round(float(np.mean(r < 2 * huber)), 2), -float(np.mean(np.minimum(r, 0.05))))
+            if best is None or key > best[0]:
+                best = (key, R, t)
+        if best is None:
+            return None
+        (inlier, _), R, t = best
         Tb = np.eye(4)
         Tb[:3, :3], Tb[:3, 3] = R, t
-        coverage = _visibility(Tb, np.asarray(cfg.box_size), K, T_wc, self._depth, cfg.plane_tol, cfg.plane_tol_z2)
+        vis = _visibility(Tb, np.asarray(cfg.box_size), K, T_wc, self._depth, cfg.plane_tol, cfg.plane_tol_z2)
         Tc, size = canonical_box_pose(Tb, cfg.box_size, view_from=cam)
-        score = inlier * coverage
-        return BoxFit(T_world_box=Tc, size=size, score=score, inlier_fraction=inlier, coverage=float(coverage),
+        return BoxFit(T_world_box=Tc, size=size, score=inlier * vis, inlier_fraction=inlier, visibility=float(vis),
                       num_points=int(p.shape[0]), num_faces=len(group))
+
+
+def _icp(p: np.ndarray, R: np.ndarray, t: np.ndarray, h: np.ndarray, huber: np.ndarray, iters: int):
+    """Gauss-Newton on (t, rotation) of the point-to-box-surface residuals, Huber-weighted; None if it loses
+    the points (fewer than 6 within 5 cm)."""
+    for _ in range(iters):
+        r, nw, sw = _box_residuals(p, R, t, h)
+        keep = np.abs(r) < 0.05
+        if keep.sum() < 6:
+            return None
+        wt = np.where(np.abs(r) < huber, 1.0, huber / np.maximum(np.abs(r), 1e-9))[keep]
+        J = np.concatenate([-nw[keep], np.cross(nw[keep], sw[keep] - t)], 1)  # d r / d (t, w)
+        A = J.T @ (J * wt[:, None]) + 1e-6 * np.eye(6)
+        dx = np.linalg.solve(A, -J.T @ (wt * r[keep]))
+        t = t + dx[:3]
+        R = Rotation.from_rotvec(dx[3:]).as_matrix() @ R
+        if np.linalg.norm(dx) < 1e-6:
+            break
+    return R, t
 
 
 def _trim_strips(xy: np.ndarray, bins: np.ndarray, frac: float = 0.5) -> np.ndarray:
@@ -451,9 +463,9 @@ def _visibility(T: np.ndarray, size: np.ndarray, K: np.ndarray, T_wc: np.ndarray
                 tol0: float, tol_z2: float, min_seen: float = 0.25, n: int = 7) -> float:
     """Fraction of a box's camera-facing surface the depth image agrees with, among the parts it can judge.
 
-    Samples an n x n grid on each camera-facing face and projects it: observed depth within ``tol`` of
-    the face (2 x the plane tolerance) = seen; observed depth farther (or no return) = the image sees through where the box would
-    be (evidence against it); nearer = occluded (no evidence). Returns seen / (seen + seen-through), or 0
+    Samples an n x n grid on each camera-facing face and projects it: observed depth within 2 x the plane
+    tolerance of the face = seen; observed depth farther (or no return) = the image sees through where the
+    box would be (evidence against it); nearer = occluded (no evidence). Returns seen / (seen + seen-through), or 0
     when less than ``min_seen`` of the samples in the image are seen (a box hidden behind the floor, say)."""
     H, W = depth.shape
     g = (np.arange(n) + 0.5) / n - 0.5

@@ -179,14 +179,14 @@ def markdown(cells: list[Cell], command: str, width: int, height: int) -> str:
     r = np.concatenate([np.array(c.r_err) for c in cells]) if cells else np.zeros(0)
     vis = sum(c.visible for c in cells)
     det = sum(c.matched for c in cells)
+    tm = f"{t.mean():.1f} mm (p95 {np.percentile(t, 95):.1f})" if len(t) else "-"
+    rm = f"{r.mean():.2f} deg (p95 {np.percentile(r, 95):.2f})" if len(r) else "-"
     lines = [f"Command: `{command}`  ",
              f"Date: {datetime.date.today().isoformat()}, {platform.processor() or platform.machine()} CPU, "
              f"mujoco {mujoco.__version__}, head camera {width} x {height}, fovy 58 deg.", "",
              HEADER, *[_row(c) for c in cells], "",
-             f"Overall: detection rate {det / max(vis, 1):.3f} ({det}/{vis}), translation error mean "
-             f"{t.mean() if len(t) else float('nan'):.1f} mm (p95 {np.percentile(t, 95) if len(t) else float('nan'):.1f}), "
-             f"rotation error mean {r.mean() if len(r) else float('nan'):.2f} deg "
-             f"(p95 {np.percentile(r, 95) if len(r) else float('nan'):.2f})."]
+             f"Overall: detection rate {det / max(vis, 1):.3f} ({det}/{vis}), translation error mean {tm}, "
+             f"rotation error mean {rm}."]
     return "\n".join(lines) + "\n"
 
 
