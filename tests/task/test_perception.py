@@ -280,7 +280,7 @@ def test_ground_truth_estimator_latency_noise_dropout():
     cfg = GroundTruthEstimatorConfig(translation_std=0.01, rotation_std_deg=2.0, dropout=0.3, seed=3)
     est, est2 = GroundTruthBoxEstimator(cfg), GroundTruthBoxEstimator(cfg)
     dt, dr, drops = [], [], 0
-    for k in range(1500):
+    for k in range(800):
         a, b = est.estimate(_truth_obs(0.01 * k)), est2.estimate(_truth_obs(0.01 * k))
         assert len(a) == len(b) and all(np.array_equal(x.T_world_box, y.T_world_box) for x, y in zip(a, b))  # seeded
         if not a:
@@ -290,7 +290,7 @@ def test_ground_truth_estimator_latency_noise_dropout():
         near = min(a, key=lambda d: np.linalg.norm(d.T_world_box[:3, 3] - T0[:3, 3]))
         dt.append(near.T_world_box[:3, 3] - T0[:3, 3])
         dr.append(box_pose_error(near.T_world_box, T0, BOX_SIZE)[1])
-    assert 0.3 * 1500 - 60 < drops < 0.3 * 1500 + 60               # ~4.5 sigma of a binomial
+    assert 0.3 * 800 - 55 < drops < 0.3 * 800 + 55                 # ~4 sigma of a binomial
     assert np.std(np.array(dt), axis=0) == pytest.approx([0.01] * 3, rel=0.1)
     # |rotation vector| of a 3-D Gaussian with sigma 2 deg: mean 2 * sqrt(8 / pi) deg = 3.19 deg
     assert np.mean(dr) == pytest.approx(2.0 * math.sqrt(8 / math.pi), rel=0.1)

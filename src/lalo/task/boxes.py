@@ -258,18 +258,15 @@ def canonical_box_pose(T: np.ndarray, size: Sequence[float], view_from: np.ndarr
 
     Returns the relabelled pose and the edge lengths along its new axes."""
     s = np.asarray(size, dtype=float)
-    R = T[:3, :3]
-    up = np.array([0.0, 0.0, 1.0])
     away = np.zeros(3) if view_from is None else T[:3, 3] - np.asarray(view_from, dtype=float)
     away[2] = 0.0
-    best, best_key = None, None
-    for P in _CUBE_GROUP:
-        Rn = R @ P
-        sn = np.abs(P.T) @ s
-        key = (round(float(Rn[:, 2] @ up), 2), bool(np.allclose(sn, s, atol=tol)), float(Rn[:, 0] @ away),
-               float(Rn[:, 1] @ np.array([-away[1], away[0], 0.0])))
-        if best_key is None or key > best_key:
-            best, best_key = (Rn, sn), key
+    Rn = T[:3, :3] @ _CUBE_GROUP                                   # [24, 3, 3] all relabellings
+    sn = np.abs(np.transpose(_CUBE_GROUP, (0, 2, 1))) @ s          # [24, 3] edge lengths along the new axes
+    up = np.round(Rn[:, 2, 2], 2)
+    keeps_order = np.all(np.abs(sn - s) < tol, axis=1)
+    ahead = Rn[:, :, 0] @ away
+    left = Rn[:, :, 1] @ np.array([-away[1], away[0], 0.0])
+    i = np.lexsort((left, ahead, keeps_order, up))[-1]             # last key is the primary one
     out = T.copy()
-    out[:3, :3] = best[0]
-    return out, tuple(float(v) for v in best[1])
+    out[:3, :3] = Rn[i]
+    return out, tuple(float(v) for v in sn[i])

@@ -126,7 +126,7 @@ def box_pose_error(T_est: np.ndarray, T_true: np.ndarray, size, size_est=None) -
 
     s = np.asarray(size, dtype=float)
     se = s if size_est is None else np.asarray(size_est, dtype=float)
-    Ps = np.array([P for P in _CUBE_GROUP if np.allclose(np.abs(P.T) @ s, se, atol=1e-3)])
+    Ps = _CUBE_GROUP[np.all(np.abs(np.abs(np.transpose(_CUBE_GROUP, (0, 2, 1))) @ s - se) < 1e-3, axis=1)]
     if len(Ps) == 0:
         raise ValueError(f"estimated size {tuple(se)} is no relabelling of the true size {tuple(s)}")
     dt = float(np.linalg.norm(T_est[:3, 3] - T_true[:3, 3]))
