@@ -326,3 +326,15 @@ def test_batched_ground_truth_estimator():
     assert 0 < (2 * torch.acos(q[..., 0].clamp(max=1))).rad2deg().mean().item() < 10
     with pytest.raises(ValueError, match="expected pos"):
         noisy.update(torch.zeros(B, 3), quat)
+
+
+def test_perception_eval_measures_a_small_grid(gl):
+    from lalo.task.perception_eval import evaluate, markdown
+
+    cells = evaluate(scenes=("rack",), distances=(1.5,), yaws_deg=(20.0,), noises=(0.0,), trials=1,
+                     width=CAM.width, height=CAM.height)
+    (c,) = cells
+    assert c.visible == 3 and c.matched == 3 and c.false_pos == 0 and c.target_ok == 1
+    assert max(c.t_err) < 0.02 and max(c.r_err) < 5.0
+    md = markdown(cells, "python -m lalo.task.perception_eval", CAM.width, CAM.height)
+    assert "| rack | 1.5 | 20 | 0 | 1 | 3 | 1.00 | 0.00 |" in md and "detection rate 1.000 (3/3)" in md

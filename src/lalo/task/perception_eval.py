@@ -190,6 +190,45 @@ def markdown(cells: list[Cell], command: str, width: int, height: int) -> str:
     return "\n".join(lines) + "\n"
 
 
+def picture(path: str | Path, scene: str = "pallet", distance: float = 1.5, width: int = 320, height: int = 240,
+            target: str = "topmost") -> Path:
+    """PNG of one frame: RGB with the detections' wireframes (target red, others blue; the paper's Fig. of
+    multi-box detection) next to the depth image."""
+    from PIL import Image, ImageDraw
+
+    box = BoxConfig()
+    cam_cfg = HeadCameraConfig(width=width, height=height)
+    model, _, ref = _scene(scene, box, cam_cfg)
+    data = mujoco.MjData(model)
+    mujoco.mj_resetDataKeyframe(model, data, model.key("default").id)
+    data.qpos[0] = ref[0] - distance - 0.10
+    mujoco.mj_forward(model, data)
+    with HeadCamera(model, cam_cfg) as cam:
+        obs = cam.observe(data)
+    dets = DepthBoxEstimator(DepthBoxEstimatorConfig(target=target)).estimate(obs)
+    rgb = Image.fromarray(obs.rgb).resize((2 * width, 2 * height), Image.BILINEAR)
+    draw = ImageDraw.Draw(rgb)
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)]) / 2
+    edges = [(i, j) for i in range(8) for j in range(i + 1, 8) if bin(i ^ j).count("1") == 1]
+    Tc = obs.T_world_camera
+    for k, det in reversed(list(enumerate(dets))):
+        pts = (corners * np.asarray(det.size)) @ det.T_world_box[:3, :3].T + det.T_world_box[:3, 3]
+        pc = (pts - Tc[:3, 3]) @ Tc[:3, :3]
+        uv = 2 * ((pc[:, :2] / pc[:, 2:]) * np.diag(obs.intrinsics)[:2] + obs.intrinsics[:2, 2]) + 0.5
+        for i, j in edges:
+            draw.line([tuple(uv[i]), tuple(uv[j])], fill=(230, 30, 30) if k == 0 else (40, 90, 255), width=2)
+    d = obs.depth
+    dimg = np.where(d > 0, 255 * (1 - np.clip(d / 4.0, 0, 1)), 0).astype(np.uint8)
+    depth = Image.fromarray(dimg).convert("RGB").resize((2 * width, 2 * height), Image.NEAREST)
+    out = Image.new("RGB", (4 * width, 2 * height))
+    out.paste(rgb, (0, 0))
+    out.paste(depth, (2 * width, 0))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out.save(path)
+    return path
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m lalo.task.perception_eval", description=__doc__.split("\n")[0])
     ap.add_argument("--out", default=None, help="write the Markdown table here")
@@ -198,7 +237,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="one distance, one yaw, no noise (a smoke run)")
+    ap.add_argument("--picture", default=None, help="also save a PNG of one pallet frame with its detections")
     args = ap.parse_args(argv)
+    if args.picture:
+        print(f"wrote {picture(args.picture, width=args.width, height=args.height)}")
     kw = dict(distances=(1.5,), yaws_deg=(0.0,), noises=(0.0,)) if args.quick else {}
     print(HEADER)
     cells = evaluate(trials=args.trials, width=args.width, height=args.height, seed=args.seed, **kw)
