@@ -96,6 +96,8 @@ def test_layout_helpers_refuse_what_does_not_fit():
         pallet_stack(PalletConfig(), rows=3, cols=2)
     with pytest.raises(ValueError, match="4x4"):
         build_box_scene([np.eye(3)])
+    with pytest.raises(ValueError, match="'rack' is already in scene 'warehouse'"):
+        build_box_scene([], racks=[RackConfig()], base_scene="warehouse")
     stack = pallet_stack(PalletConfig(pos=(0.0, 0.0)), rows=2, cols=2, layers=2)
     assert len(stack) == 8
     c = np.array([T[:3, 3] for T in stack])

@@ -172,6 +172,12 @@ def build_box_scene(box_poses: Sequence, *, box: BoxConfig = BoxConfig(), racks:
     for k in list(spec.keys):
         spec.delete(k)
     world = spec.worldbody
+    taken = {b.name for b in spec.bodies}
+    for name in [x.name for x in (*racks, *pallets)] + [f"box_{i}" for i in range(len(poses))]:
+        if name in taken:
+            raise ValueError(f"body name {name!r} is already in scene {base_scene!r} (or used twice); "
+                             "give the rack/pallet another name=")
+        taken.add(name)
     for r in racks:
         body = world.add_body(name=r.name, pos=[*r.pos, 0.0], quat=_quat(pose_from_xyz_yaw(0, 0, 0, r.yaw)[:3, :3]))
         body.add_geom(name=f"{r.name}_shelf", type=mujoco.mjtGeom.mjGEOM_BOX,

@@ -3,20 +3,24 @@
 :class:`DepthBoxEstimator` (a :class:`~lalo.task.perception.BoxPoseEstimator`):
 
 1. back-project the depth image to world points (``obs.T_world_camera``, ``obs.intrinsics``) and estimate
-   per-pixel normals from the organized cloud (smoothed, invalid across depth jumps);
+   per-pixel normals from the organized cloud (smoothed; none across depth edges, found by the second
+   difference of 1/z, which is affine in the pixel coordinates on a plane);
 2. extract planes by normal-guided RANSAC (hypothesis = a pixel's point and normal, inliers = near the
-   plane with an agreeing normal, least-squares refit), split each into image-connected segments;
+   plane, the distance growing as depth^2, with an agreeing normal; least-squares refit); each
+   image-connected segment gets its own plane and is region-grown on it, then over its edge pixels;
 3. test every segment against the faces of the known box: its bounding rectangle (rotating calipers;
-   vertical faces keep one edge vertical) must be a ``k1 x k2`` tiling of a box face (identical boxes
-   touching on a pallet merge into one planar segment) and fill that rectangle. Horizontal planes that
-   fail - the floor, the rack shelf, the pallet top - are the support planes and are dropped;
+   vertical faces keep one edge vertical; thin strips of crossing planes trimmed off) must be a
+   ``k1 x k2`` tiling of a box face (identical boxes touching on a pallet merge into one planar segment)
+   and fill that rectangle. Horizontal planes that fail - the floor, the rack shelf, the pallet top -
+   are the support planes and are dropped;
 4. each face tile proposes a box (centre = tile centre - normal x half the box edge along it); proposals
    of the same box (its top and front faces) merge; point-to-plane ICP against the box model refines it;
 5. score = ICP inlier fraction x visibility (of the box's camera-facing faces, projected into the depth
    image, the part the image confirms among the parts it can judge: not occluded by something nearer);
    boxes reaching below the floor (the lowest large horizontal support plane) are dropped;
-   detections at or above ``min_score`` are ordered by the target rule (:func:`~lalo.task.perception.order_by_rule`),
-   or, with ``track=True``, the one nearest the previous target first (re-estimation as the box moves).
+   detections at or above ``min_score`` are ordered by the target rule
+   (:func:`~lalo.task.perception.order_by_rule`), or, with ``track=True``, the one nearest the previous
+   target first (re-estimation as the box moves).
 
 Poses are returned in the canonical frame of :func:`~lalo.task.boxes.canonical_box_pose` (z up, x away
 from the camera, the nominal edge order kept when the box allows it).
@@ -208,6 +212,7 @@ class DepthBoxEstimator:
         H, W = shape
         cos_n = math.cos(math.radians(cfg.normal_tol_deg))
         tol = cfg.plane_tol + cfg.plane_tol_z2 * Z**2          # per pixel
+        PT, NT = np.ascontiguousarray(P.T), np.ascontiguousarray(N.T)  # [3, n] for _dot
         free = nvalid.copy()   # RANSAC candidates: pixels with a normal, not yet spent on a plane
         claimed = ~valid       # pixels of a face (or without depth)
         faces: list[_Face] = []
@@ -228,7 +233,7 @@ class DepthBoxEstimator:
             if counts[best] * cand.size / sample.size < cfg.min_face_pixels:
                 break
             n, p0 = hn[best], hp[best]
-            inl = free & (np.abs(P @ n - p0 @ n) < tol) & (N @ n > cos_n)
+            inl = free & (np.abs(_dot(n, PT) - p0 @ n) < tol) & (_dot(n, NT) > cos_n)
             free &= ~inl
             for _refit in range(2):  # least-squares refit on the inliers
                 if inl.sum() < 3:
@@ -238,7 +243,7 @@ class DepthBoxEstimator:
                 n_new = np.linalg.eigh((q - c).T @ (q - c))[1][:, 0]  # smallest-variance direction
                 n = n_new if n_new @ n > 0 else -n_new
                 p0 = c
-                inl = (free | inl) & (np.abs(P @ n - p0 @ n) < tol) & (N @ n > cos_n)
+                inl = (free | inl) & (np.abs(_dot(n, PT) - p0 @ n) < tol) & (_dot(n, NT) > cos_n)
             if n @ (cam - p0) < 0:
                 n = -n
             free &= ~inl
@@ -261,15 +266,22 @@ class DepthBoxEstimator:
                 c = q.mean(0)
                 n_c = np.linalg.eigh((q - c).T @ (q - c))[1][:, 0]
                 n_c = n_c if n_c @ (cam - c) > 0 else -n_c
-                d_c = np.abs(P @ n_c - c @ n_c)
-                region = avail & (d_c < tol) & (N @ n_c > cos_n)
-                rl, _ = ndimage.label(region.reshape(H, W), structure=struct)
+                d_c = np.abs(_dot(n_c, PT) - c @ n_c)
+                region = avail & (d_c < tol) & (_dot(n_c, NT) > cos_n)
+                rl, nl = ndimage.label(region.reshape(H, W), structure=struct)
                 rl = rl.ravel()
-                hit = np.unique(rl[seg & region])
-                region = np.isin(rl, hit[hit > 0]) | seg
+                lut = np.zeros(nl + 1, bool)
+                lut[rl[seg & region]] = True
+                lut[0] = False
+                region = lut[rl] | seg
                 # ... plus the edge pixels (no normal within the smoothing window) next to it on the plane
-                on_plane = ((d_c < 0.5 * tol) & (~nvalid | (N @ n_c > cos_n)) & ~claimed).reshape(H, W)
-                grown = (ndimage.binary_dilation(region.reshape(H, W), struct, iterations=grow_px) & on_plane).ravel()
+                rows, cols = np.divmod(np.flatnonzero(region), W)
+                r0, r1 = max(rows.min() - grow_px, 0), min(rows.max() + grow_px + 1, H)
+                c0, c1 = max(cols.min() - grow_px, 0), min(cols.max() + grow_px + 1, W)
+                win = np.zeros((H, W), bool)
+                win[r0:r1, c0:c1] = ndimage.binary_dilation(region.reshape(H, W)[r0:r1, c0:c1], struct,
+                                                            iterations=grow_px)
+                grown = win.ravel() & (d_c < 0.5 * tol) & (~nvalid | (_dot(n_c, NT) > cos_n)) & ~claimed
                 idx = np.flatnonzero(grown | region)
                 claimed[idx] = True
                 free[idx] = False
@@ -426,6 +438,11 @@ def _icp(p: np.ndarray, R: np.ndarray, t: np.ndarray, h: np.ndarray, huber: np.n
     return R, t
 
 
+def _dot(v: np.ndarray, AT: np.ndarray) -> np.ndarray:
+    """v . a for every column a of AT [3, n] (einsum: no BLAS threads, fastest on a busy CPU)."""
+    return np.einsum("i,ij->j", v, AT)
+
+
 def _trim_strips(xy: np.ndarray, bins: np.ndarray, frac: float = 0.5) -> np.ndarray:
     """Mask of the points of a planar segment left after cutting thin strips off it (e.g. the band of a
     crossing plane within the inlier distance): along each axis, bins where the segment is narrower than
@@ -440,6 +457,8 @@ def _trim_strips(xy: np.ndarray, bins: np.ndarray, frac: float = 0.5) -> np.ndar
         np.minimum.at(lo, b, y)
         np.maximum.at(hi, b, y)
         width = np.where(np.isfinite(lo), hi - lo, 0.0)
+        if not (width > 0).any():  # a line of points: no face
+            return np.zeros(len(xy), bool)
         full = width >= frac * np.percentile(width[width > 0], 75)
         first, last = np.flatnonzero(full)[[0, -1]]
         sub = np.flatnonzero(keep)

@@ -237,11 +237,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=240)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="one distance, one yaw, no noise (a smoke run)")
+    ap.add_argument("--distances", type=float, nargs="+", default=None, help="camera distances (m)")
+    ap.add_argument("--yaws", type=float, nargs="+", default=None, help="view yaws (deg)")
+    ap.add_argument("--noises", type=float, nargs="+", default=None, help="depth noise std at 1 m (m)")
     ap.add_argument("--picture", default=None, help="also save a PNG of one pallet frame with its detections")
     args = ap.parse_args(argv)
     if args.picture:
         print(f"wrote {picture(args.picture, width=args.width, height=args.height)}")
     kw = dict(distances=(1.5,), yaws_deg=(0.0,), noises=(0.0,)) if args.quick else {}
+    for key, val in (("distances", args.distances), ("yaws_deg", args.yaws), ("noises", args.noises)):
+        if val:
+            kw[key] = tuple(val)
     print(HEADER)
     cells = evaluate(trials=args.trials, width=args.width, height=args.height, seed=args.seed, **kw)
     md = markdown(cells, "python -m lalo.task.perception_eval " + " ".join(argv if argv is not None else sys.argv[1:]),
