@@ -60,6 +60,7 @@ class DepthBoxEstimatorConfig:
     ransac_sample: int = 4000          # points scored per hypothesis
     max_planes: int = 24
     min_face_pixels: int = 30          # smallest face segment (pixels) considered
+    reference_width: int = 320         # the pixel sizes above are for this image width; they scale with it
     size_tol: float = 0.04             # m; |measured edge - k x box edge| allowed (a whole k-box edge)
     max_tiles: int = 4                 # boxes merged along one edge of a planar segment
     min_fill: float = 0.7              # segment area / its bounding rectangle
@@ -138,8 +139,11 @@ class DepthBoxEstimator:
     def fit(self, obs: CameraObservation) -> list[BoxFit]:
         """All box fits of one frame (unordered, unthresholded)."""
         validate_observation(obs, need_depth=True)
-        cfg = self.cfg
         depth = np.asarray(obs.depth, dtype=np.float64)
+        k = max(1, round(depth.shape[1] / self.cfg.reference_width))
+        self._c = cfg = dataclasses.replace(self.cfg, normal_window=2 * (self.cfg.normal_window // 2 * k) + 1,
+                                            normal_step=self.cfg.normal_step * k,
+                                            min_face_pixels=self.cfg.min_face_pixels * k * k)
         self._depth = np.where((depth >= cfg.min_range) & (depth <= cfg.max_range), depth, 0.0)
         H, W = depth.shape
         K = np.asarray(obs.intrinsics, dtype=np.float64)
@@ -178,7 +182,7 @@ class DepthBoxEstimator:
         return fits
 
     def _normals(self, pw: np.ndarray, depth: np.ndarray, valid: np.ndarray, cam: np.ndarray):
-        w = self.cfg.normal_window
+        w = self._c.normal_window
         vf = valid.astype(np.float64)
         cnt = ndimage.uniform_filter(vf, w, mode="constant")
         sm = np.stack([ndimage.uniform_filter(pw[..., i] * vf, w, mode="constant") for i in range(3)], -1)
@@ -187,11 +191,11 @@ class DepthBoxEstimator:
         inv = np.where(valid, 1.0 / np.maximum(depth, 1e-9), 0.0)
         inv = ndimage.uniform_filter(inv, w, mode="constant") / np.maximum(cnt, 1e-9)
         smooth = valid & (cnt > 0.99)
-        r = self.cfg.normal_step
+        r = self._c.normal_step
         for axis in (0, 1):
             a, b = np.roll(inv, r, axis), np.roll(inv, -r, axis)
             va, vb = np.roll(valid, r, axis), np.roll(valid, -r, axis)
-            smooth &= va & vb & (np.abs(a - 2 * inv + b) < self.cfg.jump_rel * inv)
+            smooth &= va & vb & (np.abs(a - 2 * inv + b) < self._c.jump_rel * inv)
         dx = np.zeros_like(sm)
         dy = np.zeros_like(sm)
         dx[:, r:-r] = sm[:, 2 * r:] - sm[:, :-2 * r]
@@ -208,7 +212,7 @@ class DepthBoxEstimator:
         return n, ok
 
     def _planes(self, P, N, nvalid, valid, pix_area, cam, shape, Z) -> list[_Face]:
-        cfg = self.cfg
+        cfg = self._c
         H, W = shape
         cos_n = math.cos(math.radians(cfg.normal_tol_deg))
         tol = cfg.plane_tol + cfg.plane_tol_z2 * Z**2          # per pixel
@@ -297,8 +301,8 @@ class DepthBoxEstimator:
         rays = q - cam
         cos_inc = np.abs(rays @ n) / np.linalg.norm(rays, axis=1)
         areas = pix_area[idx] / np.maximum(cos_inc, 0.2)
-        s_box = sorted(self.cfg.box_size)
-        if areas.sum() > 1.2 * (self.cfg.max_tiles * s_box[2]) ** 2:  # larger than any tiling: a support
+        s_box = sorted(self._c.box_size)
+        if areas.sum() > 1.2 * (self._c.max_tiles * s_box[2]) ** 2:  # larger than any tiling: a support
             return _Face(idx=idx, normal=n, centre=c, axes=np.zeros((2, 3)), lengths=np.full(2, np.inf),
                          area=float(areas.sum()), support=bool(abs(n @ _UP) > 0.9))
         vertical_face = abs(n @ _UP) < math.sin(math.radians(25))
@@ -330,7 +334,7 @@ class DepthBoxEstimator:
         pitch = np.median(np.abs(st @ np.stack([e1, e2]).T).max(1), axis=0) if len(st) else np.full(2, 0.005)
         xy = np.stack([(q - c) @ e1, (q - c) @ e2], 1)
         keep = _trim_strips(xy, np.maximum(1.5 * pitch, 0.005))
-        if keep.sum() < self.cfg.min_face_pixels:
+        if keep.sum() < self._c.min_face_pixels:
             return None
         idx, xy, areas = idx[keep], xy[keep], areas[keep]
         (s0, t0), (s1, t1) = np.quantile(xy, [_EDGE_Q, 1 - _EDGE_Q], axis=0)
@@ -341,7 +345,7 @@ class DepthBoxEstimator:
 
     def _proposals(self, f: _Face, P: np.ndarray) -> list[dict]:
         """Box proposals (centre, R, pixel indices) from one face; none if it matches no box-face tiling."""
-        cfg = self.cfg
+        cfg = self._c
         s = np.asarray(cfg.box_size)
         fill = f.area / max(f.lengths.prod(), 1e-9)
         if f.support or fill < cfg.min_fill:
@@ -389,7 +393,7 @@ class DepthBoxEstimator:
     def _refine(self, group: list[dict], P: np.ndarray, cam: np.ndarray, K: np.ndarray, T_wc: np.ndarray):
         """Point-to-plane ICP of the group's points against the box model, from each face's proposal; the
         start that ends with the most inliers (then the smallest residual) wins."""
-        cfg = self.cfg
+        cfg = self._c
         h = np.asarray(cfg.box_size) / 2
         idx = np.unique(np.concatenate([g["idx"] for g in group]))
         p = P[idx]
