@@ -121,6 +121,12 @@ def test_camera_depth_and_pose_follow_the_opencv_pinhole(rack_scene):
     assert 0 <= u < CAM.width and 0 <= v < CAM.height
     assert obs.depth[int(round(v)), int(round(u))] == pytest.approx(pc[2], abs=0.01)
     assert (obs.depth == 0).any()                    # the sky above the horizon: no return
+    with HeadCamera(rack_scene.model, HeadCameraConfig(width=CAM.width, height=CAM.height,
+                                                       depth_noise_at_1m=0.002)) as noisy:
+        z = noisy.render_depth(rack_scene.data)
+    both = (z > 0) & (obs.depth > 0)
+    rel = (z[both] - obs.depth[both]) / (0.002 * obs.depth[both] ** 2)   # noise std grows as z^2
+    assert abs(rel.mean()) < 0.05 and rel.std() == pytest.approx(1.0, rel=0.05)
 
 
 # ---------------------------------------------------------------- the depth estimator
@@ -129,15 +135,13 @@ def test_camera_depth_and_pose_follow_the_opencv_pinhole(rack_scene):
 @pytest.mark.parametrize("distance,yaw_deg,noise", [(1.0, 0.0, 0.0), (1.5, 25.0, 0.0), (2.0, -15.0, 0.002)])
 def test_depth_estimator_finds_every_rack_box_within_bounds(gl, rack_scene, distance, yaw_deg, noise):
     rack_scene.reset(robot_x=SUPPORT_X - distance - 0.1)
-    rack_scene.cam.cfg = HeadCameraConfig(width=CAM.width, height=CAM.height, depth_noise_at_1m=noise)
-    try:
-        poses = [T @ pose_from_xyz_yaw(0, 0, 0, math.radians(yaw_deg)) for T in box_poses(rack_scene.model,
-                                                                                          rack_scene.data)]
-        rack_scene.reset(robot_x=SUPPORT_X - distance - 0.1, poses=poses)
-        obs = rack_scene.observe()
-    finally:
-        rack_scene.cam.cfg = CAM
-        rack_scene.reset()
+    poses = [T @ pose_from_xyz_yaw(0, 0, 0, math.radians(yaw_deg)) for T in box_poses(rack_scene.model,
+                                                                                      rack_scene.data)]
+    rack_scene.reset(robot_x=SUPPORT_X - distance - 0.1, poses=poses)
+    cam_cfg = HeadCameraConfig(width=CAM.width, height=CAM.height, depth_noise_at_1m=noise)
+    with HeadCamera(rack_scene.model, cam_cfg) as cam:
+        obs = cam.observe(rack_scene.data, ground_truth=poses)
+    rack_scene.reset()
     est = DepthBoxEstimator()
     assert isinstance(est, BoxPoseEstimator)
     dets = est.estimate(obs)

@@ -24,6 +24,8 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
+from lalo.task.boxes import _CUBE_GROUP, BOX_SIZE, canonical_box_pose
+
 __all__ = ["BoxDetection", "CameraObservation", "BoxPoseEstimator", "TARGET_RULES", "order_by_rule",
            "validate_observation", "box_pose_error", "GroundTruthEstimatorConfig", "GroundTruthBoxEstimator",
            "BatchedGroundTruthBoxEstimator"]
@@ -122,8 +124,6 @@ def box_pose_error(T_est: np.ndarray, T_true: np.ndarray, size, size_est=None) -
     """(translation error m, rotation error deg) of a box pose; the rotation error is the smallest over the
     relabellings of the true box's axes that give the estimate's edge lengths ``size_est`` (default ``size``:
     the box's symmetries), so two frames of the same physical box have error 0."""
-    from lalo.task.boxes import _CUBE_GROUP
-
     s = np.asarray(size, dtype=float)
     se = s if size_est is None else np.asarray(size_est, dtype=float)
     Ps = _CUBE_GROUP[np.all(np.abs(np.abs(np.transpose(_CUBE_GROUP, (0, 2, 1))) @ s - se) < 1e-3, axis=1)]
@@ -144,7 +144,7 @@ class GroundTruthEstimatorConfig:
     latency: float = 0.0               # s; poses are those of `latency` seconds before obs.time
     dropout: float = 0.0               # probability a frame gives no detection at all
     target: str = "nearest"
-    box_size: tuple[float, float, float] = (0.30, 0.40, 0.30)  # = lalo.task.boxes.BOX_SIZE
+    box_size: tuple[float, float, float] = BOX_SIZE
     canonical: bool = True             # report poses in the canonical frame (as the depth estimator does)
     seed: int = 0
 
@@ -172,8 +172,6 @@ class GroundTruthBoxEstimator:
         self._history.clear()
 
     def estimate(self, obs: CameraObservation) -> list[BoxDetection]:
-        from lalo.task.boxes import canonical_box_pose
-
         validate_observation(obs, need_truth=True)
         cfg = self.cfg
         if self._history and obs.time < self._history[-1][0]:
