@@ -164,6 +164,20 @@ def test_depth_estimator_separates_touching_boxes_of_a_pallet_stack(pallet_scene
     assert len(dets) <= 8 and len({tuple(np.round(d.T_world_box[:3, 3], 2)) for d in dets}) == len(dets)
 
 
+def test_close_up_boxes_cut_by_the_image_border_give_no_wrong_pose(rack_scene):
+    poses = [T @ pose_from_xyz_yaw(0, 0, 0, math.radians(30)) for T in box_poses(rack_scene.model, rack_scene.data)]
+    rack_scene.reset(robot_x=SUPPORT_X - 0.7 - 0.1, poses=poses)   # 0.7 m: the outer boxes leave the image
+    obs = rack_scene.observe()
+    rack_scene.reset()
+    dets = DepthBoxEstimator().estimate(obs)
+    assert dets, "the middle box is fully in view"
+    for d in dets:                                  # every detection is a right one (no box from a cut face)
+        te, re = min((box_pose_error(d.T_world_box, T, BOX_SIZE, d.size) for T in obs.ground_truth),
+                     key=lambda e: e[0])
+        assert te < 0.02 and re < 5.0, (te, re)
+    assert np.linalg.norm(dets[0].T_world_box[:3, 3] - obs.ground_truth[1][:3, 3]) < 0.02
+
+
 def test_target_rules_pick_the_right_box(rack_scene):
     rack_scene.reset(robot_x=SUPPORT_X - 1.5 - 0.1, robot_y=0.1)   # the middle box is nearest
     obs = rack_scene.observe()

@@ -92,6 +92,7 @@ class _Face:
     lengths: np.ndarray      # [2] edge lengths (m)
     area: float
     support: bool = False
+    truncated: bool = False  # touches the image border
 
 
 @dataclasses.dataclass
@@ -169,8 +170,14 @@ class DepthBoxEstimator:
         proposals = []
         for f in faces:
             proposals += self._proposals(f, pw.reshape(-1, 3))
-        # the floor: the lowest large horizontal support plane; no box reaches below it
-        floors = [f.centre[2] for f in faces if f.support and f.normal @ _UP > 0.95 and f.area > 1.0]
+        # the floor: the lowest height where horizontal support segments (the floor is cut into pieces by
+        # whatever stands on it) add up to more than 1 m^2; no box reaches below it
+        area_at: dict[int, float] = {}
+        for f in faces:
+            if f.support and f.normal @ _UP > 0.95:
+                key = int(round(f.centre[2] / 0.02))
+                area_at[key] = area_at.get(key, 0.0) + f.area
+        floors = [0.02 * k for k, a in area_at.items() if a > 1.0]
         floor_z = min(floors) if floors else -np.inf
         fits = []
         for group in _merge(proposals, 0.5 * min(cfg.box_size)):
@@ -292,6 +299,10 @@ class DepthBoxEstimator:
                 avail[idx] = False
                 face = self._rectangle(idx, P, n_c, pix_area, cam)
                 if face is not None:
+                    # cut by the image border (more than a corner touching it): its rectangle is not the face's
+                    rows, cols = np.divmod(face.idx, W)
+                    face.truncated = max(np.sum(rows <= 1), np.sum(rows >= H - 2), np.sum(cols <= 1),
+                                         np.sum(cols >= W - 2)) >= 6
                     faces.append(face)
         return faces
 
@@ -348,6 +359,9 @@ class DepthBoxEstimator:
         cfg = self._c
         s = np.asarray(cfg.box_size)
         fill = f.area / max(f.lengths.prod(), 1e-9)
+        if f.truncated:
+            f.support = f.support or bool(abs(f.normal @ _UP) > 0.9)
+            return []
         if f.support or fill < cfg.min_fill:
             f.support = bool(abs(f.normal @ _UP) > 0.9)
             return []

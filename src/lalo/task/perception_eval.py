@@ -84,7 +84,7 @@ def _set_boxes(model, data, poses):
         data.qpos[adr + 3:adr + 7] = q
 
 
-def evaluate(scenes=("rack", "pallet"), distances=(1.0, 1.5, 2.0, 2.5), yaws_deg=(0.0, 20.0, 40.0),
+def evaluate(scenes=("rack", "pallet"), distances=(0.7, 1.0, 1.5, 2.0, 2.5), yaws_deg=(0.0, 20.0, 40.0),
              noises=(0.0, 0.002), trials: int = 3, width: int = 320, height: int = 240, seed: int = 0) -> list[Cell]:
     rng = np.random.default_rng(seed)
     box = BoxConfig()
