@@ -12,12 +12,14 @@
    vertical faces keep one edge vertical; thin strips of crossing planes trimmed off) must be a
    ``k1 x k2`` tiling of a box face (identical boxes touching on a pallet merge into one planar segment)
    and fill that rectangle. Horizontal planes that fail - the floor, the rack shelf, the pallet top -
-   are the support planes and are dropped;
+   are the support planes and are dropped; a segment cut by the image border proposes nothing (its
+   rectangle is not the face's);
 4. each face tile proposes a box (centre = tile centre - normal x half the box edge along it); proposals
    of the same box (its top and front faces) merge; point-to-plane ICP against the box model refines it;
 5. score = ICP inlier fraction x visibility (of the box's camera-facing faces, projected into the depth
    image, the part the image confirms among the parts it can judge: not occluded by something nearer);
-   boxes reaching below the floor (the lowest large horizontal support plane) are dropped;
+   boxes reaching below the floor (the lowest height where horizontal support segments add up to more
+   than 1 m^2) are dropped;
    detections at or above ``min_score`` are ordered by the target rule
    (:func:`~lalo.task.perception.order_by_rule`), or, with ``track=True``, the one nearest the previous
    target first (re-estimation as the box moves).
