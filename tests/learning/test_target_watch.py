@@ -18,11 +18,14 @@ def test_the_first_pass_of_each_target_is_recorded_once(tmp_path) -> None:
     watch = TargetWatch(str(tmp_path), [("lin_vel_error", "Metrics/lin_vel_error", "max", 0.15),
                                         ("speed_ratio_backward", "Metrics/speed_ratio_backward", "min", 0.8)], t0=0.0)
     w = Writer()
-    assert watch.observe(1, 100, {"Metrics/lin_vel_error": 0.3, "Metrics/speed_ratio_backward": None}, w) == []
-    new = watch.observe(2, 200, {"Metrics/lin_vel_error": 0.14, "Metrics/speed_ratio_backward": 0.5}, w)
+    up = {"Train/mean_episode_length_fraction": 0.9}
+    assert watch.observe(1, 100, {"Metrics/lin_vel_error": 0.3, "Metrics/speed_ratio_backward": None, **up}, w) == []
+    # met, but the episodes are short (a robot falling from its start pose): not yet
+    assert watch.observe(2, 150, {"Metrics/lin_vel_error": 0.1, "Train/mean_episode_length_fraction": 0.1}, w) == []
+    new = watch.observe(2, 200, {"Metrics/lin_vel_error": 0.14, "Metrics/speed_ratio_backward": 0.5, **up}, w)
     assert [p.metric for p in new] == ["lin_vel_error"] and new[0].env_steps == 200 and new[0].iteration == 2
-    assert watch.observe(3, 300, {"Metrics/lin_vel_error": 0.10, "Metrics/speed_ratio_backward": 0.85}, w)[0].metric == \
-        "speed_ratio_backward"
+    assert watch.observe(3, 300, {"Metrics/lin_vel_error": 0.10, "Metrics/speed_ratio_backward": 0.85, **up},
+                         w)[0].metric == "speed_ratio_backward"
     saved = json.loads((tmp_path / "first_pass.json").read_text())
     assert {r["metric"]: r["env_steps"] for r in saved["first_pass"]} == {"lin_vel_error": 200, "speed_ratio_backward": 300}
     assert saved["pending"] == []

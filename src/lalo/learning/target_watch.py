@@ -51,10 +51,15 @@ class FirstPass:
 
 
 class TargetWatch:
-    """Called once per logged iteration with the iteration's mean training extras."""
+    """Called once per logged iteration with the iteration's mean training extras.
 
-    def __init__(self, log_dir: str | None, targets: list[tuple[str, str, str, float]], t0: float | None = None):
+    A metric counts only once episodes last (``Train/mean_episode_length_fraction`` >= ``min_episode_fraction``):
+    a policy that falls right after each reset meets the height target trivially, at its start pose."""
+
+    def __init__(self, log_dir: str | None, targets: list[tuple[str, str, str, float]], t0: float | None = None,
+                 min_episode_fraction: float = 0.5):
         self.log_dir, self.targets = log_dir, targets
+        self.min_episode_fraction = min_episode_fraction
         self.t0 = time.time() if t0 is None else t0
         self.passed: dict[str, FirstPass] = {}
         if log_dir is not None and os.path.exists(self.path):  # a resumed run keeps its first passes
@@ -78,9 +83,10 @@ class TargetWatch:
 
     def observe(self, it: int, env_steps: int, values: dict[str, float | None], writer: Any = None) -> list[FirstPass]:
         new = []
+        lasting = (values.get("Train/mean_episode_length_fraction") or 0.0) >= self.min_episode_fraction
         for metric, key, bound, value in self.targets:
             v = values.get(key)
-            if metric in self.passed or v is None:
+            if metric in self.passed or v is None or not (lasting or key.startswith("Train/")):
                 continue
             if (v <= value) if bound == "max" else (v >= value):
                 fp = FirstPass(metric, key, bound, value, int(it), int(env_steps), time.time() - self.t0, float(v))
