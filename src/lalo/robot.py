@@ -1,10 +1,11 @@
 """The robot description: ``robots/<name>/robot.yaml`` validated against its MJCF.
 
 robot.yaml is the single source of truth for everything a controller needs (joint order,
-groups, default pose, PD gains, effort/velocity limits, armature). ``Robot.compile()`` turns
-the MJCF plus robot.yaml into an ``mujoco.MjModel`` with one position actuator per joint
-(kp, kd, effort limit and armature from the YAML), so MuJoCo C, MuJoCo Warp, pinocchio and
-pytorch-kinematics all see one model.
+groups, default pose, PD gains, effort/velocity limits, armature). The MJCF is a complete
+MuJoCo model generated from it (``robots/<name>/build_mjcf.py``): one position actuator per
+joint (kp, kv = kd, forcerange = +-effort) and the joint armature, so MuJoCo C, MuJoCo Warp,
+MuJoCo's ``simulate``, pinocchio and pytorch-kinematics all see one plant. ``load_robot``
+checks that the MJCF's actuation equals robot.yaml's (run the build script after editing).
 """
 from __future__ import annotations
 
@@ -82,22 +83,13 @@ class Robot:
         return q
 
     def spec(self, scene: str = "flat") -> mujoco.MjSpec:
-        """The scene as an ``MjSpec`` with one position actuator per joint from robot.yaml."""
+        """The scene as an ``MjSpec`` (actuators and armature from the MJCF, checked against robot.yaml
+        at load) plus the keyframe ``"default"``."""
         if scene not in self.scenes:
             raise KeyError(f"unknown scene {scene!r}; known: {sorted(self.scenes)}")
         spec = mujoco.MjSpec.from_file(str(self.scenes[scene]))
-        for i, name in enumerate(self.joint_names):
-            joint = spec.joint(name)
-            joint.armature = float(self.armature[i])
-            act = spec.add_actuator()
-            act.name = name
-            act.target = name
-            act.trntype = mujoco.mjtTrn.mjTRN_JOINT
-            act.set_to_position(kp=float(self.kp[i]), kv=float(self.kd[i]))
-            act.forcelimited = True
-            act.forcerange = [-float(self.effort_limit[i]), float(self.effort_limit[i])]
-            act.ctrllimited = False
         model = spec.compile()
+        check_actuation(model, self, str(self.scenes[scene]))
         qpos = model.qpos0.copy()
         qpos[self.qpos_adr(model)] = self.default_pos
         qpos[2] = self.default_base_height
@@ -131,6 +123,54 @@ class Robot:
     def total_mass(self) -> float:
         m = mujoco.MjModel.from_xml_path(str(self.mjcf))
         return float(m.body_mass.sum())
+
+    def actuation_metadata(self) -> dict:
+        """The PD convention and armature for ``policy.json``: what a deployer must reproduce."""
+        return {
+            "pd_convention": "MuJoCo position actuators with implicit damping: tau = clip(kp (q_target - q) - kd dq, "
+                             "+-effort_limit), kd as the actuator's kv (integrated implicitly with the joint "
+                             "armature); robot.xml carries these actuators",
+            "armature": self.armature.tolist(),
+        }
+
+
+def check_actuation(model: mujoco.MjModel, robot: Robot, where: str) -> None:
+    """Raise ``RobotConfigError`` unless ``model`` has exactly robot.yaml's actuation: one position actuator per
+    joint in joint order (kp, kv = kd, forcerange = +-effort, no ctrl limits) and the joint armature."""
+    _check_actuation(model, robot.joint_names, dict(kp=robot.kp, kd=robot.kd, effort=robot.effort_limit,
+                                                    armature=robot.armature), where)
+
+
+def _check_actuation(model: mujoco.MjModel, names, rows: Mapping[str, np.ndarray], where: str) -> None:
+    hint = "; regenerate it from robot.yaml (python robots/<name>/build_mjcf.py)"
+    acts = [model.actuator(i).name for i in range(model.nu)]
+    if acts != list(names):
+        raise RobotConfigError(f"{where}: actuators {acts} are not one per joint in robot.yaml order {list(names)}{hint}")
+    jnt = [model.joint(n).id for n in names]
+    if np.any(model.actuator_trntype != mujoco.mjtTrn.mjTRN_JOINT) or list(model.actuator_trnid[:, 0]) != jnt:
+        raise RobotConfigError(f"{where}: each actuator must drive the joint of its name{hint}")
+    kp, kd, effort = rows["kp"], rows["kd"], rows["effort"]
+    position = np.zeros((len(names), 3))
+    position[:, 1], position[:, 2] = -kp, -kd
+    got = {
+        "kp": (model.actuator_gainprm[:, 0], kp),
+        "kd (kv)": (-model.actuator_biasprm[:, 2], kd),
+        "position bias (0, -kp, -kv)": (model.actuator_biasprm[:, :3], position),
+        "forcerange": (model.actuator_forcerange, np.stack([-effort, effort], axis=1)),
+        "forcelimited": (model.actuator_forcelimited, np.ones(len(names))),
+        "ctrllimited": (model.actuator_ctrllimited, np.zeros(len(names))),
+        "armature": (model.dof_armature[[model.joint(n).dofadr[0] for n in names]], rows["armature"]),
+    }
+    for field, (have, want) in got.items():
+        bad = np.flatnonzero(np.any(np.asarray(have, float).reshape(len(names), -1)
+                                    != np.asarray(want, float).reshape(len(names), -1), axis=1))
+        if bad.size:
+            i = int(bad[0])
+            raise RobotConfigError(f"{where}: {field} of {names[i]} is {np.asarray(have)[i]} in the MJCF but "
+                                   f"{np.asarray(want)[i]} in robot.yaml{hint}")
+    if np.any(model.actuator_gaintype != mujoco.mjtGain.mjGAIN_FIXED) or np.any(
+            model.actuator_biastype != mujoco.mjtBias.mjBIAS_AFFINE) or np.any(model.actuator_dyntype != mujoco.mjtDyn.mjDYN_NONE):
+        raise RobotConfigError(f"{where}: actuators must be plain position actuators (fixed gain, affine bias, no dynamics){hint}")
 
 
 def _expand(groups: Mapping[str, list[str]], joint_names: list[str]) -> dict[str, tuple[int, ...]]:
@@ -236,6 +276,7 @@ def load_robot(name_or_path: str | Path = "tiangong2pro") -> Robot:
             lo, hi = rng[names.index(j)]
             if not lo <= v <= hi:
                 raise RobotConfigError(f"{where}: pose {pname!r}: {j} = {v} outside [{lo}, {hi}]")
+    _check_actuation(model, names, rows, str(mjcf))
     scenes = {k: root / v for k, v in cfg["scenes"].items()}
     for k, v in scenes.items():
         if not v.is_file():

@@ -237,6 +237,25 @@ def test_missing_or_inconsistent_metadata_is_named(policy_dir):
         DeploymentSpec.from_metadata(bad)
 
 
+def test_policy_json_carries_the_armature_the_plant_must_have(policy_dir, tmp_path):
+    """env.metadata() gives the PD convention and armature; a plant with another armature is refused."""
+    import shutil
+
+    from lalo.robot import load_robot
+
+    meta = json.loads(open(os.path.join(policy_dir, "policy.json")).read())
+    assert meta["armature"] == load_robot().armature.tolist() and "implicit damping" in meta["pd_convention"]
+    bad_dir = tmp_path / "bad"
+    shutil.copytree(policy_dir, bad_dir)
+    meta["armature"][17] += 0.01
+    (bad_dir / "policy.json").write_text(json.dumps(meta))
+    with pytest.raises(MetadataError, match="armature"):
+        Sim2SimRunner(str(bad_dir))
+    meta["armature"] = meta["armature"][:5]
+    with pytest.raises(MetadataError, match="armature has"):
+        DeploymentSpec.from_metadata(meta)
+
+
 # ------------------------------------------------------------------------------------------ frames, CLI
 def _gl_available() -> bool:
     from lalo.eval.sim2sim import _make_renderer

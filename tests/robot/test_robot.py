@@ -116,3 +116,88 @@ def test_limits_out_of_order_in_mjcf(tmp_path):
 def test_unknown_robot():
     with pytest.raises(FileNotFoundError, match="tiangong2pro"):
         load_robot("no_such_robot")
+
+
+# ------------------------------------------------------------------ robot.xml is the complete plant (issue 21 item 6)
+def test_robot_xml_alone_has_robot_yaml_actuation():
+    """MuJoCo tools that open only robot.xml get the 27 position actuators and the armature of robot.yaml."""
+    r = load_robot()
+    m = mujoco.MjModel.from_xml_path(str(r.mjcf))
+    assert [m.actuator(i).name for i in range(m.nu)] == list(r.joint_names)
+    dofs = [m.joint(n).dofadr[0] for n in r.joint_names]
+    assert np.array_equal(m.actuator_gainprm[:, 0], r.kp)
+    assert np.array_equal(m.actuator_biasprm[:, 1], -r.kp) and np.array_equal(m.actuator_biasprm[:, 2], -r.kd)
+    assert np.array_equal(m.actuator_forcerange, np.stack([-r.effort_limit, r.effort_limit], 1))
+    assert np.array_equal(m.dof_armature[dofs], r.armature) and r.armature.min() > 0
+    lalo.robot.check_actuation(m, r, "robot.xml")
+
+
+def _legacy_compile(robot, scene: str) -> mujoco.MjModel:
+    """The pre-issue-21 code path: a robot.xml without actuation, actuators and armature added from robot.yaml."""
+    spec = mujoco.MjSpec.from_file(str(robot.scenes[scene]))
+    for act in list(spec.actuators):
+        spec.delete(act)
+    for name in robot.joint_names:
+        spec.joint(name).armature = 0.0
+    for i, name in enumerate(robot.joint_names):
+        spec.joint(name).armature = float(robot.armature[i])
+        act = spec.add_actuator()
+        act.name, act.target, act.trntype = name, name, mujoco.mjtTrn.mjTRN_JOINT
+        act.set_to_position(kp=float(robot.kp[i]), kv=float(robot.kd[i]))
+        act.forcelimited = True
+        act.forcerange = [-float(robot.effort_limit[i]), float(robot.effort_limit[i])]
+        act.ctrllimited = False
+    model = spec.compile()
+    qpos = model.qpos0.copy()
+    qpos[robot.qpos_adr(model)] = robot.default_pos
+    qpos[2] = robot.default_base_height
+    spec.add_key(name="default", qpos=qpos, ctrl=robot.default_pos)
+    return spec.compile()
+
+
+def _model_bytes(m: mujoco.MjModel) -> bytes:
+    buf = np.zeros(mujoco.mj_sizeModel(m), np.uint8)
+    mujoco.mj_saveModel(m, None, buf)
+    return buf.tobytes()
+
+
+@pytest.mark.parametrize("scene", ["flat", "warehouse", "harness"])
+def test_compiled_model_is_bitwise_the_legacy_one(scene):
+    """The env's model is unchanged: actuator/joint parameters equal bit for bit, and so does the whole .mjb."""
+    r = load_robot()
+    new, old = r.compile(scene), _legacy_compile(r, scene)
+    for field in ("actuator_gainprm", "actuator_biasprm", "actuator_forcerange", "actuator_forcelimited",
+                  "actuator_ctrllimited", "actuator_gaintype", "actuator_biastype", "actuator_dyntype",
+                  "actuator_trnid", "actuator_gear", "dof_armature", "dof_invweight0", "dof_M0", "key_qpos", "key_ctrl"):
+        assert np.array_equal(getattr(new, field), getattr(old, field)), field
+    assert _model_bytes(new) == _model_bytes(old)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda c: c["joints"]["left_knee_pitch"].update(kp=1400), "kp of left_knee_pitch"),
+    (lambda c: c["joints"]["right_elbow_yaw"].update(kd=2.0), "kd .kv. of right_elbow_yaw"),
+    (lambda c: c["joints"]["waist_yaw"].update(effort=90), "forcerange of waist_yaw"),
+    (lambda c: c["joints"]["left_elbow_yaw"].update(armature=0.02), "armature of left_elbow_yaw"),
+])
+def test_robot_yaml_edited_without_regenerating_robot_xml(tmp_path, edit, message):
+    with pytest.raises(RobotConfigError, match=f"{message}.*build_mjcf"):
+        load_robot(_broken_copy(tmp_path, edit))
+
+
+def test_robot_xml_without_actuators_is_refused(tmp_path):
+    dst = _broken_copy(tmp_path, lambda c: None)
+    xml = (dst / "robot.xml").read_text()
+    start, end = xml.index("  <actuator>"), xml.index("</actuator>") + len("</actuator>")
+    (dst / "robot.xml").write_text(xml[:start] + xml[end:])
+    with pytest.raises(RobotConfigError, match="actuators .* one per joint"):
+        load_robot(dst)
+
+
+def test_policy_json_states_the_pd_convention_and_armature():
+    import json
+
+    r = load_robot()
+    meta = r.actuation_metadata()
+    assert meta["armature"] == r.armature.tolist() and "implicit" in meta["pd_convention"] and "kv" in meta["pd_convention"]
+    shipped = json.loads((lalo.default_policy() / "policy.json").read_text())
+    assert shipped["armature"] == meta["armature"] and shipped["pd_convention"] == meta["pd_convention"]

@@ -552,6 +552,7 @@ class LaloEnv(VecEnv):
             "robot": rob.name, "joint_names": list(rob.joint_names), "leg_joint_ids": rob.ids("legs").tolist(),
             "default_joint_pos": rob.default_pos.tolist(), "kp": rob.kp.tolist(), "kd": rob.kd.tolist(),
             "effort_limit": rob.effort_limit.tolist(), "policy_dt": self.dt, "physics_dt": self.sim.physics_dt,
+            **rob.actuation_metadata(),  # the PD convention and the armature (robot.xml carries both)
             "action_scale": self.cfg.actions.scale, "action_clip": self.cfg.actions.clip, "offset": self.cfg.actions.offset,
             # the q_off the policy was trained with: IK(z) for "ik", the default leg pose at every z for "fixed"
             "offset_table": {"z": z.tolist(), "q_leg": self.leg_offset(torch.tensor(z, dtype=torch.float32, device=self.device)).expand(len(z), -1).cpu().tolist()},

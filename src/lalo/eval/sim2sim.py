@@ -142,6 +142,7 @@ class DeploymentSpec:
     derived: dict[str, str]
     height_rate: float | None = None  # z_b* slews to a new commanded height at this rate (m/s); None = steps
     stand_phase: str = "clock"  # phase features while standing: "clock" runs on, "zero" = (0, 0) (policy.json phase.in_stand_modes)
+    armature: np.ndarray | None = None  # joint armature (kg m^2) the policy was trained with (policy.json "armature")
     _offset_m: np.ndarray = dataclasses.field(repr=False, default=None)  # spline second derivatives
 
     @property
@@ -189,6 +190,9 @@ class DeploymentSpec:
                                       "(metadata gives no upper-body target rule)")
         kp = np.asarray(meta["kp"], dtype=np.float64) if "kp" in meta else None
         kd = np.asarray(meta["kd"], dtype=np.float64) if "kd" in meta else None
+        armature = np.asarray(meta["armature"], dtype=np.float64) if "armature" in meta else None
+        if armature is not None and armature.shape != (nj,):
+            raise MetadataError(f"armature has {armature.shape} entries, expected ({nj},) = len(joint_names)")
         policy_dt, physics_dt = float(meta["policy_dt"]), float(meta["physics_dt"])
         dec = int(round(policy_dt / physics_dt))
         if dec < 1 or abs(dec * physics_dt - policy_dt) > 1e-9:
@@ -260,7 +264,7 @@ class DeploymentSpec:
             raise MetadataError(f"phase.in_stand_modes must be 'clock' or 'zero', got {stand_phase!r}")
         return cls(
             robot=str(meta["robot"]), joint_names=names, leg_ids=leg_ids, other_ids=other, default_pos=default,
-            kp=kp, kd=kd, policy_dt=policy_dt, physics_dt=physics_dt, decimation=dec,
+            kp=kp, kd=kd, armature=armature, policy_dt=policy_dt, physics_dt=physics_dt, decimation=dec,
             action_scale=float(meta["action_scale"]), action_clip=float(meta["action_clip"]), offset_mode=offset_mode,
             offset_z=oz, offset_q=oq, layout=layout, frame_dim=frame_dim, history_length=history,
             num_actions=num_actions, cycle_time=cycle, height_range=(hr[0], hr[1]), derived=derived,
@@ -426,6 +430,10 @@ class _Plant:
             kd = -m.actuator_biasprm[self.act_ids, 2]
             if not np.allclose(kd, spec.kd, rtol=1e-6, atol=1e-9):
                 raise MetadataError("metadata kd differs from the plant's actuator damping")
+        if spec.armature is not None:
+            armature = m.dof_armature[self.dadr]
+            if not np.allclose(armature, spec.armature, rtol=1e-6, atol=1e-9):
+                raise MetadataError("metadata armature differs from the plant's joint armature")
 
     def sample(self, d: mujoco.MjData) -> np.ndarray:
         """What the robot's sensors give: [imu_quat (4), imu_gyro (3), q (nj), dq (nj)]."""
