@@ -10,16 +10,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-POLICIES_DIR = Path(__file__).resolve().parents[2] / "policies"
+from lalo.paths import policies_dir
+
 DEFAULT_POLICY = "lalo-2026-12-14-h100-iter2125"
 """Name of the default policy's folder under ``policies/`` (its README has its evaluation)."""
-
-
-def policies_dir() -> Path:
-    """Folder holding the shipped policies (``policies/`` of the checkout)."""
-    if not POLICIES_DIR.is_dir():
-        raise FileNotFoundError(f"the shipped policies are not at {POLICIES_DIR} (lalo must run from its checkout)")
-    return POLICIES_DIR
 
 
 def available_policies() -> list[str]:

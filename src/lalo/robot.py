@@ -18,22 +18,13 @@ import mujoco
 import numpy as np
 import yaml
 
-ROBOTS_DIR = Path(__file__).resolve().parents[2] / "robots"
+from lalo.paths import robots_dir
+
 JOINT_FIELDS = ("default", "kp", "kd", "effort", "velocity", "armature")
 
 
 class RobotConfigError(ValueError):
     """robot.yaml is inconsistent with itself or with its MJCF."""
-
-
-def robots_dir() -> Path:
-    """Folder holding the robot descriptions (``robots/`` of the checkout or the installed data)."""
-    if ROBOTS_DIR.is_dir():
-        return ROBOTS_DIR
-    installed = Path(__file__).resolve().parent / "_robots"
-    if installed.is_dir():
-        return installed
-    raise FileNotFoundError(f"robot descriptions not found in {ROBOTS_DIR} nor {installed}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -29,11 +29,13 @@ from typing import TYPE_CHECKING, Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from lalo.paths import conf_dir
+
 if TYPE_CHECKING:
     from lalo.learning.distributed import DistInfo
     from lalo.learning.runner import LaloRunner
 
-CONF_DIR = str(Path(__file__).resolve().parents[3] / "conf")
+CONF_DIR = str(conf_dir())  # absolute, so Hydra finds it in an installed wheel too
 log = logging.getLogger("lalo.train")
 
 NON_MAIN_RANK_OVERRIDES = ("hydra.output_subdir=null", "hydra/job_logging=none", "hydra.run.dir=.")

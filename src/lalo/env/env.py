@@ -33,11 +33,12 @@ from lalo.env.reward_state import RewardState
 from lalo.env.step_graph import StepGraphs
 from lalo.env.rewards import REFERENCE_TERMS, RewardManager
 from lalo.kinematics.offset import HeightOffsetTable
+from lalo.paths import conf_dir
 from lalo.robot import load_robot
 from lalo.sim import FATAL_OVERFLOW, Simulator
 
 log = logging.getLogger(__name__)
-CONF_DIR = Path(__file__).resolve().parents[3] / "conf"
+CONF_DIR = conf_dir()
 
 
 def _load_yaml(path: Path) -> dict:

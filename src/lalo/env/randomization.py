@@ -63,6 +63,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lalo.paths import conf_dir
+
 log = logging.getLogger(__name__)
 
 __all__ = [
@@ -81,8 +83,8 @@ __all__ = [
     "restitution_from_damping_ratio",
 ]
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[3] / "conf" / "randomization" / "lalo.yaml"
-"""Table III as YAML in this checkout (``conf/randomization/lalo.yaml``)."""
+DEFAULT_CONFIG_PATH = conf_dir() / "randomization" / "lalo.yaml"
+"""Table III as YAML (``conf/randomization/lalo.yaml``)."""
 NOMINAL_CONFIG_PATH = DEFAULT_CONFIG_PATH.with_name("none.yaml")
 """The nominal model, every row off (``conf/randomization/none.yaml``)."""
 

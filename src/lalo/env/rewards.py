@@ -32,6 +32,7 @@ import torch
 from torch import Tensor
 
 from lalo.env.reward_state import RewardState
+from lalo.paths import conf_dir
 
 __all__ = [
     "DEFAULT_CONFIG_PATH",
@@ -402,8 +403,8 @@ class RewardConfigError(ValueError):
     """A reward configuration that cannot be built (bad term name, parameter or weight)."""
 
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parents[3] / "conf" / "reward" / "lalo.yaml"
-"""Table II as YAML in this checkout (``conf/reward/lalo.yaml``)."""
+DEFAULT_CONFIG_PATH = conf_dir() / "reward" / "lalo.yaml"
+"""Table II as YAML (``conf/reward/lalo.yaml``)."""
 
 
 def load_config(path: str | Path | None = None) -> dict[str, Any]:

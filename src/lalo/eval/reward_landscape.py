@@ -148,9 +148,9 @@ def compose_env_config(overrides: list[str] | None = None) -> dict:
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
-    from lalo.env.env import CONF_DIR
+    from lalo.paths import conf_dir
 
-    with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         cfg = compose(config_name="config", overrides=list(overrides or []))
     env_cfg = OmegaConf.to_container(cfg.env, resolve=True)
     env_cfg["reward"] = OmegaConf.to_container(cfg.reward, resolve=True)

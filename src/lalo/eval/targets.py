@@ -23,7 +23,9 @@ from typing import Any
 
 import yaml
 
-DEFAULT_TARGETS_PATH = Path(__file__).resolve().parents[3] / "conf" / "eval" / "targets.yaml"
+from lalo.paths import conf_dir
+
+DEFAULT_TARGETS_PATH = conf_dir() / "eval" / "targets.yaml"
 DERIVED = ("height_error_worst_bin", "payload_survival_rate")
 PAYLOAD_KEYS = ("base", "box")
 SECTION = "## Targets"

@@ -69,10 +69,10 @@ def compose(spec: RunSpec, overrides: Sequence[str] = ()) -> Any:
     from hydra import initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
-    from lalo.cli.train import CONF_DIR
+    from lalo.paths import conf_dir
 
     GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=CONF_DIR, version_base="1.3"):
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         return hydra_compose(config_name="config", overrides=[*spec.overrides, *overrides])
 
 
