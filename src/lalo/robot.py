@@ -21,6 +21,8 @@ import yaml
 from lalo.paths import robots_dir
 
 JOINT_FIELDS = ("default", "kp", "kd", "effort", "velocity", "armature")
+RESET_CLEARANCE = 0.003
+"""m: the soles start this far above the floor after a reset (``LaloEnv`` and the MuJoCo C loop)."""
 
 
 class RobotConfigError(ValueError):

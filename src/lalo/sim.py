@@ -185,12 +185,6 @@ class Simulator:
         with wp.ScopedDevice(self.wp_device), wp.ScopedStream(self._stream) if self._stream is not None else _nullcontext():
             mjw.forward(self.m, self.d)
 
-    def raw_step(self, n: int = 1) -> None:
-        """n plain ``mjw.step`` calls (for benchmarking the raw physics rate)."""
-        with wp.ScopedDevice(self.wp_device):
-            for _ in range(n):
-                mjw.step(self.m, self.d)
-
     def reset_worlds(self, mask: torch.Tensor, qpos: torch.Tensor, qvel: torch.Tensor | None = None) -> None:
         """Set ``qpos``/``qvel`` of the worlds where ``mask`` is true (no host sync)."""
         m = mask.view(-1, 1)

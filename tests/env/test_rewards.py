@@ -12,7 +12,7 @@ import torch
 import yaml
 
 from lalo.env.reward_state import RewardState
-from lalo.env.rewards import REGISTRY, RewardConfigError, RewardManager, nonfinite_mask
+from lalo.env.rewards import REGISTRY, RewardConfigError, RewardManager
 import lalo.env.rewards as R
 
 REPO = Path(__file__).resolve().parents[2]
@@ -480,14 +480,13 @@ def test_episode_sums_reset_with_mask_or_ids() -> None:
 
 
 def test_nonfinite_policy() -> None:
+    """compute() passes a non-finite reward through (the env zeroes it); the episode sums stay finite."""
     s = random_state(4)
     s.base_height[2] = float("nan")
     cfg = {"base_height_tracking": {"weight": 2.0}, "torque": {"weight": -1e-5}}
     mgr = RewardManager(cfg, dt=DT)
     total, _ = mgr.compute(s)
-    bad = nonfinite_mask(total)
-    assert bad.tolist() == [False, False, True, False]
-    assert torch.equal(RewardManager.nonfinite_mask(total), bad)
+    assert (~torch.isfinite(total)).tolist() == [False, False, True, False]
     assert torch.isfinite(mgr.episode_sums["base_height_tracking"]).all()
 
 
@@ -559,8 +558,7 @@ def test_compute_has_no_host_sync_on_cuda() -> None:
     torch.cuda.set_sync_debug_mode("error")
     try:
         total, _ = mgr.compute(s)
-        bad = nonfinite_mask(total)
-        total = torch.where(bad, torch.zeros_like(total), total)
+        total = torch.where(~torch.isfinite(total), torch.zeros_like(total), total)  # as LaloEnv does
         mgr.reset_episode_sums(mask)
     finally:
         torch.cuda.set_sync_debug_mode("default")

@@ -303,3 +303,21 @@ def test_stepping_in_place_and_the_impact_percentile_by_hand():
     assert m["in_place_swing_fraction"] == pytest.approx(0.5)  # world 1 (stand mode) is not a zero walk command
     assert m["impact_force_p99"] == pytest.approx(400.0, abs=100.0)  # every touch-down lands at 400 N
     assert m["impact_force_p99_bw"] == pytest.approx(m["impact_force_p99"] / 700.0)
+
+
+def test_command_factors_and_modes_have_one_home():
+    """The fall-attribution command ranges come from the command config, the modes from lalo.env.commands."""
+    import dataclasses
+
+    import lalo.env.commands
+    import lalo.eval.metrics as M
+    from lalo.env.config import CommandConfig
+
+    assert M.MODES is lalo.env.commands.MODES
+    default = CommandConfig()
+    assert M.COMMAND_FACTORS == M.command_factors(default)
+    assert M.COMMAND_FACTORS[2][2:] == M.command_height_range(default) == (0.60, 0.93)
+    narrow = dataclasses.replace(default, walk_height=(0.82, 0.9), squat_height=(0.7, 0.9), stand_height=0.88,
+                                 lin_vel_x=(-0.3, 0.4), lin_vel_y=(0.0, 0.3), ang_vel_z=(-0.5, 0.2))
+    speed, yaw, height = M.command_factors(narrow)
+    assert speed[3] == pytest.approx(0.5) and yaw[3] == pytest.approx(0.5) and height[2:] == (0.7, 0.9)

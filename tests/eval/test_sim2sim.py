@@ -104,11 +104,10 @@ def test_offset_table_interpolation_matches_env_table(runner):
 def test_closed_loop_matches_warp_env_with_latency(policy_dir):
     """Same start, same latency (action 7 / observation 11 physics steps, neither a multiple of the
     decimation): the MuJoCo C observations track the Warp env's."""
-    from lalo.env.env import CONF_DIR
-
     import lalo
+    from lalo.paths import conf_dir
 
-    none = yaml.safe_load((CONF_DIR / "randomization" / "none.yaml").read_text())
+    none = yaml.safe_load((conf_dir() / "randomization" / "none.yaml").read_text())
     rnd = copy.deepcopy(none)
     rnd["action_latency"].update(range=[14.0, 14.0], enabled=True)
     rnd["obs_latency"].update(range=[22.0, 22.0], enabled=True)
@@ -237,6 +236,18 @@ def test_missing_or_inconsistent_metadata_is_named(policy_dir):
         DeploymentSpec.from_metadata(bad)
 
 
+def test_reset_clearance_is_the_envs(runner):
+    """The MuJoCo C loop starts the soles RESET_CLEARANCE above the floor, the one constant LaloEnv uses."""
+    from lalo.env.env import LaloEnv
+    from lalo.robot import RESET_CLEARANCE
+
+    assert LaloEnv.RESET_CLEARANCE == RESET_CLEARANCE == 0.003
+    d = runner._initial_data(np.array(CMD), 0.0)
+    mujoco.mj_kinematics(runner.plant.model, d)
+    soles = min(d.site_xpos[i][2] for i in runner.plant.foot_sites)
+    assert soles == pytest.approx(RESET_CLEARANCE, abs=1e-12)
+
+
 def test_policy_json_carries_the_armature_the_plant_must_have(policy_dir, tmp_path):
     """env.metadata() gives the PD convention and armature; a plant with another armature is refused."""
     import shutil
@@ -295,7 +306,7 @@ def test_lalo_play_writes_json_frames_and_gif(policy_dir, tmp_path, capsys):
 
 def test_commanded_height_slews_at_the_trained_rate(policy_dir):
     """policy.json's command.height_rate (the env's commands.height_rate) is applied by the deployment loop."""
-    spec = DeploymentSpec.from_dir(policy_dir)
+    spec = DeploymentSpec.from_metadata(json.loads(open(os.path.join(policy_dir, "policy.json")).read()))
     assert spec.height_rate == pytest.approx(0.5)
     r = Sim2SimRunner(policy_dir, latency_ms=0.0, seed=0, policy=_zero_policy)
     traj = r.run([(0.0, [0.0, 0.0, 0.0, 0.85]), (0.1, [0.0, 0.0, 0.0, 0.75])], 0.4)

@@ -103,10 +103,6 @@ class CommandSampler:
         self.time_left -= self.dt
         return self.time_left <= 0
 
-    def step(self) -> None:
-        """Advance timers by one policy step; resample where they ran out."""
-        self.resample(self.tick())
-
     def set(self, command: torch.Tensor, envs: torch.Tensor | None = None, mode: str | torch.Tensor | None = None) -> None:
         """Hold ``command`` ([N,4] or [4]) fixed for ``envs`` (bool [N]; all if None) until :meth:`release`.
         The velocities apply at once; z_b* slews to the new height at ``height_rate`` (a reset snaps it).

@@ -15,7 +15,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -28,23 +27,17 @@ from lalo.env.config import EnvConfig, EnvConfigError, env_config_from_dict
 from lalo.env.curriculum import UpperBodyTargets, tracking_success_ratio
 from lalo.env.observations import POLICY_DIM, ActionDelay, ProprioceptionDelay, projected_gravity, quat_rotate_inverse
 from lalo.env.randomization import RandomizationConfig, Randomizer
+from lalo.env.randomization import load_config as load_randomization_config
 from lalo.env.reference import GaitReference, GaitReferenceConfig
 from lalo.env.reward_state import RewardState
 from lalo.env.step_graph import StepGraphs
 from lalo.env.rewards import REFERENCE_TERMS, RewardManager
+from lalo.env.rewards import load_config as load_reward_config
 from lalo.kinematics.offset import HeightOffsetTable
-from lalo.paths import conf_dir
-from lalo.robot import load_robot
+from lalo.robot import RESET_CLEARANCE, load_robot
 from lalo.sim import FATAL_OVERFLOW, Simulator
 
 log = logging.getLogger(__name__)
-CONF_DIR = conf_dir()
-
-
-def _load_yaml(path: Path) -> dict:
-    import yaml
-
-    return yaml.safe_load(path.read_text())
 
 
 class LaloEnv(VecEnv):
@@ -52,7 +45,7 @@ class LaloEnv(VecEnv):
 
     RUNNING, TIME_OUT, FALL, NUMERICAL = 0, 1, 2, 3  # values of ``termination_reason``
     LOG_INTERVAL_STEPS = 4  # extras["log"] is filled every 4th policy step (fewer kernels per step)
-    RESET_CLEARANCE = 0.003  # m: the soles start this far above the floor after a reset
+    RESET_CLEARANCE = RESET_CLEARANCE  # m: the soles start this far above the floor after a reset (lalo.robot)
     GRAPH_WARMUP_STEPS = 8  # eager steps before the step graphs are captured (lazy buffers, caches)
 
     def __init__(self, cfg: EnvConfig):
@@ -94,9 +87,9 @@ class LaloEnv(VecEnv):
                                        robot=robot, device=dev, generator=self.gen)
         self.upper_body = UpperBodyTargets(cfg.curriculum, self.default_pos[self.upper_ids], self.joint_lower[self.upper_ids],
                                            self.joint_upper[self.upper_ids], n, self.dt, self.gen)
-        rand_cfg = cfg.randomization if cfg.randomization is not None else _load_yaml(CONF_DIR / "randomization" / "lalo.yaml")
+        rand_cfg = cfg.randomization if cfg.randomization is not None else load_randomization_config()
         self.randomizer = Randomizer(RandomizationConfig.from_dict(rand_cfg), sim, robot, generator=self.gen)
-        reward_cfg = cfg.reward if cfg.reward is not None else _load_yaml(CONF_DIR / "reward" / "lalo.yaml")
+        reward_cfg = cfg.reward if cfg.reward is not None else load_reward_config()
         self.rewards = RewardManager.from_config(reward_cfg, dt=self.dt)
         _check_variant(cfg, self.rewards)
         max_delay = self.randomizer.max_delay_steps

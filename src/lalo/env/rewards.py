@@ -43,7 +43,6 @@ __all__ = [
     "RewardFn",
     "RewardManager",
     "load_config",
-    "nonfinite_mask",
     "reward_term",
 ]
 
@@ -419,17 +418,6 @@ def load_config(path: str | Path | None = None) -> dict[str, Any]:
 _RESERVED = ("weight", "enabled")
 
 
-def nonfinite_mask(total: Tensor) -> Tensor:
-    """[N] bool: worlds whose reward is NaN or +-inf (a device op; no host sync).
-
-    NaN policy: :meth:`RewardManager.compute` never inspects values on the host. The env is
-    expected, once per step, to do ``bad = nonfinite_mask(total)``, replace those rewards
-    (``total = torch.where(bad, 0, total)``), terminate/reset those worlds, and log
-    ``bad.sum()`` (a tensor) as a diagnostic.
-    """
-    return ~torch.isfinite(total)
-
-
 def _is_number(x: Any) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
@@ -601,7 +589,7 @@ class RewardManager:
 
         Returns ``(total [N], {name: weighted term [N]})`` with
         ``total = sum(terms.values())`` (up to float32 summation order), each term = applied weight * r_i. No host sync and no
-        value checks (see :func:`nonfinite_mask`). With ``accumulate`` the weighted terms are
+        value checks: a non-finite reward passes through (``LaloEnv`` zeroes it and resets the world). With ``accumulate`` the weighted terms are
         added to the per-env episode sums (non-finite entries are added as 0 so one blown-up
         world cannot turn the logged means into NaN).
         """
@@ -612,8 +600,6 @@ class RewardManager:
         if accumulate:
             self._accumulate(values)
         return values.sum(dim=1), terms
-
-    nonfinite_mask = staticmethod(nonfinite_mask)
 
     # --------------------------------------------------------------------------------------
     # episode sums (for logging)

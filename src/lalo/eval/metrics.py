@@ -29,12 +29,12 @@ from typing import Any
 
 import torch
 
-from lalo.env.commands import DIRECTIONS, command_direction
+from lalo.env.commands import DIRECTIONS, MODES, command_direction
+from lalo.env.config import CommandConfig
 
 __all__ = [
     "METRICS",
     "DIRECTIONS",
-    "MODES",
     "MetricConfig",
     "MetricAccumulator",
     "StepSample",
@@ -47,7 +47,6 @@ __all__ = [
     "sample_from_env",
 ]
 
-MODES = ("walk", "stand", "squat")  # lalo.env.commands.MODES (index = env.commands.mode)
 
 # name -> (unit, definition). The order is the report's order.
 METRICS: dict[str, tuple[str, str]] = {
@@ -104,9 +103,26 @@ METRICS: dict[str, tuple[str, str]] = {
 
 IMPACT_HIST_BIN, IMPACT_HIST_MAX = 100.0, 30000.0  # N: touch-down impact histogram (for impact_force_p99)
 
-# fall attribution by the command in effect: planar speed ||c_xy||, |yaw rate|, commanded height
-COMMAND_FACTORS: tuple[tuple[str, str, float, float], ...] = (
-    ("command_speed", "m/s", 0.0, 1.0), ("command_yaw_rate", "rad/s", 0.0, 0.8), ("command_height", "m", 0.6, 0.93))
+
+def command_height_range(c: CommandConfig) -> tuple[float, float]:
+    """The commanded heights z_b* over all modes (walk, squat, stand) of a command config."""
+    return (min(c.walk_height[0], c.squat_height[0], c.stand_height),
+            max(c.walk_height[1], c.squat_height[1], c.stand_height))
+
+
+def command_factors(c: CommandConfig) -> tuple[tuple[str, str, float, float], ...]:
+    """Fall attribution by the command in effect: planar speed ||c_xy||, |yaw rate| and commanded height,
+    each over the range the command config samples (name, unit, lo, hi)."""
+    lo, hi = command_height_range(c)
+    vmax = max(math.hypot(max(abs(c.lin_vel_x[0]), abs(c.lin_vel_x[1])), max(abs(c.lin_vel_y[0]), abs(c.lin_vel_y[1]))), 1e-3)
+    wmax = max(abs(c.ang_vel_z[0]), abs(c.ang_vel_z[1]), 1e-3)
+    return (("command_speed", "m/s", 0.0, vmax), ("command_yaw_rate", "rad/s", 0.0, wmax),
+            ("command_height", "m", lo, hi if hi > lo else lo + 1e-3))
+
+
+COMMAND_FACTORS = command_factors(CommandConfig())
+"""The command factors of the default command config (an env's own come from :func:`metric_config_for_env`)."""
+
 
 # critic / successor layout (docs/environment.md): policy frame (78) | lin vel (3) | height (1) | ...
 _COMMAND = slice(62, 66)
@@ -565,14 +581,9 @@ def metric_config_for_env(env: Any, *, trace_steps: int = 0, trace_env: int | No
                           settle_s: float = 0.1, steady_after_s: float = 2.0, **overrides: Any) -> MetricConfig:
     """A :class:`MetricConfig` with the env's rates and a height-bin grid over its commanded height range."""
     c = env.cfg.commands
-    lo = min(c.walk_height[0], c.squat_height[0], c.stand_height)
-    hi = max(c.walk_height[1], c.squat_height[1], c.stand_height)
+    lo, hi = command_height_range(c)
     dt = float(env.dt)
-    vmax = max(math.hypot(max(abs(c.lin_vel_x[0]), abs(c.lin_vel_x[1])), max(abs(c.lin_vel_y[0]), abs(c.lin_vel_y[1]))), 1e-3)
-    wmax = max(abs(c.ang_vel_z[0]), abs(c.ang_vel_z[1]), 1e-3)
-    factors = (("command_speed", "m/s", 0.0, vmax), ("command_yaw_rate", "rad/s", 0.0, wmax),
-               ("command_height", "m", lo, hi if hi > lo else lo + 1e-3))
-    factors += tuple(env.randomizer.factor_spec())
+    factors = command_factors(c) + tuple(env.randomizer.factor_spec())
     overrides.setdefault("factors", factors)
     mjm = env.sim.mjm
     overrides.setdefault("body_weight", float(mjm.body_subtreemass[1]) * float(-mjm.opt.gravity[2]))  # body 1: the robot

@@ -42,7 +42,6 @@ Example::
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -271,10 +270,6 @@ class DeploymentSpec:
             _offset_m=_not_a_knot_second_derivatives(oz, oq),
             height_rate=None if rate is None else float(rate), stand_phase=str(stand_phase),
         )
-
-    @classmethod
-    def from_dir(cls, policy_dir: str | os.PathLike) -> "DeploymentSpec":
-        return cls.from_metadata(json.loads((Path(policy_dir) / "policy.json").read_text(encoding="utf-8")))
 
     # -- actions ---------------------------------------------------------------------------------
     def table_offset(self, z: float | np.ndarray) -> np.ndarray:
@@ -590,8 +585,10 @@ class Sim2SimRunner:
 
     # -- episode setup ---------------------------------------------------------------------------
     def _initial_data(self, command: np.ndarray, yaw: float) -> mujoco.MjData:
-        """Standing at the offset-table pose of z* (soles 3 mm above the floor), zero velocity, PD target = that
-        pose (with either offset mode, as the training env resets)."""
+        """Standing at the offset-table pose of z* (soles ``RESET_CLEARANCE`` = 3 mm above the floor), zero velocity,
+        PD target = that pose (with either offset mode, as the training env resets)."""
+        from lalo.robot import RESET_CLEARANCE
+
         m, p, spec = self.plant.model, self.plant, self.spec
         d = mujoco.MjData(m)
         q = spec.default_pos.copy()
@@ -600,7 +597,7 @@ class Sim2SimRunner:
         d.qpos[p.qadr] = q
         d.qpos[3:7] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
         mujoco.mj_kinematics(m, d)
-        d.qpos[2] += 0.003 - min(d.site_xpos[i][2] for i in p.foot_sites)
+        d.qpos[2] += RESET_CLEARANCE - min(d.site_xpos[i][2] for i in p.foot_sites)
         d.ctrl[p.act_ids] = q  # held until the first issued target arrives (action latency)
         mujoco.mj_forward(m, d)
         return d

@@ -154,10 +154,6 @@ class PinModel:
         out[..., self.q_index] = q
         return out
 
-    def lalo_q(self, q_pin: np.ndarray) -> np.ndarray:
-        """pinocchio ``q [..., nq]`` -> lalo joint vector(s) ``[..., 27]``."""
-        return np.asarray(q_pin)[..., self.q_index]
-
     def fk(
         self,
         q: np.ndarray,
