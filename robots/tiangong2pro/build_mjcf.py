@@ -69,6 +69,10 @@ def _joint(side: str, name: str, kind: str, lo: float, hi: float) -> str:
     return f'<joint name="{side}_{name}" axis="{AXIS[kind]}" range="{_v(lo, hi)}" armature="{armature}"/>'
 
 
+def _waist_armature() -> str:
+    return _num(_actuation()["waist_yaw"]["armature"])
+
+
 def actuators() -> str:
     """One position actuator per joint of robot.yaml, in its order: implicit PD, tau = kp (q* - q) - kv dq."""
     rows = []
@@ -201,7 +205,7 @@ def robot_xml() -> str:
       {leg("right")}
       <body name="torso_link" pos="0 0 0">
         <inertial pos="0 0 0.22" mass="25.3" diaginertia="0.493 0.436 0.203"/>
-        <joint name="waist_yaw" axis="0 0 1" range="-2.967 3.142" armature="{_num(_actuation()['waist_yaw']['armature'])}"/>
+        <joint name="waist_yaw" axis="0 0 1" range="-2.967 3.142" armature="{_waist_armature()}"/>
         <geom class="visual" type="box" size="0.1 0.14 0.2" pos="0 0 0.25"/>
         <geom class="visual" type="sphere" size="0.09" pos="0 0 0.65"/>
         <geom class="visual" type="capsule" size="0.04" fromto="0 0 0.45 0 0 0.56"/>

@@ -138,7 +138,8 @@ def _check_actuation(model: mujoco.MjModel, names, rows: Mapping[str, np.ndarray
     hint = "; regenerate it from robot.yaml (python robots/<name>/build_mjcf.py)"
     acts = [model.actuator(i).name for i in range(model.nu)]
     if acts != list(names):
-        raise RobotConfigError(f"{where}: actuators {acts} are not one per joint in robot.yaml order {list(names)}{hint}")
+        raise RobotConfigError(f"{where}: actuators {acts} are not one per joint in robot.yaml order "
+                               f"{list(names)}{hint}")
     jnt = [model.joint(n).id for n in names]
     if np.any(model.actuator_trntype != mujoco.mjtTrn.mjTRN_JOINT) or list(model.actuator_trnid[:, 0]) != jnt:
         raise RobotConfigError(f"{where}: each actuator must drive the joint of its name{hint}")
@@ -161,9 +162,12 @@ def _check_actuation(model: mujoco.MjModel, names, rows: Mapping[str, np.ndarray
             i = int(bad[0])
             raise RobotConfigError(f"{where}: {field} of {names[i]} is {np.asarray(have)[i]} in the MJCF but "
                                    f"{np.asarray(want)[i]} in robot.yaml{hint}")
-    if np.any(model.actuator_gaintype != mujoco.mjtGain.mjGAIN_FIXED) or np.any(
-            model.actuator_biastype != mujoco.mjtBias.mjBIAS_AFFINE) or np.any(model.actuator_dyntype != mujoco.mjtDyn.mjDYN_NONE):
-        raise RobotConfigError(f"{where}: actuators must be plain position actuators (fixed gain, affine bias, no dynamics){hint}")
+    plain = ((model.actuator_gaintype == mujoco.mjtGain.mjGAIN_FIXED)
+             & (model.actuator_biastype == mujoco.mjtBias.mjBIAS_AFFINE)
+             & (model.actuator_dyntype == mujoco.mjtDyn.mjDYN_NONE))
+    if not plain.all():
+        raise RobotConfigError(f"{where}: actuators must be plain position actuators (fixed gain, affine bias, "
+                               f"no dynamics){hint}")
 
 
 def _expand(groups: Mapping[str, list[str]], joint_names: list[str]) -> dict[str, tuple[int, ...]]:

@@ -64,9 +64,9 @@ def test_wheel_carries_every_config_robot_and_policy_file(wheel):
     names = set(zipfile.ZipFile(wheel).namelist())
     missing = _data_files() - names
     assert not missing, f"package data missing from the wheel: {sorted(missing)}"
-    for must in ("lalo/data/conf/config.yaml", "lalo/data/conf/recipe/omni.yaml", "lalo/data/conf/hydra/launcher/slurm.yaml",
-                 "lalo/data/conf/experiment/smoke.yaml", "lalo/data/robots/tiangong2pro/robot.xml",
-                 "lalo/paths.py"):
+    for must in ("lalo/data/conf/config.yaml", "lalo/data/conf/recipe/omni.yaml",
+                 "lalo/data/conf/hydra/launcher/slurm.yaml", "lalo/data/conf/experiment/smoke.yaml",
+                 "lalo/data/robots/tiangong2pro/robot.xml", "lalo/paths.py"):
         assert must in names
     assert any(n.startswith("lalo/data/policies/") and n.endswith("/policy.pt") for n in names)
 

@@ -168,7 +168,8 @@ def test_compiled_model_is_bitwise_the_legacy_one(scene):
     new, old = r.compile(scene), _legacy_compile(r, scene)
     for field in ("actuator_gainprm", "actuator_biasprm", "actuator_forcerange", "actuator_forcelimited",
                   "actuator_ctrllimited", "actuator_gaintype", "actuator_biastype", "actuator_dyntype",
-                  "actuator_trnid", "actuator_gear", "dof_armature", "dof_invweight0", "dof_M0", "key_qpos", "key_ctrl"):
+                  "actuator_trnid", "actuator_gear", "dof_armature", "dof_invweight0", "dof_M0", "key_qpos",
+                  "key_ctrl"):
         assert np.array_equal(getattr(new, field), getattr(old, field)), field
     assert _model_bytes(new) == _model_bytes(old)
 
@@ -198,6 +199,7 @@ def test_policy_json_states_the_pd_convention_and_armature():
 
     r = load_robot()
     meta = r.actuation_metadata()
-    assert meta["armature"] == r.armature.tolist() and "implicit" in meta["pd_convention"] and "kv" in meta["pd_convention"]
+    assert meta["armature"] == r.armature.tolist()
+    assert "implicit" in meta["pd_convention"] and "kv" in meta["pd_convention"]
     shipped = json.loads((lalo.default_policy() / "policy.json").read_text())
     assert shipped["armature"] == meta["armature"] and shipped["pd_convention"] == meta["pd_convention"]

@@ -114,7 +114,8 @@ def command_factors(c: CommandConfig) -> tuple[tuple[str, str, float, float], ..
     """Fall attribution by the command in effect: planar speed ||c_xy||, |yaw rate| and commanded height,
     each over the range the command config samples (name, unit, lo, hi)."""
     lo, hi = command_height_range(c)
-    vmax = max(math.hypot(max(abs(c.lin_vel_x[0]), abs(c.lin_vel_x[1])), max(abs(c.lin_vel_y[0]), abs(c.lin_vel_y[1]))), 1e-3)
+    vx, vy = max(abs(c.lin_vel_x[0]), abs(c.lin_vel_x[1])), max(abs(c.lin_vel_y[0]), abs(c.lin_vel_y[1]))
+    vmax = max(math.hypot(vx, vy), 1e-3)
     wmax = max(abs(c.ang_vel_z[0]), abs(c.ang_vel_z[1]), 1e-3)
     return (("command_speed", "m/s", 0.0, vmax), ("command_yaw_rate", "rad/s", 0.0, wmax),
             ("command_height", "m", lo, hi if hi > lo else lo + 1e-3))
