@@ -20,7 +20,8 @@ DEPLOYMENT_KEYS = (
     "robot", "joint_names", "leg_joint_ids", "default_joint_pos", "kp", "kd", "effort_limit", "policy_dt",
     "physics_dt", "action_scale", "action_clip", "offset", "offset_table", "observation_layout",
     "observation_scales", "joint_pos_obs", "history_length", "gait_cycle_time", "height_range", "offset_nodes",
-    "phase", "command", "imu", "last_actions", "history_init", "upper_body", "trained_latency_ms", "model",
+    "phase", "command", "imu", "last_actions", "history_init", "upper_body", "trained_latency_ms", "pd_convention",
+    "armature", "model",
 )
 """Top-level keys of a deployable ``policy.json`` (all required; ``offset_nodes`` may be null)."""
 OPTIONAL_KEYS = ("source_checkpoint",)

@@ -32,12 +32,13 @@ from omegaconf import DictConfig, OmegaConf
 
 from lalo.learning import run_record
 from lalo.learning.run_record import RunDirectoryError, append_start, claim_segment, hydra_subdir, record_name
+from lalo.paths import conf_dir
 
 if TYPE_CHECKING:
     from lalo.learning.distributed import DistInfo
     from lalo.learning.runner import LaloRunner
 
-CONF_DIR = str(Path(__file__).resolve().parents[3] / "conf")
+CONF_DIR = str(conf_dir())  # absolute, so Hydra finds it in an installed wheel too
 log = logging.getLogger("lalo.train")
 # conf/config.yaml: hydra.output_subdir = .hydra, or .hydra.resume<k> where a run was started before
 OmegaConf.register_new_resolver("lalo_record_subdir", hydra_subdir, replace=True)

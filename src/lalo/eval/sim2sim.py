@@ -42,7 +42,6 @@ Example::
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
 from collections.abc import Callable, Mapping, Sequence
@@ -136,6 +135,7 @@ class DeploymentSpec:
     derived: dict[str, str]
     height_rate: float | None = None  # z_b* slews to a new commanded height at this rate (m/s); None = steps
     stand_phase: str = "clock"  # phase features while standing: "clock" runs on, "zero" = (0, 0) (policy.json phase.in_stand_modes)
+    armature: np.ndarray | None = None  # joint armature (kg m^2) the policy was trained with (policy.json "armature")
     _offset_m: np.ndarray = dataclasses.field(repr=False, default=None)  # spline second derivatives
 
     @property
@@ -178,6 +178,11 @@ class DeploymentSpec:
                                       "(metadata gives no upper-body target rule)")
         kp = np.asarray(meta["kp"], dtype=np.float64)
         kd = np.asarray(meta["kd"], dtype=np.float64)
+        armature = np.asarray(meta["armature"], dtype=np.float64) if "armature" in meta else None
+        if armature is None:
+            derived["armature"] = "no armature in the metadata (exports before 2026-12-18): the plant model's is used"
+        elif armature.shape != (nj,):
+            raise MetadataError(f"armature has {armature.shape} entries, expected ({nj},) = len(joint_names)")
         policy_dt, physics_dt = float(meta["policy_dt"]), float(meta["physics_dt"])
         dec = int(round(policy_dt / physics_dt))
         if dec < 1 or abs(dec * physics_dt - policy_dt) > 1e-9:
@@ -251,17 +256,13 @@ class DeploymentSpec:
             raise MetadataError(f"phase.in_stand_modes must be 'clock' or 'zero', got {stand_phase!r}")
         return cls(
             robot=str(meta["robot"]), joint_names=names, leg_ids=leg_ids, other_ids=other, default_pos=default,
-            kp=kp, kd=kd, policy_dt=policy_dt, physics_dt=physics_dt, decimation=dec,
+            kp=kp, kd=kd, armature=armature, policy_dt=policy_dt, physics_dt=physics_dt, decimation=dec,
             action_scale=float(meta["action_scale"]), action_clip=float(meta["action_clip"]), offset_mode=offset_mode,
             offset_z=oz, offset_q=oq, layout=layout, frame_dim=frame_dim, history_length=history,
             num_actions=num_actions, cycle_time=cycle, height_range=(hr[0], hr[1]), derived=derived,
             _offset_m=_not_a_knot_second_derivatives(oz, oq),
             height_rate=None if rate is None else float(rate), stand_phase=str(stand_phase),
         )
-
-    @classmethod
-    def from_dir(cls, policy_dir: str | os.PathLike) -> "DeploymentSpec":
-        return cls.from_metadata(json.loads((Path(policy_dir) / "policy.json").read_text(encoding="utf-8")))
 
     # -- actions ---------------------------------------------------------------------------------
     def table_offset(self, z: float | np.ndarray) -> np.ndarray:
@@ -417,6 +418,10 @@ class _Plant:
             kd = -m.actuator_biasprm[self.act_ids, 2]
             if not np.allclose(kd, spec.kd, rtol=1e-6, atol=1e-9):
                 raise MetadataError("metadata kd differs from the plant's actuator damping")
+        if spec.armature is not None:
+            armature = m.dof_armature[self.dadr]
+            if not np.allclose(armature, spec.armature, rtol=1e-6, atol=1e-9):
+                raise MetadataError("metadata armature differs from the plant's joint armature")
 
     def sample(self, d: mujoco.MjData) -> np.ndarray:
         """What the robot's sensors give: [imu_quat (4), imu_gyro (3), q (nj), dq (nj)]."""
@@ -573,8 +578,10 @@ class Sim2SimRunner:
 
     # -- episode setup ---------------------------------------------------------------------------
     def _initial_data(self, command: np.ndarray, yaw: float) -> mujoco.MjData:
-        """Standing at the offset-table pose of z* (soles 3 mm above the floor), zero velocity, PD target = that
-        pose (with either offset mode, as the training env resets)."""
+        """Standing at the offset-table pose of z* (soles ``RESET_CLEARANCE`` = 3 mm above the floor), zero velocity,
+        PD target = that pose (with either offset mode, as the training env resets)."""
+        from lalo.robot import RESET_CLEARANCE
+
         m, p, spec = self.plant.model, self.plant, self.spec
         d = mujoco.MjData(m)
         q = spec.default_pos.copy()
@@ -583,7 +590,7 @@ class Sim2SimRunner:
         d.qpos[p.qadr] = q
         d.qpos[3:7] = [math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2)]
         mujoco.mj_kinematics(m, d)
-        d.qpos[2] += 0.003 - min(d.site_xpos[i][2] for i in p.foot_sites)
+        d.qpos[2] += RESET_CLEARANCE - min(d.site_xpos[i][2] for i in p.foot_sites)
         d.ctrl[p.act_ids] = q  # held until the first issued target arrives (action latency)
         mujoco.mj_forward(m, d)
         return d
