@@ -1,0 +1,261 @@
+"""Upper-body manipulation of a box with two paddles: grasp geometry, the pick/place waypoints and smooth
+joint trajectories at the policy rate (paper §II, §III-E).
+
+From a box pose ``T_pelvis_box`` (pelvis frame, from the perception) :class:`BoxGrasp` gives the two
+paddle-face targets of the five waypoints of a pick -- **pre-grasp** (paddles open beside the box),
+**grasp** (faces pressed ``squeeze_depth`` into the side faces), **lift** (grasp raised), **carry**
+(box close to the chest) -- and of a place (**pre-place** above the target, **place**, **release**
+(opened)). :class:`ArmPlanner` solves them with :class:`lalo.task.ik.UpperBodyIK` and refuses the
+whole plan when one waypoint is unreachable or overloads a joint (:class:`lalo.task.ik.UnreachableError`).
+:class:`JointTrajectory` interpolates between waypoints with a minimum-jerk profile whose duration
+keeps every joint below ``speed_fraction`` x its velocity limit; :meth:`JointTrajectory.sample` gives
+the 15 upper-body targets (waist + arms, ``robot.ids("upper_body")``) of each 10 ms policy step, the
+vector ``LaloEnv.set_upper_body_targets`` and the MuJoCo C task loop take.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from lalo.robot import Robot
+from lalo.task.ik import GRAVITY, IKResult, UnreachableError, UpperBodyIK
+
+__all__ = ["ArmPlanner", "BoxGrasp", "GraspConfig", "JointTrajectory", "PickPlan", "PlacePlan", "box_axes"]
+
+
+@dataclasses.dataclass(frozen=True)
+class GraspConfig:
+    """Geometry of a two-paddle grasp and of the pick/place waypoints (m, deg)."""
+
+    pregrasp_open: float = 0.07       # each paddle this far outside its box face before the squeeze
+    squeeze_depth: float = 0.015      # paddle targets this far inside the faces: the PD presses the box
+    release_open: float = 0.07        # opening after the release
+    lift_height: float = 0.06         # the box is raised this much off its support (pelvis frame)
+    place_clearance: float = 0.04     # pre-place: the box this far above its final pose
+    carry_position: tuple[float, float, float] = (0.42, 0.0, 0.12)  # box centre while carrying (pelvis frame)
+    pitches_deg: tuple[float, ...] = (0.0, 25.0, 50.0, 70.0)   # paddle pitch candidates (0 = along the box, forward)
+    friction: float = 1.2             # paddle-box friction (the paddle geoms' mu; MuJoCo takes the larger)
+    squeeze_safety: float = 1.5       # squeeze = safety * m g / (2 mu): the friction it takes to hold the box
+
+
+def box_axes(T_pelvis_box: np.ndarray, box_size: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """The box's grasp axes in the pelvis frame: ``lateral`` (the horizontal box axis closest to the pelvis y,
+    pointing left), ``forward`` (horizontal, away from the robot), ``up``; the half-width along ``lateral``
+    and the half-height along ``up``. Raises if the box lies on an edge (no axis near vertical)."""
+    R = np.asarray(T_pelvis_box, dtype=np.float64)[:3, :3]
+    size = np.asarray(box_size, dtype=np.float64)
+    k_up = int(np.argmax(np.abs(R[2])))
+    if abs(R[2, k_up]) < math.cos(math.radians(20.0)):
+        raise ValueError(f"box is tilted {math.degrees(math.acos(abs(R[2, k_up]))):.0f} deg: no face is horizontal")
+    up = R[:, k_up] * np.sign(R[2, k_up])
+    horiz = [k for k in range(3) if k != k_up]
+    k_lat = max(horiz, key=lambda k: abs(R[1, k]))
+    lateral = R[:, k_lat] * (1.0 if R[1, k_lat] >= 0 else -1.0)
+    forward = np.cross(lateral, up)
+    return lateral, forward, up, 0.5 * float(size[k_lat]), 0.5 * float(size[k_up])
+
+
+class BoxGrasp:
+    """Paddle-face targets (4x4, pelvis frame) around a box pose, for one paddle pitch.
+
+    Both paddle frames share the rotation ``[x, y, z] = [y × z, lateral, -d]`` with the paddle direction
+    ``d = cos(pitch) forward - sin(pitch) up`` (pitch 0: the paddles point forward along the box, 90: down).
+    """
+
+    def __init__(self, box_size: np.ndarray, cfg: GraspConfig, pitch_deg: float):
+        self.size = np.asarray(box_size, dtype=np.float64)
+        if self.size.shape != (3,) or not (self.size > 0).all():
+            raise ValueError(f"box size must be 3 positive edge lengths, got {box_size}")
+        self.cfg, self.pitch = cfg, float(pitch_deg)
+
+    def targets(self, T_pelvis_box: np.ndarray, opening: float) -> tuple[np.ndarray, np.ndarray]:
+        """Left/right paddle targets with each face ``opening`` m outside its box face (negative: inside)."""
+        lateral, forward, up, half_w, _ = box_axes(T_pelvis_box, self.size)
+        c = np.asarray(T_pelvis_box, dtype=np.float64)[:3, 3]
+        p = math.radians(self.pitch)
+        d = math.cos(p) * forward - math.sin(p) * up
+        z = -d
+        y = lateral
+        R = np.stack([np.cross(y, z), y, z], axis=1)
+        out = []
+        for sign in (1.0, -1.0):
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = c + sign * (half_w + opening) * lateral
+            out.append(T)
+        return out[0], out[1]
+
+
+@dataclasses.dataclass
+class PickPlan:
+    """Upper-body joint waypoints [15] of a pick, all solved at one paddle pitch."""
+
+    pitch_deg: float
+    pregrasp: np.ndarray
+    grasp: np.ndarray
+    lift: np.ndarray
+    carry: np.ndarray
+    T_box_left: np.ndarray   # paddle frames relative to the box at the grasp (for placing it later)
+    T_box_right: np.ndarray
+    results: dict[str, IKResult]
+
+
+@dataclasses.dataclass
+class PlacePlan:
+    preplace: np.ndarray
+    place: np.ndarray
+    release: np.ndarray
+    results: dict[str, IKResult]
+
+
+def _translate(T: np.ndarray, dp: np.ndarray) -> np.ndarray:
+    out = np.array(T, dtype=np.float64, copy=True)
+    out[:3, 3] += dp
+    return out
+
+
+class ArmPlanner:
+    """Plans picks and places of a box of known size with :class:`UpperBodyIK`; refuses what it cannot do."""
+
+    def __init__(self, robot: Robot | None = None, box_size: tuple[float, float, float] = (0.30, 0.40, 0.30),
+                 cfg: GraspConfig | None = None, ik: UpperBodyIK | None = None):
+        self.ik = ik or UpperBodyIK(robot)
+        self.robot = self.ik.robot
+        self.cfg = cfg or GraspConfig()
+        self.box_size = np.asarray(box_size, dtype=np.float64)
+
+    def squeeze_force(self, mass_kg: float) -> float:
+        """Normal force per paddle (N) that holds ``mass_kg`` by friction, with the safety factor."""
+        return self.cfg.squeeze_safety * mass_kg * GRAVITY / (2.0 * self.cfg.friction)
+
+    @property
+    def ready(self) -> np.ndarray:
+        """Upper-body pose while walking without a box: the default pose."""
+        return self.ik.q_default.copy()
+
+    def carry_box_pose(self, T_pelvis_box: np.ndarray) -> np.ndarray:
+        """The box pose while carrying: at ``carry_position``, upright, its lateral axis along the pelvis y."""
+        lateral, forward, up, _, _ = box_axes(T_pelvis_box, self.box_size)
+        T = np.eye(4)
+        T[:3, :3] = T_pelvis_box[:3, :3]
+        # remove the box's yaw relative to the pelvis (turn it about "up" so "lateral" is the pelvis y)
+        yaw = math.atan2(lateral[0], lateral[1])
+        c, s = math.cos(yaw), math.sin(yaw)
+        Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        T[:3, :3] = Rz @ T_pelvis_box[:3, :3]
+        T[:3, 3] = self.cfg.carry_position
+        return T
+
+    def plan_pick(self, T_pelvis_box: np.ndarray, mass_kg: float, q_now: np.ndarray | None = None) -> PickPlan:
+        """Waypoints of a pick of the box at ``T_pelvis_box``; raises :class:`UnreachableError` naming, per
+        paddle pitch tried, the first waypoint that failed and why."""
+        cfg, ik = self.cfg, self.ik
+        T_box = np.asarray(T_pelvis_box, dtype=np.float64)
+        squeeze = self.squeeze_force(mass_kg)
+        failures = []
+        for pitch in cfg.pitches_deg:
+            g = BoxGrasp(self.box_size, cfg, pitch)
+            lift_box = _translate(T_box, np.array([0.0, 0.0, cfg.lift_height]))
+            carry_box = self.carry_box_pose(T_box)
+            stages = [("pre-grasp", g.targets(T_box, cfg.pregrasp_open), 0.0, 0.0),
+                      ("grasp", g.targets(T_box, -cfg.squeeze_depth), mass_kg, squeeze),
+                      ("lift", g.targets(lift_box, -cfg.squeeze_depth), mass_kg, squeeze),
+                      ("carry", g.targets(carry_box, -cfg.squeeze_depth), mass_kg, squeeze)]
+            seed = self.ready if q_now is None else np.asarray(q_now, dtype=np.float64)
+            results: dict[str, IKResult] = {}
+            failed = None
+            for name, (TL, TR), m, f in stages:
+                res = ik.solve(TL, TR, q_seed=seed, payload_kg=m, squeeze_n=f)
+                results[name] = res
+                if not res.ok:
+                    failed = f"pitch {pitch:.0f} deg, {name}: {res.reason}"
+                    break
+                seed = res.q
+            if failed:
+                failures.append(failed)
+                continue
+            TL, TR = g.targets(T_box, -cfg.squeeze_depth)
+            inv = np.linalg.inv(T_box)
+            return PickPlan(pitch, results["pre-grasp"].q, results["grasp"].q, results["lift"].q,
+                            results["carry"].q, inv @ TL, inv @ TR, results)
+        raise UnreachableError(f"pick of the box at {np.round(T_box[:3, 3], 3).tolist()} (pelvis frame)",
+                               _summary(failures))
+
+    def plan_place(self, T_pelvis_target: np.ndarray, pick: PickPlan, mass_kg: float,
+                   q_now: np.ndarray | None = None) -> PlacePlan:
+        """Waypoints putting the held box (paddle frames ``pick.T_box_*``) at ``T_pelvis_target``."""
+        cfg, ik = self.cfg, self.ik
+        T_t = np.asarray(T_pelvis_target, dtype=np.float64)
+        squeeze = self.squeeze_force(mass_kg)
+        g = BoxGrasp(self.box_size, cfg, pick.pitch_deg)
+        above = _translate(T_t, np.array([0.0, 0.0, cfg.place_clearance]))
+        stages = [("pre-place", (above @ pick.T_box_left, above @ pick.T_box_right), mass_kg, squeeze),
+                  ("place", (T_t @ pick.T_box_left, T_t @ pick.T_box_right), mass_kg, squeeze),
+                  ("release", g.targets(T_t, cfg.release_open), 0.0, 0.0)]
+        seed = pick.carry if q_now is None else np.asarray(q_now, dtype=np.float64)
+        results: dict[str, IKResult] = {}
+        for name, (TL, TR), m, f in stages:
+            res = ik.solve(TL, TR, q_seed=seed, payload_kg=m, squeeze_n=f)
+            results[name] = res
+            if not res.ok:
+                raise UnreachableError(f"place at {np.round(T_t[:3, 3], 3).tolist()} (pelvis frame), {name}", res)
+            seed = res.q
+        return PlacePlan(results["pre-place"].q, results["place"].q, results["release"].q, results)
+
+
+def _summary(failures: list[str]) -> IKResult:
+    nan2 = np.full(2, np.nan)
+    return IKResult(False, np.zeros(15), " | ".join(failures), nan2, nan2, nan2, np.full(15, np.nan), float("nan"), 0)
+
+
+class JointTrajectory:
+    """Minimum-jerk joint-space segments through waypoints, sampled at the policy rate.
+
+    Each segment's duration is the larger of ``min_duration`` and the time that keeps every joint's peak
+    speed (1.875 x the mean speed of a minimum-jerk profile) below ``speed_fraction`` x its velocity limit.
+    """
+
+    def __init__(self, q0: np.ndarray, velocity_limit: np.ndarray, speed_fraction: float = 0.25,
+                 min_duration: float = 0.5):
+        self.vmax = np.asarray(velocity_limit, dtype=np.float64) * speed_fraction
+        self.min_duration = float(min_duration)
+        self.t_end = 0.0
+        self.segments: list[tuple[float, float, np.ndarray, np.ndarray]] = []  # (t0, T, q_start, q_goal)
+        self.q_end = np.asarray(q0, dtype=np.float64).copy()
+
+    @staticmethod
+    def minimum_jerk(s: np.ndarray | float) -> np.ndarray | float:
+        s = np.clip(s, 0.0, 1.0)
+        return s ** 3 * (10.0 - 15.0 * s + 6.0 * s * s)
+
+    def duration(self, q_from: np.ndarray, q_to: np.ndarray) -> float:
+        return max(self.min_duration, float(np.max(1.875 * np.abs(q_to - q_from) / self.vmax)))
+
+    def go_to(self, t_start: float, q_goal: np.ndarray, duration: float | None = None) -> float:
+        """Append a segment from the current end pose, starting at ``t_start`` (or when the last one ends);
+        returns the time it ends."""
+        q_goal = np.asarray(q_goal, dtype=np.float64)
+        if not np.isfinite(q_goal).all():
+            raise ValueError("joint waypoint is not finite")
+        t0 = max(float(t_start), self.t_end)
+        T = self.duration(self.q_end, q_goal) if duration is None else max(float(duration), 1e-3)
+        self.segments.append((t0, T, self.q_end.copy(), q_goal.copy()))
+        self.q_end = q_goal.copy()
+        self.t_end = t0 + T
+        return self.t_end
+
+    def sample(self, t: float) -> np.ndarray:
+        """Joint targets at time ``t`` (the last pose after the end, the first before the start)."""
+        q = None
+        for t0, T, qa, qb in self.segments:
+            if t < t0:
+                break
+            q = qa + (qb - qa) * self.minimum_jerk((t - t0) / T)
+        if q is None:
+            return (self.segments[0][2] if self.segments else self.q_end).copy()
+        return q
+
+    def done(self, t: float) -> bool:
+        return t >= self.t_end

@@ -1,0 +1,447 @@
+"""The box-handling phase machine of the paper's two scenarios (§II, §IV-D), in plain Python.
+
+:class:`BoxTaskMachine` is one state machine. Every policy step (10 ms) it takes a
+:class:`TaskObservation` (the robot's planar pose and pelvis height, its upper-body joints, the newest
+box detections of a :class:`lalo.task.perception.BoxPoseEstimator`, the grasp's contact / holding
+state) and returns a :class:`TaskAction`: the locomotion command ``[vx, vy, wz, z_b*]`` and the 15
+upper-body joint targets (waist + arms). A cycle:
+
+    SEEK -> (NAV_TURN -> NAV_WALK -> NAV_ALIGN ->) NAV_APPROACH -> NAV_STOP        walk to the box
+    -> SQUAT -> REACH -> GRASP -> LIFT                                               squat, grasp, lift
+    -> (NAV_TURN -> NAV_WALK -> NAV_ALIGN ->) NAV_APPROACH -> NAV_STOP              carry to the place
+    -> PLACE_SQUAT -> LOWER -> RELEASE -> RETRACT                                    squat, put down
+    -> SEEK (next box) | DONE (all cycles) ; any phase -> FAILED (with a reason)
+
+Navigation only walks forward and turns (the shipped policy stands for backward and sideways
+commands): to reach a pose it turns toward a waypoint ``approach_distance`` behind the goal, walks
+there, turns to the goal heading and walks the last straight stretch with a line-following steering
+law, stopping ``coast_distance`` early (the gait coasts that far). The box target comes from the
+estimator only; the arms are planned from the estimate re-taken after the squat. Every transition is
+in :attr:`BoxTaskMachine.history` (time, from, to, why).
+"""
+from __future__ import annotations
+
+import dataclasses
+import enum
+import math
+from typing import Sequence
+
+import numpy as np
+
+from lalo.task.ik import UnreachableError
+from lalo.task.manipulation import ArmPlanner, JointTrajectory, PickPlan, box_axes
+from lalo.task.perception import BoxDetection
+
+__all__ = ["BoxTaskMachine", "MachineConfig", "Phase", "TaskAction", "TaskObservation", "TaskGoal"]
+
+
+class Phase(str, enum.Enum):
+    SEEK = "seek"
+    NAV_TURN = "nav_turn"
+    NAV_WALK = "nav_walk"
+    NAV_ALIGN = "nav_align"
+    NAV_APPROACH = "nav_approach"
+    NAV_STOP = "nav_stop"
+    SQUAT = "squat"
+    REACH = "reach"
+    GRASP = "grasp"
+    LIFT = "lift"
+    PLACE_SQUAT = "place_squat"
+    LOWER = "lower"
+    RELEASE = "release"
+    RETRACT = "retract"
+    DONE = "done"
+    FAILED = "failed"
+
+
+NAV_PHASES = (Phase.NAV_TURN, Phase.NAV_WALK, Phase.NAV_ALIGN, Phase.NAV_APPROACH, Phase.NAV_STOP)
+
+
+@dataclasses.dataclass(frozen=True)
+class MachineConfig:
+    """Gains, speeds, heights and timeouts of the phase machine (SI units, angles in rad)."""
+
+    walk_height: float = 0.85          # z_b* while walking (inside the trained walk range 0.80-0.93)
+    min_height: float = 0.60           # lowest squat (the trained standing-squat range starts at 0.60)
+    max_height: float = 0.85
+    box_above_pelvis: float = 0.08     # squat so the box centre is this far above the pelvis (if it can)
+    walk_speed: float = 0.30           # m/s forward (the gait switches on at 0.15-0.18 m/s)
+    approach_speed: float = 0.25
+    turn_rate: float = 0.80            # rad/s commanded (the policy turns at about half of it)
+    heading_gain: float = 1.5          # wz per rad of heading error while walking
+    cross_track_gain: float = 2.0      # wz per m of lateral error on the final line
+    standoff: float = 0.44             # m, pelvis to box centre along the heading when grasping
+    approach_distance: float = 0.9     # m, length of the final straight line
+    coast_distance: float = 0.06       # m the robot walks on after a stop command
+    waypoint_tolerance: float = 0.35   # m (the robot drifts ~0.1 m/s forward while it turns in place)
+    heading_tolerance: float = math.radians(8.0)
+    line_tolerance: float = 0.15       # m: closer than this to the final line, skip the waypoint
+    max_final_offset: float = 0.08     # m sideways from the goal near its end: approach again
+    max_reapproaches: int = 2
+    settle_time: float = 0.8           # s standing still before squatting / after the stop
+    height_tolerance: float = 0.025    # m, |h - z*| to count a squat as reached
+    association_radius: float = 0.35   # m, a detection within this of the tracked box is the same box
+    perception_timeout: float = 3.0    # s without a usable detection in SEEK -> FAILED
+    grasp_timeout: float = 1.5         # s waiting for both paddles to touch
+    phase_timeout: float = 40.0        # s in any one phase -> FAILED
+    nominal_mass: float = 5.0          # kg the arm planner checks torques for
+    loaded_stand_vx: float = -0.2      # m/s commanded to stand still with a box (see BoxTaskMachine._stand)
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskGoal:
+    """What the machine is asked to do: where the boxes come from and where they go."""
+
+    source_center: np.ndarray               # [3] world: the rack shelf / pallet top centre
+    source_yaw: float                       # heading the robot faces when picking
+    place_targets: Sequence[np.ndarray]     # 4x4 world box poses, one per cycle
+    place_yaw: float
+    cycles: int
+    pick_rule: str = "nearest"              # "nearest" (rack) or "highest" (top of a pallet column)
+    source_radius: float = 0.8              # m, detections farther than this (xy) from source_center are ignored
+
+
+@dataclasses.dataclass
+class TaskObservation:
+    time: float
+    base_xy: np.ndarray                 # [2] world
+    base_yaw: float
+    base_height: float                  # pelvis above the lower sole
+    T_world_pelvis: np.ndarray          # 4x4
+    q_upper: np.ndarray                 # [15] measured
+    detections: list[BoxDetection] | None = None   # None: no new frame this step
+    contact: tuple[bool, bool] = (False, False)    # left / right paddle touches the tracked box
+    holding: bool = False               # the grasp holds the box
+
+
+@dataclasses.dataclass
+class TaskAction:
+    command: np.ndarray                 # [vx, vy, wz, z_b*]
+    q_upper: np.ndarray                 # [15] joint targets (before gravity compensation)
+    payload_kg: float                   # mass the arms should compensate
+    attach: bool = False                # ask the grasp to close on the tracked box
+    release: bool = False               # ask the grasp to let go
+    phase: Phase = Phase.SEEK
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def _yaw_of(R: np.ndarray) -> float:
+    return math.atan2(R[1, 0], R[0, 0])
+
+
+class BoxTaskMachine:
+    """Phase machine of one robot; see the module docstring for the phases."""
+
+    def __init__(self, goal: TaskGoal, planner: ArmPlanner, cfg: MachineConfig | None = None):
+        if goal.cycles < 1 or goal.cycles > len(goal.place_targets):
+            raise ValueError(f"cycles must be 1..{len(goal.place_targets)} (one place target each), got {goal.cycles}")
+        if goal.pick_rule not in ("nearest", "highest"):
+            raise ValueError(f"pick_rule must be 'nearest' or 'highest', got {goal.pick_rule!r}")
+        self.goal, self.planner, self.cfg = goal, planner, cfg or MachineConfig()
+        self.phase = Phase.SEEK
+        self.phase_start = 0.0
+        self.cycle = 0
+        self.reason = ""
+        self.history: list[tuple[float, str, str, str]] = []
+        self.cycle_times: list[float] = []
+        self._cycle_start = 0.0
+        self.arm = JointTrajectory(planner.ready, planner.robot.velocity_limit[planner.ik.upper_ids])
+        self.z_target = self.cfg.walk_height
+        self.tracked: np.ndarray | None = None      # 4x4 world pose of the box being handled (estimate)
+        self.tracked_at_pick: np.ndarray | None = None
+        self.nav_goal: tuple[np.ndarray, float] | None = None   # (xy, yaw)
+        self.nav_kind = "pick"
+        self.pick: PickPlan | None = None
+        self.payload = 0.0
+        self._last_seen = 0.0
+        self._settled_since: float | None = None
+        self._attach = False
+        self._release = False
+        self._obs: TaskObservation | None = None
+        self._turn_heading: float | None = None
+        self.reapproaches = 0
+
+    # -- bookkeeping -------------------------------------------------------------------------------
+    def _go(self, t: float, phase: Phase, why: str) -> None:
+        o = self._obs
+        where = "" if o is None else f" @({o.base_xy[0]:.2f}, {o.base_xy[1]:.2f}, {math.degrees(o.base_yaw):.0f} deg)"
+        self.history.append((round(t, 3), self.phase.value, phase.value, why + where))
+        self.phase, self.phase_start = phase, t
+        self._settled_since = None
+        self._turn_heading = None
+
+    def fail(self, t: float, reason: str) -> None:
+        self.reason = reason
+        self._go(t, Phase.FAILED, reason)
+
+    @property
+    def finished(self) -> bool:
+        return self.phase in (Phase.DONE, Phase.FAILED)
+
+    # -- perception ------------------------------------------------------------------------------
+    def _candidates(self, dets: list[BoxDetection]) -> list[np.ndarray]:
+        src = np.asarray(self.goal.source_center, dtype=np.float64)
+        out = []
+        for d in dets:
+            p = d.T_world_box[:3, 3]
+            if np.linalg.norm(p[:2] - src[:2]) <= self.goal.source_radius:
+                out.append(np.asarray(d.T_world_box, dtype=np.float64))
+        return out
+
+    def _select(self, obs: TaskObservation, cands: list[np.ndarray]) -> np.ndarray | None:
+        if not cands:
+            return None
+        if self.goal.pick_rule == "highest":
+            return max(cands, key=lambda T: T[2, 3])
+        return min(cands, key=lambda T: float(np.linalg.norm(T[:2, 3] - obs.base_xy)))
+
+    def _track(self, obs: TaskObservation) -> bool:
+        """Update the tracked box from this step's detections (nearest within the association radius)."""
+        if obs.detections is None or self.tracked is None:
+            return False
+        best, dist = None, self.cfg.association_radius
+        for d in obs.detections:
+            e = float(np.linalg.norm(d.T_world_box[:3, 3] - self.tracked[:3, 3]))
+            if e < dist:
+                best, dist = d, e
+        if best is None:
+            return False
+        self.tracked = np.asarray(best.T_world_box, dtype=np.float64)
+        self._last_seen = obs.time
+        return True
+
+    def _pick_pose(self) -> tuple[np.ndarray, float]:
+        """Stand pose facing the tracked box: ``standoff`` in front of it along the box axis nearest the
+        source heading (the robot squeezes the box's other horizontal axis)."""
+        T = self.tracked
+        R = T[:3, :3]
+        best, heading = -2.0, self.goal.source_yaw
+        for k in range(3):
+            a = R[:, k]
+            if abs(a[2]) > 0.5:
+                continue
+            for s in (1.0, -1.0):
+                yaw = math.atan2(s * a[1], s * a[0])
+                c = math.cos(_wrap(yaw - self.goal.source_yaw))
+                if c > best:
+                    best, heading = c, yaw
+        xy = T[:2, 3] - self.cfg.standoff * np.array([math.cos(heading), math.sin(heading)])
+        return xy, heading
+
+    def _place_pose(self) -> tuple[np.ndarray, float]:
+        T = self.goal.place_targets[self.cycle]
+        yaw = self.goal.place_yaw
+        return T[:2, 3] - self.cfg.standoff * np.array([math.cos(yaw), math.sin(yaw)]), yaw
+
+    # -- navigation ------------------------------------------------------------------------------
+    def _start_nav(self, t: float, obs: TaskObservation, kind: str) -> None:
+        self.nav_kind = kind
+        self.reapproaches = 0
+        self.nav_goal = self._pick_pose() if kind == "pick" else self._place_pose()
+        xy, yaw = self.nav_goal
+        along, cross, _ = self._line_coords(obs, xy, yaw)
+        head_err = abs(_wrap(yaw - obs.base_yaw))
+        if along > 0.0 and abs(cross) < self.cfg.line_tolerance and head_err < 3 * self.cfg.heading_tolerance:
+            self._go(t, Phase.NAV_APPROACH, f"on the final line to the {kind} pose")
+        else:
+            self._go(t, Phase.NAV_TURN, f"turn toward the {kind} approach waypoint")
+
+    def _line_coords(self, obs: TaskObservation, xy: np.ndarray, yaw: float) -> tuple[float, float, float]:
+        """Distance still to go along the goal heading, signed lateral offset (left +), distance."""
+        d = np.asarray(xy) - obs.base_xy
+        u = np.array([math.cos(yaw), math.sin(yaw)])
+        along = float(d @ u)
+        cross = float(u[0] * d[1] - u[1] * d[0])  # goal line left of the robot: +
+        return along, cross, float(np.linalg.norm(d))
+
+    def _waypoint(self) -> np.ndarray:
+        xy, yaw = self.nav_goal
+        return xy - self.cfg.approach_distance * np.array([math.cos(yaw), math.sin(yaw)])
+
+    def _nav_step(self, t: float, obs: TaskObservation) -> np.ndarray:
+        cfg = self.cfg
+        z = self.z_target
+        if self.nav_kind == "pick" and self._track(obs):
+            self.nav_goal = self._pick_pose()  # re-estimated while walking up to it
+        xy, yaw = self.nav_goal
+        if self.phase == Phase.NAV_TURN:
+            d = self._waypoint() - obs.base_xy
+            if np.linalg.norm(d) < cfg.waypoint_tolerance:
+                self._go(t, Phase.NAV_ALIGN, f"within {cfg.waypoint_tolerance:.2f} m of the waypoint")
+                return self._stand(z)
+            if self._turn_heading is None:  # fixed when the turn starts: the robot drifts while it turns
+                self._turn_heading = math.atan2(d[1], d[0])
+            err = _wrap(self._turn_heading - obs.base_yaw)
+            if abs(err) < cfg.heading_tolerance:
+                self._go(t, Phase.NAV_WALK, "facing the waypoint")
+            return np.array([0.0, 0.0, math.copysign(cfg.turn_rate, err), z])
+        if self.phase == Phase.NAV_WALK:
+            wp = self._waypoint()
+            d = wp - obs.base_xy
+            err = _wrap(math.atan2(d[1], d[0]) - obs.base_yaw)
+            dist = float(np.linalg.norm(d))
+            if dist < cfg.waypoint_tolerance or (d @ np.array([math.cos(obs.base_yaw), math.sin(obs.base_yaw)]) < 0):
+                self._go(t, Phase.NAV_ALIGN, f"reached the waypoint ({dist:.2f} m)")
+                return self._stand(z)
+            if abs(err) > 4 * cfg.heading_tolerance:
+                self._go(t, Phase.NAV_TURN, f"heading off by {math.degrees(err):.0f} deg")
+            wz = float(np.clip(cfg.heading_gain * err, -cfg.turn_rate, cfg.turn_rate))
+            return np.array([cfg.walk_speed, 0.0, wz, z])
+        if self.phase == Phase.NAV_ALIGN:
+            err = _wrap(yaw - obs.base_yaw)
+            if abs(err) < cfg.heading_tolerance:
+                self._go(t, Phase.NAV_APPROACH, "facing the goal")
+            return np.array([0.0, 0.0, math.copysign(cfg.turn_rate, err), z])
+        if self.phase == Phase.NAV_APPROACH:
+            along, cross, _ = self._line_coords(obs, xy, yaw)
+            if along < cfg.line_tolerance + 0.15 and abs(cross) > cfg.max_final_offset:
+                # missed the line: it cannot step sideways or back, so it walks a loop and comes again
+                self.reapproaches += 1
+                if self.reapproaches > cfg.max_reapproaches:
+                    self.fail(t, f"{self.nav_kind} pose missed by {abs(cross):.2f} m sideways "
+                                 f"{cfg.max_reapproaches + 1} times")
+                    return self._stand(z)
+                self._go(t, Phase.NAV_TURN, f"{abs(cross):.2f} m off the final line: approach again")
+                return self._stand(z)
+            if along <= cfg.coast_distance:
+                self._go(t, Phase.NAV_STOP, f"stop {along:.2f} m before the {self.nav_kind} pose")
+                return self._stand(z)
+            err = _wrap(yaw - obs.base_yaw)
+            wz = float(np.clip(cfg.heading_gain * err + cfg.cross_track_gain * cross, -cfg.turn_rate, cfg.turn_rate))
+            return np.array([cfg.approach_speed, 0.0, wz, z])
+        # NAV_STOP: stand until settled
+        if self._settled(t, True):
+            if self.nav_kind == "pick":
+                self.z_target = self._squat_height(self.tracked[2, 3])
+                self._go(t, Phase.SQUAT, f"at the pick pose; squat to {self.z_target:.2f} m")
+            else:
+                self.z_target = self._squat_height(self.goal.place_targets[self.cycle][2, 3])
+                self._go(t, Phase.PLACE_SQUAT, f"at the place pose; squat to {self.z_target:.2f} m")
+        return self._stand(z)
+
+    def _stand(self, z: float) -> np.ndarray:
+        """Standing command; with a box in the hands a backward speed the policy answers by standing (it does
+        not walk backward) instead of 0, at which the front load makes it walk on."""
+        return np.array([self.cfg.loaded_stand_vx if self.payload > 0 else 0.0, 0.0, 0.0, z])
+
+    def _squat_height(self, box_z: float) -> float:
+        c = self.cfg
+        return float(np.clip(box_z - c.box_above_pelvis, c.min_height, c.max_height))
+
+    def _settled(self, t: float, cond: bool) -> bool:
+        if not cond:
+            self._settled_since = None
+            return False
+        if self._settled_since is None:
+            self._settled_since = t
+        return t - self._settled_since >= self.cfg.settle_time
+
+    # -- the step --------------------------------------------------------------------------------
+    def step(self, obs: TaskObservation) -> TaskAction:
+        """Advance one policy step."""
+        t, cfg = obs.time, self.cfg
+        self._obs = obs
+        self._attach = self._release = False
+        if not self.finished and t - self.phase_start > cfg.phase_timeout:
+            self.fail(t, f"timeout: {cfg.phase_timeout:.0f} s in phase {self.phase.value}")
+        if self.phase in (Phase.LIFT,) + NAV_PHASES + (Phase.PLACE_SQUAT, Phase.LOWER) and self.pick is not None \
+                and not obs.holding:
+            self.fail(t, f"box dropped in phase {self.phase.value}")
+        cmd = self._stand(self.z_target)
+        ph = self.phase
+        if ph == Phase.SEEK:
+            cmd = self._seek(t, obs)
+        elif ph in NAV_PHASES:
+            cmd = self._nav_step(t, obs)
+        elif ph == Phase.SQUAT:
+            self._squat(t, obs)
+        elif ph == Phase.REACH:
+            if self.arm.done(t):
+                self._go(t, Phase.GRASP, "paddles pressed on the box faces")
+        elif ph == Phase.GRASP:
+            self._attach = True
+            if obs.holding:
+                self.payload = cfg.nominal_mass
+                self.arm.go_to(t, self.pick.lift)
+                self.arm.go_to(t, self.pick.carry)
+                self.z_target = cfg.walk_height
+                self._go(t, Phase.LIFT, "both paddles in contact: box held")
+            elif t - self.phase_start > cfg.grasp_timeout:
+                self.fail(t, f"no grasp: paddle contact left/right = {obs.contact}")
+        elif ph == Phase.LIFT:
+            if self.arm.done(t) and self._settled(t, abs(obs.base_height - self.z_target) < cfg.height_tolerance):
+                self._start_nav(t, obs, "place")
+        elif ph == Phase.PLACE_SQUAT:
+            self._place_squat(t, obs)
+        elif ph == Phase.LOWER:
+            if self.arm.done(t):
+                self._go(t, Phase.RELEASE, "box on the target")
+        elif ph == Phase.RELEASE:
+            self._release = True
+            if not obs.holding:
+                self.payload = 0.0
+                self.arm.go_to(t, self._place_plan.release)
+                self.arm.go_to(t, self.planner.ready)
+                self.z_target = cfg.walk_height
+                self.pick = None
+                self._go(t, Phase.RETRACT, "released")
+        elif ph == Phase.RETRACT:
+            if self.arm.done(t) and abs(obs.base_height - self.z_target) < cfg.height_tolerance:
+                self.cycle += 1
+                self.cycle_times.append(t - self._cycle_start)
+                self._cycle_start = t
+                if self.cycle >= self.goal.cycles:
+                    self._go(t, Phase.DONE, f"{self.cycle} cycle(s) done")
+                else:
+                    self.tracked = None
+                    self._go(t, Phase.SEEK, f"cycle {self.cycle + 1}: next box")
+        if self.finished:
+            cmd = self._stand(self.z_target)
+        return TaskAction(command=cmd, q_upper=self.arm.sample(t), payload_kg=self.payload, attach=self._attach,
+                          release=self._release, phase=self.phase)
+
+    def _seek(self, t: float, obs: TaskObservation) -> np.ndarray:
+        if obs.detections is not None:
+            target = self._select(obs, self._candidates(obs.detections))
+            if target is not None:
+                self.tracked = target
+                self._last_seen = t
+                self._start_nav(t, obs, "pick")
+                return self._stand(self.z_target)
+        if t - self.phase_start > self.cfg.perception_timeout:
+            self.fail(t, f"no box detected at the source for {self.cfg.perception_timeout:.0f} s")
+        return self._stand(self.z_target)
+
+    def _squat(self, t: float, obs: TaskObservation) -> None:
+        self._track(obs)
+        if not self._settled(t, abs(obs.base_height - self.z_target) < self.cfg.height_tolerance):
+            return
+        if obs.detections is None:  # plan from a fresh frame
+            return
+        T_pb = np.linalg.inv(obs.T_world_pelvis) @ self.tracked
+        try:
+            box_axes(T_pb, self.planner.box_size)
+            self.pick = self.planner.plan_pick(T_pb, self.cfg.nominal_mass, q_now=obs.q_upper)
+        except (UnreachableError, ValueError) as e:
+            self.fail(t, f"pick refused: {e}")
+            return
+        self.tracked_at_pick = self.tracked.copy()
+        self.arm.go_to(t, self.pick.pregrasp)
+        self.arm.go_to(t, self.pick.grasp)
+        self._go(t, Phase.REACH, f"pick planned at paddle pitch {self.pick.pitch_deg:.0f} deg")
+
+    def _place_squat(self, t: float, obs: TaskObservation) -> None:
+        if not self._settled(t, abs(obs.base_height - self.z_target) < self.cfg.height_tolerance):
+            return
+        T_pt = np.linalg.inv(obs.T_world_pelvis) @ self.goal.place_targets[self.cycle]
+        try:
+            self._place_plan = self.planner.plan_place(T_pt, self.pick, self.cfg.nominal_mass, q_now=obs.q_upper)
+        except UnreachableError as e:
+            self.fail(t, f"place refused: {e}")
+            return
+        self.arm.go_to(t, self._place_plan.preplace)
+        self.arm.go_to(t, self._place_plan.place)
+        self._go(t, Phase.LOWER, "place planned")
