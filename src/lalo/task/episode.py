@@ -161,7 +161,7 @@ class TaskEpisode:
         L: TaskLayout = self.layout
         goal = TaskGoal(source_center=L.source_center, source_yaw=L.source_yaw, place_targets=L.place_targets,
                         place_yaw=L.place_yaw, cycles=trial.num_boxes,
-                        pick_rule="highest" if trial.scenario == "pallet" else "nearest")
+                        pick_rule="highest" if trial.scenario == "pallet" else "nearest", carry=trial.carry)
         self.machine = BoxTaskMachine(goal, self.planner, mcfg)
         self.grasp = WeldGrasp(m, L.weld_names, self.robot.hand_bodies)
         self.box_ids = [m.body(b).id for b in L.box_names]
@@ -181,6 +181,7 @@ class TaskEpisode:
         z0 = self.machine.cfg.walk_height
         q = spec.default_pos.copy()
         q[spec.leg_ids] = spec.table_offset(z0)
+        q[spec.other_ids] = self.planner.ready  # the arms start where the phase machine holds them
         d.qpos[:] = m.qpos0
         d.qpos[self.qadr] = q
         mujoco.mj_kinematics(m, d)

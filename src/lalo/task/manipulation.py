@@ -5,7 +5,7 @@ From a box pose ``T_pelvis_box`` (pelvis frame, from the perception) :class:`Box
 paddle-face targets of the five waypoints of a pick -- **pre-grasp** (paddles open beside the box),
 **grasp** (faces pressed ``squeeze_depth`` into the side faces), **lift** (grasp raised), **carry**
 (box close to the chest) -- and of a place (**pre-place** above the target, **place**, **release**
-(opened)). :class:`ArmPlanner` solves them with :class:`lalo.task.ik.UpperBodyIK` and refuses the
+(opened), **clear** (opened paddles raised)). :class:`ArmPlanner` solves them with :class:`lalo.task.ik.UpperBodyIK` and refuses the
 whole plan when one waypoint is unreachable or overloads a joint (:class:`lalo.task.ik.UnreachableError`).
 :class:`JointTrajectory` interpolates between waypoints with a minimum-jerk profile whose duration
 keeps every joint below ``speed_fraction`` x its velocity limit; :meth:`JointTrajectory.sample` gives
@@ -32,18 +32,28 @@ class GraspConfig:
     pregrasp_open: float = 0.07       # each paddle this far outside its box face before the squeeze
     squeeze_depth: float = 0.015      # paddle targets this far inside the faces: the PD presses the box
     release_open: float = 0.07        # opening after the release
+    clear_height: float = 0.10        # the open paddles' centres rise this much above the released box's top
+    clear_tolerance: float = 0.05     # m, the clear pose is a via point: this close is enough
     lift_height: float = 0.06         # the box is raised this much off its support (pelvis frame)
     place_clearance: float = 0.04     # pre-place: the box this far above its final pose
     carry_position: tuple[float, float, float] = (0.42, 0.0, 0.12)  # box centre while carrying (pelvis frame)
+    ready_position: tuple[float, float, float] = (0.30, 0.0, 0.15)  # between the open paddles while walking
+    ready_open: float = 0.10
     pitches_deg: tuple[float, ...] = (0.0, 25.0, 50.0, 70.0)   # paddle pitch candidates (0 = along the box, forward)
     friction: float = 1.2             # paddle-box friction (the paddle geoms' mu; MuJoCo takes the larger)
     squeeze_safety: float = 1.5       # squeeze = safety * m g / (2 mu): the friction it takes to hold the box
 
 
-def box_axes(T_pelvis_box: np.ndarray, box_size: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
-    """The box's grasp axes in the pelvis frame: ``lateral`` (the horizontal box axis closest to the pelvis y,
-    pointing left), ``forward`` (horizontal, away from the robot), ``up``; the half-width along ``lateral``
-    and the half-height along ``up``. Raises if the box lies on an edge (no axis near vertical)."""
+def box_axes(T_pelvis_box: np.ndarray, box_size: np.ndarray,
+             facing: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """The box's grasp axes in the pelvis frame seen from a torso facing yaw ``facing`` (None: toward the box):
+    ``lateral`` (the horizontal box axis closest to the torso's left, pointing left), ``forward`` (horizontal,
+    away from the torso), ``up``; the half-width along ``lateral`` and the half-height along ``up``. Raises if
+    the box lies on an edge (no axis near vertical)."""
+    if facing is None:
+        c0 = np.asarray(T_pelvis_box, dtype=np.float64)[:2, 3]
+        facing = math.atan2(c0[1], c0[0]) if np.linalg.norm(c0) > 1e-6 else 0.0
+    left = np.array([-math.sin(facing), math.cos(facing), 0.0])
     R = np.asarray(T_pelvis_box, dtype=np.float64)[:3, :3]
     size = np.asarray(box_size, dtype=np.float64)
     k_up = int(np.argmax(np.abs(R[2])))
@@ -51,8 +61,8 @@ def box_axes(T_pelvis_box: np.ndarray, box_size: np.ndarray) -> tuple[np.ndarray
         raise ValueError(f"box is tilted {math.degrees(math.acos(abs(R[2, k_up]))):.0f} deg: no face is horizontal")
     up = R[:, k_up] * np.sign(R[2, k_up])
     horiz = [k for k in range(3) if k != k_up]
-    k_lat = max(horiz, key=lambda k: abs(R[1, k]))
-    lateral = R[:, k_lat] * (1.0 if R[1, k_lat] >= 0 else -1.0)
+    k_lat = max(horiz, key=lambda k: abs(left @ R[:, k]))
+    lateral = R[:, k_lat] * (1.0 if left @ R[:, k_lat] >= 0 else -1.0)
     forward = np.cross(lateral, up)
     return lateral, forward, up, 0.5 * float(size[k_lat]), 0.5 * float(size[k_up])
 
@@ -99,14 +109,19 @@ class PickPlan:
     carry: np.ndarray
     T_box_left: np.ndarray   # paddle frames relative to the box at the grasp (for placing it later)
     T_box_right: np.ndarray
+    T_carry_box: np.ndarray  # the box pose while carrying (pelvis frame)
     results: dict[str, IKResult]
 
 
 @dataclasses.dataclass
 class PlacePlan:
+    """Upper-body joint waypoints [15] of a place; ``clear`` lifts the open paddles above the placed box so the
+    way back to the ready pose cannot sweep it off."""
+
     preplace: np.ndarray
     place: np.ndarray
     release: np.ndarray
+    clear: np.ndarray
     results: dict[str, IKResult]
 
 
@@ -125,6 +140,7 @@ class ArmPlanner:
         self.robot = self.ik.robot
         self.cfg = cfg or GraspConfig()
         self.box_size = np.asarray(box_size, dtype=np.float64)
+        self._ready: np.ndarray | None = None
 
     def squeeze_force(self, mass_kg: float) -> float:
         """Normal force per paddle (N) that holds ``mass_kg`` by friction, with the safety factor."""
@@ -132,8 +148,16 @@ class ArmPlanner:
 
     @property
     def ready(self) -> np.ndarray:
-        """Upper-body pose while walking without a box: the default pose."""
-        return self.ik.q_default.copy()
+        """Upper-body pose while walking without a box: paddles open ``ready_open`` beside a box-sized gap at
+        ``ready_position`` (above the hips, clear of racks, tables and the box tops); the default pose if that
+        is unreachable."""
+        if self._ready is None:
+            T = np.eye(4)
+            T[:3, 3] = self.cfg.ready_position
+            TL, TR = BoxGrasp(self.box_size, self.cfg, 0.0).targets(T, self.cfg.ready_open)
+            res = self.ik.solve(TL, TR)
+            self._ready = res.q if res.ok else self.ik.q_default.copy()
+        return self._ready.copy()
 
     def carry_box_pose(self, T_pelvis_box: np.ndarray) -> np.ndarray:
         """The box pose while carrying: at ``carry_position``, upright, its lateral axis along the pelvis y."""
@@ -179,7 +203,7 @@ class ArmPlanner:
             TL, TR = g.targets(T_box, -cfg.squeeze_depth)
             inv = np.linalg.inv(T_box)
             return PickPlan(pitch, results["pre-grasp"].q, results["grasp"].q, results["lift"].q,
-                            results["carry"].q, inv @ TL, inv @ TR, results)
+                            results["carry"].q, inv @ TL, inv @ TR, carry_box, results)
         raise UnreachableError(f"pick of the box at {np.round(T_box[:3, 3], 3).tolist()} (pelvis frame)",
                                _summary(failures))
 
@@ -188,21 +212,37 @@ class ArmPlanner:
         """Waypoints putting the held box (paddle frames ``pick.T_box_*``) at ``T_pelvis_target``."""
         cfg, ik = self.cfg, self.ik
         T_t = np.asarray(T_pelvis_target, dtype=np.float64)
+        # a box is symmetric under a half turn about its vertical axis: place it in the variant of the target
+        # closest to how it is held (else the paddles would have to swap sides)
+        # closest to how it is held once the waist faces the target
+        bearing = math.atan2(T_t[1, 3], T_t[0, 3])
+        c, s = math.cos(bearing), math.sin(bearing)
+        held = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ pick.T_carry_box[:3, :3]
+        flip = np.diag([-1.0, -1.0, 1.0, 1.0])
+        T_t = min((T_t, T_t @ flip), key=lambda T: -np.trace(held.T @ T[:3, :3]))
         squeeze = self.squeeze_force(mass_kg)
         g = BoxGrasp(self.box_size, cfg, pick.pitch_deg)
         above = _translate(T_t, np.array([0.0, 0.0, cfg.place_clearance]))
         stages = [("pre-place", (above @ pick.T_box_left, above @ pick.T_box_right), mass_kg, squeeze),
                   ("place", (T_t @ pick.T_box_left, T_t @ pick.T_box_right), mass_kg, squeeze),
-                  ("release", g.targets(T_t, cfg.release_open), 0.0, 0.0)]
-        seed = pick.carry if q_now is None else np.asarray(q_now, dtype=np.float64)
+                  ("release", g.targets(T_t, cfg.release_open), 0.0, 0.0),
+                  ("clear", g.targets(_translate(T_t, np.array([0.0, 0.0, box_axes(T_t, self.box_size)[4]
+                                                                + cfg.clear_height])), cfg.release_open), 0.0, 0.0)]
+        seed = (pick.carry if q_now is None else np.asarray(q_now, dtype=np.float64)).copy()
+        # start the waist facing the target (a target behind the robot is reached by turning the waist)
+        seed[0] = float(np.clip(bearing, ik.lower[0], ik.upper[0]))
         results: dict[str, IKResult] = {}
         for name, (TL, TR), m, f in stages:
             res = ik.solve(TL, TR, q_seed=seed, payload_kg=m, squeeze_n=f)
+            if name == "clear" and not res.ok and res.pos_err.max() <= cfg.clear_tolerance \
+                    and res.torque_ratio <= ik.cfg.torque_margin:
+                res.ok, res.reason = True, f"ok (a via point: within {1e3 * res.pos_err.max():.0f} mm)"
             results[name] = res
             if not res.ok:
                 raise UnreachableError(f"place at {np.round(T_t[:3, 3], 3).tolist()} (pelvis frame), {name}", res)
             seed = res.q
-        return PlacePlan(results["pre-place"].q, results["place"].q, results["release"].q, results)
+        return PlacePlan(results["pre-place"].q, results["place"].q, results["release"].q, results["clear"].q,
+                         results)
 
 
 def _summary(failures: list[str]) -> IKResult:

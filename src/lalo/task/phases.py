@@ -65,8 +65,9 @@ class MachineConfig:
     min_height: float = 0.60           # lowest squat (the trained standing-squat range starts at 0.60)
     max_height: float = 0.85
     box_above_pelvis: float = 0.08     # squat so the box centre is this far above the pelvis (if it can)
-    walk_speed: float = 0.30           # m/s forward (the gait switches on at 0.15-0.18 m/s)
-    approach_speed: float = 0.25
+    walk_speed: float = 0.35           # m/s forward (the gait switches on at 0.15-0.18 m/s with the arms down,
+                                       # later with them raised: at 0.25 m/s the ready pose stands)
+    approach_speed: float = 0.35
     turn_rate: float = 0.80            # rad/s commanded (the policy turns at about half of it)
     heading_gain: float = 1.5          # wz per rad of heading error while walking
     cross_track_gain: float = 2.0      # wz per m of lateral error on the final line
@@ -77,7 +78,10 @@ class MachineConfig:
     heading_tolerance: float = math.radians(8.0)
     line_tolerance: float = 0.15       # m: closer than this to the final line, skip the waypoint
     max_final_offset: float = 0.08     # m sideways from the goal near its end: approach again
+    at_goal_tolerance: float = 0.08    # m: this close to a goal pose (along and across), no walking
     max_reapproaches: int = 2
+    stop_timeout: float = 4.0          # s after a stop command the base must be still, else FAILED
+    still_speed: float = 0.05          # m/s counted as standing still
     settle_time: float = 0.8           # s standing still before squatting / after the stop
     height_tolerance: float = 0.025    # m, |h - z*| to count a squat as reached
     association_radius: float = 0.35   # m, a detection within this of the tracked box is the same box
@@ -85,6 +89,8 @@ class MachineConfig:
     grasp_timeout: float = 1.5         # s waiting for both paddles to touch
     phase_timeout: float = 40.0        # s in any one phase -> FAILED
     nominal_mass: float = 5.0          # kg the arm planner checks torques for
+    arm_speed_fraction: float = 0.25   # arm joints peak at this fraction of their velocity limit
+    waist_speed: float = 0.5           # rad/s peak of the waist (its reaction on the base makes the robot step)
     loaded_stand_vx: float = -0.2      # m/s commanded to stand still with a box (see BoxTaskMachine._stand)
 
 
@@ -98,6 +104,7 @@ class TaskGoal:
     place_yaw: float
     cycles: int
     pick_rule: str = "nearest"              # "nearest" (rack) or "highest" (top of a pallet column)
+    carry: str = "walk"                     # "walk" to the place pose, or "waist": place from the pick pose
     source_radius: float = 0.8              # m, detections farther than this (xy) from source_center are ignored
 
 
@@ -138,6 +145,8 @@ class BoxTaskMachine:
     def __init__(self, goal: TaskGoal, planner: ArmPlanner, cfg: MachineConfig | None = None):
         if goal.cycles < 1 or goal.cycles > len(goal.place_targets):
             raise ValueError(f"cycles must be 1..{len(goal.place_targets)} (one place target each), got {goal.cycles}")
+        if goal.carry not in ("walk", "waist"):
+            raise ValueError(f"carry must be 'walk' or 'waist', got {goal.carry!r}")
         if goal.pick_rule not in ("nearest", "highest"):
             raise ValueError(f"pick_rule must be 'nearest' or 'highest', got {goal.pick_rule!r}")
         self.goal, self.planner, self.cfg = goal, planner, cfg or MachineConfig()
@@ -148,7 +157,9 @@ class BoxTaskMachine:
         self.history: list[tuple[float, str, str, str]] = []
         self.cycle_times: list[float] = []
         self._cycle_start = 0.0
-        self.arm = JointTrajectory(planner.ready, planner.robot.velocity_limit[planner.ik.upper_ids])
+        vmax = planner.robot.velocity_limit[planner.ik.upper_ids].copy()
+        vmax[0] = self.cfg.waist_speed / self.cfg.arm_speed_fraction  # the waist swings the box: slow
+        self.arm = JointTrajectory(planner.ready, vmax, speed_fraction=self.cfg.arm_speed_fraction)
         self.z_target = self.cfg.walk_height
         self.tracked: np.ndarray | None = None      # 4x4 world pose of the box being handled (estimate)
         self.tracked_at_pick: np.ndarray | None = None
@@ -161,6 +172,7 @@ class BoxTaskMachine:
         self._attach = False
         self._release = False
         self._obs: TaskObservation | None = None
+        self._odometry: list[tuple[float, np.ndarray]] = []   # (t, xy) of the last 0.3 s
         self._turn_heading: float | None = None
         self.reapproaches = 0
 
@@ -238,13 +250,17 @@ class BoxTaskMachine:
 
     # -- navigation ------------------------------------------------------------------------------
     def _start_nav(self, t: float, obs: TaskObservation, kind: str) -> None:
+        cfg = self.cfg
         self.nav_kind = kind
         self.reapproaches = 0
         self.nav_goal = self._pick_pose() if kind == "pick" else self._place_pose()
         xy, yaw = self.nav_goal
         along, cross, _ = self._line_coords(obs, xy, yaw)
         head_err = abs(_wrap(yaw - obs.base_yaw))
-        if along > 0.0 and abs(cross) < self.cfg.line_tolerance and head_err < 3 * self.cfg.heading_tolerance:
+        if abs(along) < cfg.at_goal_tolerance and abs(cross) < cfg.at_goal_tolerance and head_err < cfg.heading_tolerance:
+            self._go(t, Phase.NAV_STOP, f"already at the {kind} pose ({along:+.2f} m, {cross:+.2f} m)")
+            return
+        if along > 0.0 and abs(cross) < cfg.line_tolerance and head_err < 3 * cfg.heading_tolerance:
             self._go(t, Phase.NAV_APPROACH, f"on the final line to the {kind} pose")
         else:
             self._go(t, Phase.NAV_TURN, f"turn toward the {kind} approach waypoint")
@@ -312,8 +328,13 @@ class BoxTaskMachine:
             err = _wrap(yaw - obs.base_yaw)
             wz = float(np.clip(cfg.heading_gain * err + cfg.cross_track_gain * cross, -cfg.turn_rate, cfg.turn_rate))
             return np.array([cfg.approach_speed, 0.0, wz, z])
-        # NAV_STOP: stand until settled
-        if self._settled(t, True):
+        # NAV_STOP: stand until the base is still for settle_time
+        speed = self._speed(obs)
+        if t - self.phase_start > cfg.stop_timeout:
+            self.fail(t, f"does not stop at the {self.nav_kind} pose: walks on at {speed:.2f} m/s "
+                         f"{cfg.stop_timeout:.0f} s after the stop command" + (" with the box" if self.payload else ""))
+            return self._stand(z)
+        if self._settled(t, speed < cfg.still_speed):
             if self.nav_kind == "pick":
                 self.z_target = self._squat_height(self.tracked[2, 3])
                 self._go(t, Phase.SQUAT, f"at the pick pose; squat to {self.z_target:.2f} m")
@@ -321,6 +342,11 @@ class BoxTaskMachine:
                 self.z_target = self._squat_height(self.goal.place_targets[self.cycle][2, 3])
                 self._go(t, Phase.PLACE_SQUAT, f"at the place pose; squat to {self.z_target:.2f} m")
         return self._stand(z)
+
+    def _speed(self, obs: TaskObservation) -> float:
+        """Planar base speed (m/s) over the last 0.3 s of odometry."""
+        (t0, p0), (t1, p1) = self._odometry[0], self._odometry[-1]
+        return float(np.linalg.norm(p1 - p0) / (t1 - t0)) if t1 > t0 else 0.0
 
     def _stand(self, z: float) -> np.ndarray:
         """Standing command; with a box in the hands a backward speed the policy answers by standing (it does
@@ -345,6 +371,9 @@ class BoxTaskMachine:
         t, cfg = obs.time, self.cfg
         self._obs = obs
         self._attach = self._release = False
+        self._odometry.append((t, np.array(obs.base_xy, dtype=np.float64)))
+        while t - self._odometry[0][0] > 0.3:
+            self._odometry.pop(0)
         if not self.finished and t - self.phase_start > cfg.phase_timeout:
             self.fail(t, f"timeout: {cfg.phase_timeout:.0f} s in phase {self.phase.value}")
         if self.phase in (Phase.LIFT,) + NAV_PHASES + (Phase.PLACE_SQUAT, Phase.LOWER) and self.pick is not None \
@@ -373,7 +402,11 @@ class BoxTaskMachine:
                 self.fail(t, f"no grasp: paddle contact left/right = {obs.contact}")
         elif ph == Phase.LIFT:
             if self.arm.done(t) and self._settled(t, abs(obs.base_height - self.z_target) < cfg.height_tolerance):
-                self._start_nav(t, obs, "place")
+                if self.goal.carry == "waist":
+                    self.z_target = self._squat_height(self.goal.place_targets[self.cycle][2, 3])
+                    self._go(t, Phase.PLACE_SQUAT, f"place from here, turning the waist; z* {self.z_target:.2f} m")
+                else:
+                    self._start_nav(t, obs, "place")
         elif ph == Phase.PLACE_SQUAT:
             self._place_squat(t, obs)
         elif ph == Phase.LOWER:
@@ -384,6 +417,7 @@ class BoxTaskMachine:
             if not obs.holding:
                 self.payload = 0.0
                 self.arm.go_to(t, self._place_plan.release)
+                self.arm.go_to(t, self._place_plan.clear)
                 self.arm.go_to(t, self.planner.ready)
                 self.z_target = cfg.walk_height
                 self.pick = None

@@ -11,6 +11,9 @@ One layout, two sources, in the world frame (the robot starts at the origin faci
 * **place station** ``place_x`` m behind the start: a platform of height ``place_height`` with one
   slot per box along y (scenario a: a low platform, the robot squats to place; b: a table).
 
+With ``carry="waist"`` the place station stands right behind the pick pose: the robot turns its
+waist to put the box down and never walks with it (see docs/task.md for why).
+
 The stations face each other on one line because the shipped policy walks forward and turns, but
 cannot step back or sideways, and turning in place it drifts forward on an arc of about 0.26 m
 radius: long straight approach lines let its line following remove the drift of the turns.
@@ -48,7 +51,9 @@ class TrialConfig:
     box_yaw_deg: float = 0.0               # every source box turned about z
     rack_height: float = 0.80              # m, shelf top (scenario a)
     pallet_height: float = 0.45            # m, top of the static part of the stack (pallet + lower layer), scenario b
-    place_height: float | None = None      # m, place platform top; None: 0.40 (a, squat to place) / 0.75 (b, a conveyor-height table)
+    place_height: float | None = None      # m, place platform top; None: 0.40 (a) / 0.75 (b) / 0.78 (b, carry="waist")
+    carry: str = "walk"                    # "walk": carry to a station behind the start; "waist": to a station
+                                           # right behind the pick pose, turning the waist (no walking with the box)
     perception_pos_std: float = 0.0        # m, noise of the estimated box position (ground-truth estimator)
     perception_yaw_std_deg: float = 0.0    # deg, noise of the estimated box yaw
     seed: int = 0
@@ -56,6 +61,8 @@ class TrialConfig:
     def __post_init__(self):
         if self.scenario not in SCENARIOS:
             raise ValueError(f"scenario must be one of {SCENARIOS}, got {self.scenario!r}")
+        if self.carry not in ("walk", "waist"):
+            raise ValueError(f"carry must be 'walk' or 'waist', got {self.carry!r}")
         if not 1 <= self.num_boxes <= 3:
             raise ValueError(f"num_boxes must be 1..3, got {self.num_boxes}")
         if not self.box_mass > 0:
@@ -70,7 +77,9 @@ class TrialConfig:
 
     @property
     def place_top(self) -> float:
-        return (0.40 if self.scenario == "rack" else 0.75) if self.place_height is None else float(self.place_height)
+        if self.place_height is not None:
+            return float(self.place_height)
+        return 0.40 if self.scenario == "rack" else (0.78 if self.carry == "waist" else 0.75)
 
     @classmethod
     def sample(cls, scenario: str, rng: np.random.Generator, mass: tuple[float, float] = (2.0, 10.0),
@@ -105,9 +114,13 @@ def _box_geom(body: mujoco.MjsBody, name: str, half: np.ndarray, pos=(0.0, 0.0, 
     return g
 
 
-def build_task_model(robot: Robot, trial: TrialConfig, source_x: float = 2.0,
-                     place_x: float = -1.6, slot_spacing: float = 0.6) -> tuple[mujoco.MjModel, TaskLayout]:
-    """Compile the scene of ``trial`` (robot actuators from robot.yaml) and describe its layout."""
+def build_task_model(robot: Robot, trial: TrialConfig, source_x: float = 2.0, place_x: float | None = None,
+                     slot_spacing: float = 0.6, standoff: float = 0.44) -> tuple[mujoco.MjModel, TaskLayout]:
+    """Compile the scene of ``trial`` (robot actuators from robot.yaml) and describe its layout. ``place_x``
+    None: -1.6 m (``carry="walk"``) or ``standoff`` behind the pick pose (``carry="waist"``)."""
+    waist = trial.carry == "waist"
+    if place_x is None:
+        place_x = -1.6 if not waist else source_x - standoff - 0.38
     spec = robot.spec("flat")
     size = np.asarray(trial.box_size, dtype=np.float64)
     half = 0.5 * size
@@ -139,10 +152,11 @@ def build_task_model(robot: Robot, trial: TrialConfig, source_x: float = 2.0,
         centers = [np.array([source_x, 0.0, top + half[2] + k * size[2]]) + off for k in reversed(range(n))]
     place_top = trial.place_top
     table = world.add_body(name="place_station", pos=[place_x, 0.0, 0.0])
-    width = 0.5 * n * slot_spacing + 0.1
-    _box_geom(table, "place_top", np.array([0.3, width, 0.5 * place_top]), (0.0, 0.0, 0.5 * place_top),
-              (0.3, 0.45, 0.35, 1))
-    ys = (np.arange(n) - 0.5 * (n - 1)) * slot_spacing
+    spacing = 0.44 if waist else slot_spacing
+    width = 0.5 * n * spacing + 0.1
+    _box_geom(table, "place_top", np.array([0.2 if waist else 0.3, width, 0.5 * place_top]),
+              (0.0, 0.0, 0.5 * place_top), (0.3, 0.45, 0.35, 1))
+    ys = (np.arange(n) - 0.5 * (n - 1)) * spacing
     place_yaw = math.pi  # the robot faces -x at the place station
     places = []
     for y in ys:

@@ -1,0 +1,95 @@
+"""Many randomized trials of a scenario on the CPU (MuJoCo C, one episode after the other) and their report.
+
+The batched MuJoCo Warp runner is a later step; it takes the same :class:`lalo.task.scene.TrialConfig`
+list and returns the same :class:`lalo.task.episode.EpisodeResult` per trial, so :func:`summarize`
+serves both.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from lalo.task.episode import EpisodeResult, TaskEpisode
+from lalo.task.perception import BoxPoseEstimator
+from lalo.task.scene import TrialConfig
+
+__all__ = ["run_trials", "sample_trials", "summarize"]
+
+
+def sample_trials(scenario: str, n: int, seed: int = 0, mass: tuple[float, float] = (2.0, 10.0),
+                  **fixed: Any) -> list[TrialConfig]:
+    """``n`` randomized trials (:meth:`TrialConfig.sample`) from one seed."""
+    rng = np.random.default_rng(seed)
+    return [TrialConfig.sample(scenario, rng, mass=mass, **fixed) for _ in range(n)]
+
+
+def run_trials(policy_dir: str | os.PathLike, trials: Sequence[TrialConfig],
+               estimator_for: Callable[[TrialConfig], BoxPoseEstimator], max_time: float = 150.0,
+               progress: Callable[[int, EpisodeResult], None] | None = None) -> list[EpisodeResult]:
+    """Run every trial as one MuJoCo C episode; ``estimator_for(trial)`` gives its estimator (noise per trial)."""
+    out = []
+    for i, trial in enumerate(trials):
+        res = TaskEpisode(policy_dir, trial, estimator_for(trial)).run(max_time=max_time)
+        out.append(res)
+        if progress is not None:
+            progress(i, res)
+    return out
+
+
+def _mean(xs: list[float]) -> float | None:
+    return float(np.mean(xs)) if xs else None
+
+
+def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
+    """Success rate, cycle time, drops, falls, placement / pose / height errors per scenario, and the failure
+    reasons with their counts."""
+    out: dict[str, Any] = {}
+    for sc in sorted({r.scenario for r in results}):
+        rs = [r for r in results if r.scenario == sc]
+        reasons: dict[str, int] = {}
+        for r in rs:
+            if not r.success:
+                key = r.reason.split(":")[0] if r.reason else "unknown"
+                reasons[key] = reasons.get(key, 0) + 1
+        heights: dict[str, list[float]] = {}
+        for r in rs:
+            for k, v in r.height_error.items():
+                heights.setdefault(k, []).append(v)
+        out[sc] = {
+            "trials": len(rs), "success_rate": float(np.mean([r.success for r in rs])),
+            "cycles_done": float(np.mean([r.cycles_done for r in rs])),
+            "cycle_time_s": _mean([t for r in rs for t in r.cycle_times]),
+            "drops": int(sum(r.drops for r in rs)), "falls": int(sum(r.fell for r in rs)),
+            "placement_error_m": _mean([e for r in rs for e in r.placement_error]),
+            "pose_error_m": _mean([e for r in rs for e in r.pose_error]),
+            "pose_yaw_error_deg": _mean([e for r in rs for e in r.pose_yaw_error_deg]),
+            "height_error_m": {k: float(np.mean(v)) for k, v in heights.items()},
+            "failures": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
+        }
+    return out
+
+
+def write_report(results: Sequence[EpisodeResult], path: str | os.PathLike) -> dict[str, Any]:
+    """``path``.json with the summary and every trial's result."""
+    summary = summarize(results)
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps({"summary": summary, "trials": [r.to_json() for r in results]}, indent=1,
+                            default=_json_default), encoding="utf-8")
+    return summary
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, np.generic):
+        return o.item()
+    if dataclasses.is_dataclass(o):
+        return dataclasses.asdict(o)
+    raise TypeError(type(o).__name__)

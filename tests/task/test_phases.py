@@ -1,0 +1,170 @@
+"""BoxTaskMachine transitions on a kinematic stand-in of the robot (unicycle base, perfect arm tracking)."""
+import math
+
+import numpy as np
+import pytest
+
+from lalo.task.manipulation import ArmPlanner
+from lalo.task.perception import BoxDetection
+from lalo.task.phases import BoxTaskMachine, MachineConfig, Phase, TaskGoal, TaskObservation
+
+DT = 0.01
+
+
+@pytest.fixture(scope="module")
+def planner():
+    return ArmPlanner()
+
+
+def _T(x, y, z, yaw=0.0):
+    T = np.eye(4)
+    c, s = math.cos(yaw), math.sin(yaw)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+class KinematicRobot:
+    """x, y, yaw integrate the command (a backward command stands, as the shipped policy does); the pelvis
+    height follows z* at 0.5 m/s; the arms track exactly."""
+
+    def __init__(self, x=0.0, y=0.0, yaw=0.0, h=0.85):
+        self.x, self.y, self.yaw, self.h = x, y, yaw, h
+        self.q = None
+
+    def apply(self, act):
+        vx, _, wz, z = act.command
+        vx = max(vx, 0.0)
+        self.x += vx * math.cos(self.yaw) * DT
+        self.y += vx * math.sin(self.yaw) * DT
+        self.yaw += wz * DT
+        self.h += float(np.clip(z - self.h, -0.005, 0.005))
+        self.q = act.q_upper
+
+    def obs(self, t, dets, holding=False, contact=(False, False)):
+        T = _T(self.x, self.y, self.h, self.yaw)
+        return TaskObservation(time=t, base_xy=np.array([self.x, self.y]), base_yaw=self.yaw, base_height=self.h,
+                               T_world_pelvis=T, q_upper=self.q if self.q is not None else np.zeros(15),
+                               detections=dets, contact=contact, holding=holding)
+
+
+def _goal(box, cycles=1, rule="nearest"):
+    return TaskGoal(source_center=box[:3, 3].copy(), source_yaw=0.0, place_targets=[_T(-1.6, 0.0, 0.9)] * 2,
+                    place_yaw=math.pi, cycles=cycles, pick_rule=rule)
+
+
+def _run_until(mach, robot, box, phase, t0=0.0, t_max=30.0, holding=lambda m: False, contact=(True, True)):
+    t = t0
+    while t < t_max:
+        act = mach.step(robot.obs(t, [BoxDetection(box, 1.0)], holding=holding(mach), contact=contact))
+        robot.apply(act)
+        if mach.phase == phase or mach.finished:
+            return t, act
+        t += DT
+    raise AssertionError(f"never reached {phase}; at {mach.phase} after {mach.history}")
+
+
+def test_pick_sequence_walks_forward_squats_reaches_and_lifts(planner):
+    box = _T(1.5, 0.0, 0.75)
+    mach = BoxTaskMachine(_goal(box), planner, MachineConfig())
+    robot = KinematicRobot()
+    t, act = _run_until(mach, robot, box, Phase.NAV_APPROACH)
+    assert act.command[0] == 0.0  # the step that left SEEK stands
+    t, act = _run_until(mach, robot, box, Phase.NAV_STOP, t)
+    assert robot.x == pytest.approx(1.5 - 0.44 - 0.06, abs=0.01)  # stopped coast_distance early
+    t, act = _run_until(mach, robot, box, Phase.SQUAT, t)
+    assert mach.z_target == pytest.approx(0.75 - 0.08)
+    t, act = _run_until(mach, robot, box, Phase.REACH, t)
+    assert mach.pick is not None and robot.h == pytest.approx(mach.z_target, abs=0.03)
+    t, act = _run_until(mach, robot, box, Phase.GRASP, t)
+    t, act = _run_until(mach, robot, box, Phase.LIFT, t, holding=lambda m: m.phase == Phase.GRASP)
+    assert act.payload_kg == pytest.approx(5.0) and mach.z_target == pytest.approx(0.85)
+    hist = [(a, b) for _, a, b, _ in mach.history]
+    assert hist == [("seek", "nav_approach"), ("nav_approach", "nav_stop"), ("nav_stop", "squat"),
+                    ("squat", "reach"), ("reach", "grasp"), ("grasp", "lift")]
+
+
+def test_box_off_to_the_side_turns_first(planner):
+    box = _T(1.0, 1.5, 0.9, yaw=math.pi / 2)
+    goal = TaskGoal(source_center=box[:3, 3], source_yaw=math.pi / 2, place_targets=[_T(-1.6, 0.0, 0.9)],
+                    place_yaw=math.pi, cycles=1)
+    mach = BoxTaskMachine(goal, planner, MachineConfig())
+    robot = KinematicRobot()
+    t, act = _run_until(mach, robot, box, Phase.NAV_TURN)
+    t, act = _run_until(mach, robot, box, Phase.NAV_WALK, t)
+    assert act.command[2] > 0  # it turned left, toward the box
+    _run_until(mach, robot, box, Phase.NAV_STOP, t)
+    assert math.hypot(robot.x - 1.0, robot.y - (1.5 - 0.44 - 0.06)) < 0.05  # in front of the box, facing +y
+    assert math.cos(robot.yaw - math.pi / 2) > math.cos(math.radians(10))
+
+
+def test_no_detection_fails_after_the_timeout(planner):
+    mach = BoxTaskMachine(_goal(_T(1.5, 0, 0.9)), planner, MachineConfig(perception_timeout=1.0))
+    robot = KinematicRobot()
+    for k in range(150):
+        robot.apply(mach.step(robot.obs(k * DT, [])))
+    assert mach.phase == Phase.FAILED and "no box detected" in mach.reason
+
+
+def test_detections_away_from_the_source_are_ignored_and_highest_rule_picks_the_top(planner):
+    top, low, far = _T(1.5, 0, 0.9), _T(1.5, 0, 0.6), _T(-1.6, 0, 0.9)
+    mach = BoxTaskMachine(_goal(low, rule="highest"), planner, MachineConfig())
+    robot = KinematicRobot()
+    mach.step(robot.obs(0.0, [BoxDetection(far, 1.0), BoxDetection(low, 1.0), BoxDetection(top, 1.0)]))
+    assert mach.tracked[2, 3] == pytest.approx(0.9)
+
+
+def test_unreachable_pick_is_refused_not_attempted(planner):
+    box = _T(1.5, 0.0, 0.20)  # a box on the floor: below the arms' reach at the lowest squat
+    mach = BoxTaskMachine(_goal(box), planner, MachineConfig())
+    robot = KinematicRobot()
+    _run_until(mach, robot, box, Phase.REACH, t_max=40.0)
+    assert mach.phase == Phase.FAILED and mach.reason.startswith("pick refused")
+    assert mach.pick is None
+
+
+def test_grasp_without_contact_fails(planner):
+    box = _T(1.5, 0.0, 0.9)
+    mach = BoxTaskMachine(_goal(box), planner, MachineConfig(grasp_timeout=0.3))
+    robot = KinematicRobot()
+    t, _ = _run_until(mach, robot, box, Phase.GRASP, contact=(True, False))
+    _run_until(mach, robot, box, Phase.LIFT, t, contact=(True, False))
+    assert mach.phase == Phase.FAILED and "no grasp" in mach.reason
+
+
+def test_drop_while_carrying_fails(planner):
+    box = _T(1.5, 0.0, 0.9)
+    mach = BoxTaskMachine(_goal(box), planner, MachineConfig())
+    robot = KinematicRobot()
+    t, _ = _run_until(mach, robot, box, Phase.LIFT, holding=lambda m: m.phase == Phase.GRASP)
+    act = mach.step(robot.obs(t + DT, None, holding=False))
+    assert mach.phase == Phase.FAILED and "dropped" in mach.reason and act.command[0] <= 0.0
+
+
+def test_full_cycle_reaches_done(planner):
+    box = _T(1.5, 0.0, 0.9)
+    goal = TaskGoal(source_center=box[:3, 3], source_yaw=0.0, place_targets=[_T(-1.6, 0.0, 0.9)], place_yaw=math.pi,
+                    cycles=1)
+    mach = BoxTaskMachine(goal, planner, MachineConfig())
+    robot = KinematicRobot()
+    t, holding = 0.0, False
+    while not mach.finished and t < 120.0:
+        act = mach.step(robot.obs(t, [BoxDetection(box, 1.0)], holding=holding, contact=(True, True)))
+        if act.attach:
+            holding = True
+        if act.release:
+            holding = False
+        robot.apply(act)
+        t += DT
+    assert mach.phase == Phase.DONE, (mach.reason, mach.history[-3:])
+    phases = [b for _, _, b, _ in mach.history]
+    for p in ("squat", "reach", "grasp", "lift", "place_squat", "lower", "release", "retract", "done"):
+        assert p in phases
+    assert len(mach.cycle_times) == 1
+
+
+def test_bad_goal_is_rejected(planner):
+    with pytest.raises(ValueError, match="cycles"):
+        BoxTaskMachine(TaskGoal(np.zeros(3), 0.0, [_T(0, 0, 0)], 0.0, cycles=2), planner)
+    with pytest.raises(ValueError, match="pick_rule"):
+        BoxTaskMachine(TaskGoal(np.zeros(3), 0.0, [_T(0, 0, 0)], 0.0, cycles=1, pick_rule="left"), planner)
