@@ -1,6 +1,7 @@
 """``lalo-task``: the box-handling scenarios (paper §IV-D) in MuJoCo C with an exported policy.
 
     lalo-task pallet                      # scenario (b): depalletize 2 boxes of 5 kg, video + metrics line
+    lalo-task pallet --carry walk         # ... carrying them 3 m (fails with the shipped policy, see docs/task.md)
     lalo-task rack --boxes 2              # scenario (a): rack -> low platform (squat to place)
     lalo-task trials pallet -n 100        # randomized trials one after the other (CPU), JSON report
 
@@ -55,7 +56,7 @@ def _episode(args: argparse.Namespace) -> int:
     from lalo.task.episode import TaskEpisode
     from lalo.task.scene import TrialConfig
 
-    trial = TrialConfig(scenario=args.scenario, num_boxes=args.boxes, box_mass=args.mass,
+    trial = TrialConfig(scenario=args.scenario, num_boxes=args.boxes, box_mass=args.mass, carry=args.carry,
                         perception_pos_std=args.pos_noise, perception_yaw_std_deg=args.yaw_noise, seed=args.seed,
                         **({"rack_height": args.rack_height} if args.rack_height is not None else {}),
                         **({"pallet_height": args.pallet_height} if args.pallet_height is not None else {}),
@@ -63,13 +64,14 @@ def _episode(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     policy = resolve_policy_arg(args.policy)
-    print(f"scenario {trial.scenario}: {trial.num_boxes} box(es) of {trial.box_mass:g} kg, policy {policy.name}, "
+    print(f"scenario {trial.scenario} (carry: {trial.carry}): {trial.num_boxes} box(es) of {trial.box_mass:g} kg, "
+          f"policy {policy.name}, "
           f"MuJoCo C (policy 100 Hz, PD 500 Hz, 20 ms latency), estimator TruthWithNoise "
           f"({trial.perception_pos_std * 100:.1f} cm, {trial.perception_yaw_std_deg:.1f} deg)", flush=True)
     ep = TaskEpisode(policy, trial, _estimator(trial))
     video = None if args.no_video else out / f"{trial.scenario}.mp4"
     try:
-        res = ep.run(max_time=args.max_time, video=video)
+        res = ep.run(max_time=args.max_time, video=video, size=tuple(args.video_size), fps=12)
     except Exception as e:  # rendering needs an OpenGL backend
         if video is None or "GL" not in f"{type(e).__name__}{e}":
             raise
@@ -89,7 +91,7 @@ def _trials(args: argparse.Namespace) -> int:
     from lalo.task.trials import run_trials, sample_trials, write_report
 
     trials = sample_trials(args.scenario, args.n, seed=args.seed, mass=(args.mass_min, args.mass_max),
-                           num_boxes=args.boxes)
+                           num_boxes=args.boxes, carry=args.carry)
     policy = resolve_policy_arg(args.policy)
 
     def progress(i, r):
@@ -116,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--pos-noise", type=float, default=0.0, help="perception position noise, m (std)")
         q.add_argument("--yaw-noise", type=float, default=0.0, help="perception yaw noise, deg (std)")
         q.add_argument("--no-video", action="store_true")
+        q.add_argument("--video-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
     t = sub.add_parser("trials", help="randomized trials of a scenario (CPU, sequential) with a JSON report")
     t.set_defaults(func=_trials)
     t.add_argument("scenario", choices=("rack", "pallet"))
@@ -128,6 +131,9 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--out", default="outputs/task")
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--max-time", type=float, default=120.0, help="simulated seconds per episode (default 120)")
+        q.add_argument("--carry", choices=("waist", "walk"), default="waist",
+                       help="waist: place behind the pick pose by turning the waist (default); walk: carry the box to "
+                            "a station 3 m away (fails with the shipped policy: it does not stop with a box)")
     args = p.parse_args(argv)
     return args.func(args)
 

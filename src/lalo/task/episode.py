@@ -112,7 +112,7 @@ class EpisodeResult:
 
 
 HEIGHT_GROUPS = {"walk": NAV_PHASES + (Phase.SEEK,), "pick": (Phase.SQUAT, Phase.REACH, Phase.GRASP, Phase.LIFT),
-                 "place": (Phase.PLACE_SQUAT, Phase.LOWER, Phase.RELEASE, Phase.RETRACT)}
+                 "place": (Phase.SWING, Phase.PLACE_SQUAT, Phase.LOWER, Phase.RELEASE, Phase.RETRACT)}
 
 
 class TaskEpisode:

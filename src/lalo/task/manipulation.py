@@ -229,8 +229,10 @@ class ArmPlanner:
                   ("clear", g.targets(_translate(T_t, np.array([0.0, 0.0, box_axes(T_t, self.box_size)[4]
                                                                 + cfg.clear_height])), cfg.release_open), 0.0, 0.0)]
         seed = (pick.carry if q_now is None else np.asarray(q_now, dtype=np.float64)).copy()
-        # start the waist facing the target (a target behind the robot is reached by turning the waist)
-        seed[0] = float(np.clip(bearing, ik.lower[0], ik.upper[0]))
+        # start the waist facing the target (a target behind the robot is reached by turning the waist), on the
+        # side the waist already is (a target right behind is at +-pi: do not swing the box all the way round)
+        branch = bearing + 2.0 * math.pi * round((seed[0] - bearing) / (2.0 * math.pi))
+        seed[0] = float(np.clip(branch, ik.lower[0], ik.upper[0]))
         results: dict[str, IKResult] = {}
         for name, (TL, TR), m, f in stages:
             res = ik.solve(TL, TR, q_seed=seed, payload_kg=m, squeeze_n=f)

@@ -9,6 +9,7 @@ upper-body joint targets (waist + arms). A cycle:
     SEEK -> (NAV_TURN -> NAV_WALK -> NAV_ALIGN ->) NAV_APPROACH -> NAV_STOP        walk to the box
     -> SQUAT -> REACH -> GRASP -> LIFT                                               squat, grasp, lift
     -> (NAV_TURN -> NAV_WALK -> NAV_ALIGN ->) NAV_APPROACH -> NAV_STOP              carry to the place
+       | SWING  (carry="waist": turn the box over a place target behind the robot with the waist)
     -> PLACE_SQUAT -> LOWER -> RELEASE -> RETRACT                                    squat, put down
     -> SEEK (next box) | DONE (all cycles) ; any phase -> FAILED (with a reason)
 
@@ -46,6 +47,7 @@ class Phase(str, enum.Enum):
     REACH = "reach"
     GRASP = "grasp"
     LIFT = "lift"
+    SWING = "swing"
     PLACE_SQUAT = "place_squat"
     LOWER = "lower"
     RELEASE = "release"
@@ -376,7 +378,8 @@ class BoxTaskMachine:
             self._odometry.pop(0)
         if not self.finished and t - self.phase_start > cfg.phase_timeout:
             self.fail(t, f"timeout: {cfg.phase_timeout:.0f} s in phase {self.phase.value}")
-        if self.phase in (Phase.LIFT,) + NAV_PHASES + (Phase.PLACE_SQUAT, Phase.LOWER) and self.pick is not None \
+        if self.phase in (Phase.LIFT, Phase.SWING) + NAV_PHASES + (Phase.PLACE_SQUAT, Phase.LOWER) \
+                and self.pick is not None \
                 and not obs.holding:
             self.fail(t, f"box dropped in phase {self.phase.value}")
         cmd = self._stand(self.z_target)
@@ -403,10 +406,13 @@ class BoxTaskMachine:
         elif ph == Phase.LIFT:
             if self.arm.done(t) and self._settled(t, abs(obs.base_height - self.z_target) < cfg.height_tolerance):
                 if self.goal.carry == "waist":
-                    self.z_target = self._squat_height(self.goal.place_targets[self.cycle][2, 3])
-                    self._go(t, Phase.PLACE_SQUAT, f"place from here, turning the waist; z* {self.z_target:.2f} m")
+                    self._swing(t, obs)
                 else:
                     self._start_nav(t, obs, "place")
+        elif ph == Phase.SWING:
+            if self.arm.done(t):
+                self.z_target = self._squat_height(self.goal.place_targets[self.cycle][2, 3])
+                self._go(t, Phase.PLACE_SQUAT, f"box over the place target; z* {self.z_target:.2f} m")
         elif ph == Phase.PLACE_SQUAT:
             self._place_squat(t, obs)
         elif ph == Phase.LOWER:
@@ -466,6 +472,22 @@ class BoxTaskMachine:
         self.arm.go_to(t, self.pick.pregrasp)
         self.arm.go_to(t, self.pick.grasp)
         self._go(t, Phase.REACH, f"pick planned at paddle pitch {self.pick.pitch_deg:.0f} deg")
+
+    def _swing(self, t: float, obs: TaskObservation) -> None:
+        """Carry by the waist: turn the box over the place target at the current height (the squat comes after:
+        swinging a box while squatting made the robot fall), planned for the pelvis the squat will give."""
+        target = self.goal.place_targets[self.cycle]
+        z_sq = self._squat_height(target[2, 3])
+        T_wp = np.array(obs.T_world_pelvis, dtype=np.float64, copy=True)
+        T_wp[2, 3] += z_sq - obs.base_height
+        try:
+            plan = self.planner.plan_place(np.linalg.inv(T_wp) @ target, self.pick, self.cfg.nominal_mass,
+                                           q_now=obs.q_upper)
+        except UnreachableError as e:
+            self.fail(t, f"place refused: {e}")
+            return
+        self.arm.go_to(t, plan.preplace)
+        self._go(t, Phase.SWING, f"turn the box over the place target with the waist ({plan.preplace[0]:+.2f} rad)")
 
     def _place_squat(self, t: float, obs: TaskObservation) -> None:
         if not self._settled(t, abs(obs.base_height - self.z_target) < self.cfg.height_tolerance):

@@ -1,0 +1,79 @@
+"""One short scenario (b) episode end to end in MuJoCo C with the shipped policy: walk to the pallet, squat,
+grasp (weld on contact), lift 5 kg, turn it over the table with the waist, put it down (about 35 s simulated)."""
+import json
+
+import numpy as np
+import pytest
+
+import lalo
+from lalo.task.episode import TaskEpisode, _VideoSink
+from lalo.task.perception import BoxDetection
+from lalo.task.scene import TrialConfig
+
+
+class TruthEstimatorForTests:
+    """The scene's true box poses (a reference estimator; the perception branch brings the real ones)."""
+
+    def estimate(self, obs):
+        return [BoxDetection(T, 1.0) for T in obs.ground_truth]
+
+
+def test_scenario_b_one_box_end_to_end():
+    trial = TrialConfig(scenario="pallet", num_boxes=1, carry="waist", box_mass=5.0)
+    ep = TaskEpisode(lalo.default_policy(), trial, TruthEstimatorForTests())
+    box = ep.model.body("box_0").id
+    lifted = []
+    orig = ep.machine.step
+
+    def step(obs):  # record how high the box is while the machine says it is carried
+        act = orig(obs)
+        if act.phase.value in ("lift", "swing"):
+            lifted.append(float(ep._data.xpos[box][2]))
+        return act
+
+    ep.machine.step = step
+    res = ep.run(max_time=45.0)
+    assert res.success, (res.reason, res.transitions[-3:])
+    assert res.cycles_done == 1 and not res.fell and res.drops == 0
+    assert res.placement_error[0] < 0.10
+    assert max(lifted) > 0.75 + 0.04  # the box left the pallet top (centre 0.75): it was carried, not pushed
+    phases = [b for _, _, b, _ in res.transitions]
+    assert phases[-1] == "done" and "grasp" in phases and "swing" in phases
+    line = res.metrics_line()
+    assert "success=1" in line and "placement_err_cm=" in line
+    json.dumps(res.to_json(), default=str)
+
+
+def test_box_mass_loads_the_hands():
+    """With the weld active, the box weight reaches the arms: shoulder torque rises by about the box's moment."""
+    trial = TrialConfig(scenario="pallet", num_boxes=1, carry="waist", box_mass=5.0)
+    ep = TaskEpisode(lalo.default_policy(), trial, TruthEstimatorForTests())
+    res = ep.run(max_time=12.0)  # up to the lift
+    assert any(b == "lift" for _, _, b, _ in res.transitions), res.transitions
+    d, m = ep._data, ep.model
+    assert ep.grasp.held == "box_0"
+    # weld constraint force on the box (world z) carries its weight
+    import mujoco
+    f = np.zeros(6)
+    total = 0.0
+    for eq in ep.grasp.boxes["box_0"][1]:
+        rows = [i for i in range(d.nefc) if d.efc_type[i] == mujoco.mjtConstraint.mjCNSTR_EQUALITY and d.efc_id[i] == eq]
+        total += float(np.abs(d.efc_force[rows]).sum())
+    assert total > 0.5 * 5.0 * 9.81
+
+
+def test_bad_trial_config_is_rejected():
+    with pytest.raises(ValueError, match="scenario"):
+        TrialConfig(scenario="shelf")
+    with pytest.raises(ValueError, match="box_mass"):
+        TrialConfig(box_mass=0.0)
+    with pytest.raises(ValueError, match="carry"):
+        TrialConfig(carry="fly")
+
+
+def test_video_sink_writes_a_file(tmp_path):
+    sink = _VideoSink(tmp_path / "v.mp4", fps=10.0, size=(64, 48))
+    for k in range(5):
+        sink.add(np.full((48, 64, 3), 40 * k, dtype=np.uint8))
+    sink.close()
+    assert sink.path.exists() and sink.path.stat().st_size > 0
