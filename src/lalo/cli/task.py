@@ -71,7 +71,7 @@ def _episode(args: argparse.Namespace) -> int:
     ep = TaskEpisode(policy, trial, _estimator(trial))
     video = None if args.no_video else out / f"{trial.scenario}.mp4"
     try:
-        res = ep.run(max_time=args.max_time, video=video, size=tuple(args.video_size), fps=12)
+        res = ep.run(max_time=args.max_time, video=video, size=tuple(args.video_size), fps=10)
     except Exception as e:  # rendering needs an OpenGL backend
         if video is None or "GL" not in f"{type(e).__name__}{e}":
             raise

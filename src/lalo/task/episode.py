@@ -237,7 +237,7 @@ class TaskEpisode:
         """Run until the machine is done or failed, the robot falls, or ``max_time`` s; optionally film it."""
         import torch
 
-        from lalo.eval.sim2sim import ObservationBuilder, _make_renderer, _SampleDelay, _TargetDelay
+        from lalo.eval.sim2sim import ObservationBuilder, _make_renderer, _render, _SampleDelay, _TargetDelay
 
         spec, m, mach = self.spec, self.model, self.machine
         prev_threads = torch.get_num_threads()
@@ -289,7 +289,7 @@ class TaskEpisode:
                     pose_err.append(float(np.linalg.norm(est[:3, 3] - true_T[:3, 3])))
                     pose_yaw_err.append(abs(math.degrees(_yaw_diff(est, true_T))))
                 if act.release and self.grasp.held is not None:
-                    placed.append((self.grasp.held, mach.goal.place_targets[mach.cycle]))
+                    placed.append((self.grasp.held, mach.place_target))
                     self.grasp.release(d)
                 if mach.phase != last_phase:
                     last_phase = mach.phase
@@ -323,8 +323,7 @@ class TaskEpisode:
                     mujoco.mj_step1(m, d)
                     obs_line.push(sample()[None])
                 if renderer is not None and k % render_every == 0:
-                    renderer.update_scene(d, camera=camera)
-                    writer.add(renderer.render())
+                    writer.add(_render(renderer, d, camera, shadows=False))  # shadows: ~8x the time on a CPU
                 if self._fell(d):
                     fell = True
                     if not mach.finished:

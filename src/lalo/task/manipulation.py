@@ -33,7 +33,7 @@ class GraspConfig:
     squeeze_depth: float = 0.015      # paddle targets this far inside the faces: the PD presses the box
     release_open: float = 0.07        # opening after the release
     clear_height: float = 0.10        # the open paddles' centres rise this much above the released box's top
-    clear_tolerance: float = 0.05     # m, the clear pose is a via point: this close is enough
+    clear_margin: float = 0.07        # ... and at least this much (the paddle's half-width is 0.06 m)
     lift_height: float = 0.06         # the box is raised this much off its support (pelvis frame)
     place_clearance: float = 0.04     # pre-place: the box this far above its final pose
     carry_position: tuple[float, float, float] = (0.42, 0.0, 0.12)  # box centre while carrying (pelvis frame)
@@ -234,11 +234,23 @@ class ArmPlanner:
         branch = bearing + 2.0 * math.pi * round((seed[0] - bearing) / (2.0 * math.pi))
         seed[0] = float(np.clip(branch, ik.lower[0], ik.upper[0]))
         results: dict[str, IKResult] = {}
+        top = T_t[2, 3] + box_axes(T_t, self.box_size)[4]
         for name, (TL, TR), m, f in stages:
             res = ik.solve(TL, TR, q_seed=seed, payload_kg=m, squeeze_n=f)
-            if name == "clear" and not res.ok and res.pos_err.max() <= cfg.clear_tolerance \
-                    and res.torque_ratio <= ik.cfg.torque_margin:
-                res.ok, res.reason = True, f"ok (a via point: within {1e3 * res.pos_err.max():.0f} mm)"
+            if name == "clear" and not res.ok:
+                # a via point: enough if both open paddles are above the box (their half-width over its top); the
+                # paddles may tilt their tips up for it
+                above = _translate(T_t, np.array([0.0, 0.0, top - T_t[2, 3] + cfg.clear_height]))
+                for pitch in (pick.pitch_deg, -20.0, -40.0):
+                    r = ik.solve(*BoxGrasp(self.box_size, cfg, pitch).targets(above, cfg.release_open), q_seed=seed)
+                    low = min(T[2, 3] for T in ik.fk(r.q))
+                    if low >= top + cfg.clear_margin and r.torque_ratio <= ik.cfg.torque_margin:
+                        r.ok, r.reason = True, (f"ok (via point at paddle pitch {pitch:.0f} deg, paddle centres "
+                                                f"{100 * (low - top):.0f} cm over the box)")
+                        res = r
+                        break
+                else:
+                    res.reason = f"cannot lift the open paddles over the placed box ({res.reason})"
             results[name] = res
             if not res.ok:
                 raise UnreachableError(f"place at {np.round(T_t[:3, 3], 3).tolist()} (pelvis frame), {name}", res)

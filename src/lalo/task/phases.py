@@ -72,6 +72,8 @@ class MachineConfig:
     approach_speed: float = 0.35
     turn_rate: float = 0.80            # rad/s commanded (the policy turns at about half of it)
     heading_gain: float = 1.5          # wz per rad of heading error while walking
+    steer_deadband: float = 0.1        # rad/s: smaller steering requests are not sent
+    min_turn_rate: float = 0.6         # rad/s: smaller ones the policy ignores
     cross_track_gain: float = 2.0      # wz per m of lateral error on the final line
     standoff: float = 0.44             # m, pelvis to box centre along the heading when grasping
     approach_distance: float = 0.9     # m, length of the final straight line
@@ -79,7 +81,8 @@ class MachineConfig:
     waypoint_tolerance: float = 0.35   # m (the robot drifts ~0.1 m/s forward while it turns in place)
     heading_tolerance: float = math.radians(8.0)
     line_tolerance: float = 0.15       # m: closer than this to the final line, skip the waypoint
-    max_final_offset: float = 0.08     # m sideways from the goal near its end: approach again
+    max_final_offset: float = 0.12     # m sideways from the goal near its end: approach again (the waist
+                                       # and arms absorb less)
     at_goal_tolerance: float = 0.08    # m: this close to a goal pose (along and across), no walking
     max_reapproaches: int = 2
     stop_timeout: float = 4.0          # s after a stop command the base must be still, else FAILED
@@ -158,6 +161,9 @@ class BoxTaskMachine:
         self.reason = ""
         self.history: list[tuple[float, str, str, str]] = []
         self.cycle_times: list[float] = []
+        self.free_slots = list(range(len(goal.place_targets)))
+        self.slot: int | None = None
+        self.placed: list[tuple[int, np.ndarray]] = []   # (slot, world target) of every released box
         self._cycle_start = 0.0
         vmax = planner.robot.velocity_limit[planner.ik.upper_ids].copy()
         vmax[0] = self.cfg.waist_speed / self.cfg.arm_speed_fraction  # the waist swings the box: slow
@@ -246,7 +252,8 @@ class BoxTaskMachine:
         return xy, heading
 
     def _place_pose(self) -> tuple[np.ndarray, float]:
-        T = self.goal.place_targets[self.cycle]
+        self.slot = self.free_slots[0]
+        T = self.place_target
         yaw = self.goal.place_yaw
         return T[:2, 3] - self.cfg.standoff * np.array([math.cos(yaw), math.sin(yaw)]), yaw
 
@@ -306,7 +313,7 @@ class BoxTaskMachine:
                 return self._stand(z)
             if abs(err) > 4 * cfg.heading_tolerance:
                 self._go(t, Phase.NAV_TURN, f"heading off by {math.degrees(err):.0f} deg")
-            wz = float(np.clip(cfg.heading_gain * err, -cfg.turn_rate, cfg.turn_rate))
+            wz = self._steer(cfg.heading_gain * err)
             return np.array([cfg.walk_speed, 0.0, wz, z])
         if self.phase == Phase.NAV_ALIGN:
             err = _wrap(yaw - obs.base_yaw)
@@ -328,7 +335,7 @@ class BoxTaskMachine:
                 self._go(t, Phase.NAV_STOP, f"stop {along:.2f} m before the {self.nav_kind} pose")
                 return self._stand(z)
             err = _wrap(yaw - obs.base_yaw)
-            wz = float(np.clip(cfg.heading_gain * err + cfg.cross_track_gain * cross, -cfg.turn_rate, cfg.turn_rate))
+            wz = self._steer(cfg.heading_gain * err + cfg.cross_track_gain * cross)
             return np.array([cfg.approach_speed, 0.0, wz, z])
         # NAV_STOP: stand until the base is still for settle_time
         speed = self._speed(obs)
@@ -341,9 +348,17 @@ class BoxTaskMachine:
                 self.z_target = self._squat_height(self.tracked[2, 3])
                 self._go(t, Phase.SQUAT, f"at the pick pose; squat to {self.z_target:.2f} m")
             else:
-                self.z_target = self._squat_height(self.goal.place_targets[self.cycle][2, 3])
+                self.z_target = self._squat_height(self.place_target[2, 3])
                 self._go(t, Phase.PLACE_SQUAT, f"at the place pose; squat to {self.z_target:.2f} m")
         return self._stand(z)
+
+    def _steer(self, wz: float) -> float:
+        """Yaw-rate command while walking: the policy ignores small ones (it stands for turns below ~0.5 rad/s),
+        so a request above ``steer_deadband`` is raised to at least ``min_turn_rate``."""
+        c = self.cfg
+        if abs(wz) < c.steer_deadband:
+            return 0.0
+        return float(math.copysign(min(max(abs(wz), c.min_turn_rate), c.turn_rate), wz))
 
     def _speed(self, obs: TaskObservation) -> float:
         """Planar base speed (m/s) over the last 0.3 s of odometry."""
@@ -411,7 +426,7 @@ class BoxTaskMachine:
                     self._start_nav(t, obs, "place")
         elif ph == Phase.SWING:
             if self.arm.done(t):
-                self.z_target = self._squat_height(self.goal.place_targets[self.cycle][2, 3])
+                self.z_target = self._squat_height(self.place_target[2, 3])
                 self._go(t, Phase.PLACE_SQUAT, f"box over the place target; z* {self.z_target:.2f} m")
         elif ph == Phase.PLACE_SQUAT:
             self._place_squat(t, obs)
@@ -422,6 +437,9 @@ class BoxTaskMachine:
             self._release = True
             if not obs.holding:
                 self.payload = 0.0
+                self.placed.append((self.slot, self.place_target))
+                self.free_slots.remove(self.slot)
+                self.slot = None
                 self.arm.go_to(t, self._place_plan.release)
                 self.arm.go_to(t, self._place_plan.clear)
                 self.arm.go_to(t, self.planner.ready)
@@ -473,31 +491,49 @@ class BoxTaskMachine:
         self.arm.go_to(t, self.pick.grasp)
         self._go(t, Phase.REACH, f"pick planned at paddle pitch {self.pick.pitch_deg:.0f} deg")
 
+    @property
+    def place_target(self) -> np.ndarray:
+        """World pose of the slot the held box goes to (the first free slot until one is chosen)."""
+        return self.goal.place_targets[self.free_slots[0] if self.slot is None else self.slot]
+
     def _swing(self, t: float, obs: TaskObservation) -> None:
-        """Carry by the waist: turn the box over the place target at the current height (the squat comes after:
-        swinging a box while squatting made the robot fall), planned for the pelvis the squat will give."""
-        target = self.goal.place_targets[self.cycle]
-        z_sq = self._squat_height(target[2, 3])
-        T_wp = np.array(obs.T_world_pelvis, dtype=np.float64, copy=True)
-        T_wp[2, 3] += z_sq - obs.base_height
-        try:
-            plan = self.planner.plan_place(np.linalg.inv(T_wp) @ target, self.pick, self.cfg.nominal_mass,
-                                           q_now=obs.q_upper)
-        except UnreachableError as e:
-            self.fail(t, f"place refused: {e}")
+        """Carry by the waist: turn the box over a free place slot at the current height (the squat comes after:
+        swinging a box while squatting made the robot fall), planned for the pelvis the squat will give; the
+        first free slot the arms can reach is taken."""
+        plan = self._plan_place(t, obs, predict_squat=True)
+        if plan is None:
             return
         self.arm.go_to(t, plan.preplace)
         self._go(t, Phase.SWING, f"turn the box over the place target with the waist ({plan.preplace[0]:+.2f} rad)")
 
+    def _plan_place(self, t: float, obs: TaskObservation, predict_squat: bool):
+        """Place plan for the chosen slot, else the first free slot the arms reach (pelvis at the squat height it
+        will have if ``predict_squat``); None (and FAILED, naming every slot's reason) if none."""
+        order = ([self.slot] if self.slot is not None else []) + [i for i in self.free_slots if i != self.slot]
+        errors = []
+        for i in order:
+            target = self.goal.place_targets[i]
+            T_wp = np.array(obs.T_world_pelvis, dtype=np.float64, copy=True)
+            if predict_squat:
+                T_wp[2, 3] += self._squat_height(target[2, 3]) - obs.base_height
+            try:
+                plan = self.planner.plan_place(np.linalg.inv(T_wp) @ target, self.pick, self.cfg.nominal_mass,
+                                               q_now=obs.q_upper)
+            except UnreachableError as e:
+                errors.append(f"slot {i}: {e}")
+                continue
+            self.slot = i
+            return plan
+        self.fail(t, "place refused: " + " | ".join(errors))
+        return None
+
     def _place_squat(self, t: float, obs: TaskObservation) -> None:
         if not self._settled(t, abs(obs.base_height - self.z_target) < self.cfg.height_tolerance):
             return
-        T_pt = np.linalg.inv(obs.T_world_pelvis) @ self.goal.place_targets[self.cycle]
-        try:
-            self._place_plan = self.planner.plan_place(T_pt, self.pick, self.cfg.nominal_mass, q_now=obs.q_upper)
-        except UnreachableError as e:
-            self.fail(t, f"place refused: {e}")
+        plan = self._plan_place(t, obs, predict_squat=False)
+        if plan is None:
             return
+        self._place_plan = plan
         self.arm.go_to(t, self._place_plan.preplace)
         self.arm.go_to(t, self._place_plan.place)
         self._go(t, Phase.LOWER, "place planned")
