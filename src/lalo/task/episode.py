@@ -263,8 +263,6 @@ class TaskEpisode:
         h_err: dict[str, list[float]] = {k: [] for k in HEIGHT_GROUPS}
         pose_err, pose_yaw_err = [], []
         placed: list[tuple[str, np.ndarray]] = []
-        last_phase = mach.phase
-        held_name = None
         T = int(round(max_time / spec.policy_dt))
         try:
             for k in range(T):
@@ -283,7 +281,6 @@ class TaskEpisode:
                                                 q_upper=q_meas, detections=dets, contact=contact,
                                                 holding=self.grasp.held is not None))
                 if act.attach and name is not None and self.grasp.attach(d, name):
-                    held_name = name
                     true_T = self._box_pose(d, m.body(name).id)
                     est = mach.tracked_at_pick
                     pose_err.append(float(np.linalg.norm(est[:3, 3] - true_T[:3, 3])))
@@ -291,8 +288,6 @@ class TaskEpisode:
                 if act.release and self.grasp.held is not None:
                     placed.append((self.grasp.held, mach.place_target))
                     self.grasp.release(d)
-                if mach.phase != last_phase:
-                    last_phase = mach.phase
                 for g, phases in HEIGHT_GROUPS.items():
                     if act.phase in phases:
                         h_err[g].append(abs(h - cmd[3]))

@@ -111,6 +111,7 @@ class PickPlan:
     T_box_right: np.ndarray
     T_carry_box: np.ndarray  # the box pose while carrying (pelvis frame)
     results: dict[str, IKResult]
+    approach: np.ndarray | None = None  # open paddles over the box before the pre-grasp, if the arms reach there
 
 
 @dataclasses.dataclass
@@ -141,6 +142,25 @@ class ArmPlanner:
         self.cfg = cfg or GraspConfig()
         self.box_size = np.asarray(box_size, dtype=np.float64)
         self._ready: np.ndarray | None = None
+
+    def open_above(self, T_box: np.ndarray, pitch_deg: float, opening: float, seed: np.ndarray) -> IKResult:
+        """Open paddles over the box at ``T_box`` (a via point): their centres ``clear_height`` over its top if
+        they reach, at least ``clear_margin`` (their half-width) over it; tips tilted up if that helps.
+        ``ok`` False with the reason if no pitch gets them over the box."""
+        cfg, ik = self.cfg, self.ik
+        top = T_box[2, 3] + box_axes(T_box, self.box_size)[4]
+        above = _translate(T_box, np.array([0.0, 0.0, top - T_box[2, 3] + cfg.clear_height]))
+        first = None
+        for pitch in (pitch_deg, -20.0, -40.0):
+            r = ik.solve(*BoxGrasp(self.box_size, cfg, pitch).targets(above, opening), q_seed=seed)
+            first = first or r
+            low = min(T[2, 3] for T in ik.fk(r.q))
+            if low >= top + cfg.clear_margin and r.torque_ratio <= ik.cfg.torque_margin:
+                r.ok, r.reason = True, (f"ok (via point at paddle pitch {pitch:.0f} deg, paddle centres "
+                                        f"{100 * (low - top):.0f} cm over the box)")
+                return r
+        first.ok, first.reason = False, f"cannot lift the open paddles over the box ({first.reason})"
+        return first
 
     def squeeze_force(self, mass_kg: float) -> float:
         """Normal force per paddle (N) that holds ``mass_kg`` by friction, with the safety factor."""
@@ -202,8 +222,11 @@ class ArmPlanner:
                 continue
             TL, TR = g.targets(T_box, -cfg.squeeze_depth)
             inv = np.linalg.inv(T_box)
+            # come down onto the box from above when the arms reach over it (the paddles then cannot sweep into it)
+            over = self.open_above(T_box, pitch, cfg.pregrasp_open, self.ready if q_now is None else q_now)
             return PickPlan(pitch, results["pre-grasp"].q, results["grasp"].q, results["lift"].q,
-                            results["carry"].q, inv @ TL, inv @ TR, carry_box, results)
+                            results["carry"].q, inv @ TL, inv @ TR, carry_box, results,
+                            approach=over.q if over.ok else None)
         raise UnreachableError(f"pick of the box at {np.round(T_box[:3, 3], 3).tolist()} (pelvis frame)",
                                _summary(failures))
 
@@ -234,23 +257,10 @@ class ArmPlanner:
         branch = bearing + 2.0 * math.pi * round((seed[0] - bearing) / (2.0 * math.pi))
         seed[0] = float(np.clip(branch, ik.lower[0], ik.upper[0]))
         results: dict[str, IKResult] = {}
-        top = T_t[2, 3] + box_axes(T_t, self.box_size)[4]
         for name, (TL, TR), m, f in stages:
             res = ik.solve(TL, TR, q_seed=seed, payload_kg=m, squeeze_n=f)
             if name == "clear" and not res.ok:
-                # a via point: enough if both open paddles are above the box (their half-width over its top); the
-                # paddles may tilt their tips up for it
-                above = _translate(T_t, np.array([0.0, 0.0, top - T_t[2, 3] + cfg.clear_height]))
-                for pitch in (pick.pitch_deg, -20.0, -40.0):
-                    r = ik.solve(*BoxGrasp(self.box_size, cfg, pitch).targets(above, cfg.release_open), q_seed=seed)
-                    low = min(T[2, 3] for T in ik.fk(r.q))
-                    if low >= top + cfg.clear_margin and r.torque_ratio <= ik.cfg.torque_margin:
-                        r.ok, r.reason = True, (f"ok (via point at paddle pitch {pitch:.0f} deg, paddle centres "
-                                                f"{100 * (low - top):.0f} cm over the box)")
-                        res = r
-                        break
-                else:
-                    res.reason = f"cannot lift the open paddles over the placed box ({res.reason})"
+                res = self.open_above(T_t, pick.pitch_deg, cfg.release_open, seed)
             results[name] = res
             if not res.ok:
                 raise UnreachableError(f"place at {np.round(T_t[:3, 3], 3).tolist()} (pelvis frame), {name}", res)

@@ -83,7 +83,8 @@ class MachineConfig:
     line_tolerance: float = 0.15       # m: closer than this to the final line, skip the waypoint
     max_final_offset: float = 0.12     # m sideways from the goal near its end: approach again (the waist
                                        # and arms absorb less)
-    at_goal_tolerance: float = 0.08    # m: this close to a goal pose (along and across), no walking
+    at_goal_tolerance: float = 0.08    # m: this close to a goal pose (along and across), no walking ...
+    at_goal_heading_tolerance: float = math.radians(10.0)  # ... and this close in heading, else turn in place
     max_reapproaches: int = 2
     stop_timeout: float = 4.0          # s after a stop command the base must be still, else FAILED
     still_speed: float = 0.05          # m/s counted as standing still
@@ -95,7 +96,7 @@ class MachineConfig:
     phase_timeout: float = 40.0        # s in any one phase -> FAILED
     nominal_mass: float = 5.0          # kg the arm planner checks torques for
     arm_speed_fraction: float = 0.25   # arm joints peak at this fraction of their velocity limit
-    waist_speed: float = 0.5           # rad/s peak of the waist (its reaction on the base makes the robot step)
+    waist_speed: float = 0.3           # rad/s peak of the waist (its reaction on the base makes the robot step)
     loaded_stand_vx: float = -0.2      # m/s commanded to stand still with a box (see BoxTaskMachine._stand)
 
 
@@ -138,10 +139,6 @@ class TaskAction:
 
 def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def _yaw_of(R: np.ndarray) -> float:
-    return math.atan2(R[1, 0], R[0, 0])
 
 
 class BoxTaskMachine:
@@ -205,10 +202,14 @@ class BoxTaskMachine:
     def _candidates(self, dets: list[BoxDetection]) -> list[np.ndarray]:
         src = np.asarray(self.goal.source_center, dtype=np.float64)
         out = []
+        slots = [T[:2, 3] for T in self.goal.place_targets]
         for d in dets:
             p = d.T_world_box[:3, 3]
-            if np.linalg.norm(p[:2] - src[:2]) <= self.goal.source_radius:
-                out.append(np.asarray(d.T_world_box, dtype=np.float64))
+            if np.linalg.norm(p[:2] - src[:2]) > self.goal.source_radius:
+                continue
+            if any(np.linalg.norm(p[:2] - s) < self.cfg.association_radius for s in slots):
+                continue  # a box on a place slot (already handled)
+            out.append(np.asarray(d.T_world_box, dtype=np.float64))
         return out
 
     def _select(self, obs: TaskObservation, cands: list[np.ndarray]) -> np.ndarray | None:
@@ -266,8 +267,11 @@ class BoxTaskMachine:
         xy, yaw = self.nav_goal
         along, cross, _ = self._line_coords(obs, xy, yaw)
         head_err = abs(_wrap(yaw - obs.base_yaw))
-        if abs(along) < cfg.at_goal_tolerance and abs(cross) < cfg.at_goal_tolerance and head_err < cfg.heading_tolerance:
-            self._go(t, Phase.NAV_STOP, f"already at the {kind} pose ({along:+.2f} m, {cross:+.2f} m)")
+        if abs(along) < cfg.at_goal_tolerance and abs(cross) < cfg.at_goal_tolerance:
+            if head_err < cfg.at_goal_heading_tolerance:
+                self._go(t, Phase.NAV_STOP, f"already at the {kind} pose ({along:+.2f} m, {cross:+.2f} m)")
+            else:
+                self._go(t, Phase.NAV_ALIGN, f"at the {kind} pose, heading {math.degrees(head_err):.0f} deg off")
             return
         if along > 0.0 and abs(cross) < cfg.line_tolerance and head_err < 3 * cfg.heading_tolerance:
             self._go(t, Phase.NAV_APPROACH, f"on the final line to the {kind} pose")
@@ -487,6 +491,8 @@ class BoxTaskMachine:
             self.fail(t, f"pick refused: {e}")
             return
         self.tracked_at_pick = self.tracked.copy()
+        if self.pick.approach is not None:
+            self.arm.go_to(t, self.pick.approach)
         self.arm.go_to(t, self.pick.pregrasp)
         self.arm.go_to(t, self.pick.grasp)
         self._go(t, Phase.REACH, f"pick planned at paddle pitch {self.pick.pitch_deg:.0f} deg")

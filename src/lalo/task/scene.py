@@ -11,8 +11,10 @@ One layout, two sources, in the world frame (the robot starts at the origin faci
 * **place station** ``place_x`` m behind the start: a platform of height ``place_height`` with one
   slot per box along y (scenario a: a low platform, the robot squats to place; b: a table).
 
-With ``carry="waist"`` the place station stands right behind the pick pose: the robot turns its
-waist to put the box down and never walks with it (see docs/task.md for why).
+With ``carry="waist"`` the place slots are tables beside the pick pose (``side_offset`` to its left,
+then to its right, then one behind it): the robot turns its waist a quarter turn to put the box down
+and never walks with it (see docs/task.md for why). Their tops (0.78 m) are below the paddles of the
+walking robot's ready pose, which passes over them.
 
 The stations face each other on one line because the shipped policy walks forward and turns, but
 cannot step back or sideways, and turning in place it drifts forward on an arc of about 0.26 m
@@ -115,7 +117,8 @@ def _box_geom(body: mujoco.MjsBody, name: str, half: np.ndarray, pos=(0.0, 0.0, 
 
 
 def build_task_model(robot: Robot, trial: TrialConfig, source_x: float = 2.0, place_x: float | None = None,
-                     slot_spacing: float = 0.6, standoff: float = 0.44) -> tuple[mujoco.MjModel, TaskLayout]:
+                     slot_spacing: float = 0.6, standoff: float = 0.44,
+                     side_offset: float = 0.56) -> tuple[mujoco.MjModel, TaskLayout]:
     """Compile the scene of ``trial`` (robot actuators from robot.yaml) and describe its layout. ``place_x``
     None: -1.6 m (``carry="walk"``) or ``standoff`` behind the pick pose (``carry="waist"``)."""
     waist = trial.carry == "waist"
@@ -151,18 +154,26 @@ def build_task_model(robot: Robot, trial: TrialConfig, source_x: float = 2.0, pl
         # pick order: top of the column first
         centers = [np.array([source_x, 0.0, top + half[2] + k * size[2]]) + off for k in reversed(range(n))]
     place_top = trial.place_top
-    table = world.add_body(name="place_station", pos=[place_x, 0.0, 0.0])
-    spacing = 0.44 if waist else slot_spacing
-    width = 0.5 * n * spacing + 0.1
-    _box_geom(table, "place_top", np.array([0.2 if waist else 0.3, width, 0.5 * place_top]),
-              (0.0, 0.0, 0.5 * place_top), (0.3, 0.45, 0.35, 1))
-    ys = (np.arange(n) - 0.5 * (n - 1)) * spacing
-    place_yaw = math.pi  # the robot faces -x at the place station
     places = []
-    for y in ys:
-        T = np.eye(4)  # the box's y (its squeezed width) along the robot's lateral axis
-        T[:3, 3] = [place_x, y, place_top + half[2]]
+    if waist:
+        # slots beside the (first) pick pose, left then right (a quarter turn of the waist), then behind it
+        px = source_x - standoff
+        slots = [(px, side_offset, 0.5 * math.pi), (px, -side_offset, -0.5 * math.pi), (place_x, 0.0, 0.0)][:n]
+        place_yaw = 0.0
+    else:
+        ys = (np.arange(n) - 0.5 * (n - 1)) * slot_spacing
+        slots = [(place_x, y, 0.0) for y in ys]
+        place_yaw = math.pi  # the robot faces -x at the place station
+    for i, (x, y, a) in enumerate(slots):
+        T = np.eye(4)  # the box's y (its squeezed width) along the lateral axis of the torso turned toward it
+        c, s_ = math.cos(a), math.sin(a)
+        T[:3, :3] = [[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]]
+        T[:3, 3] = [x, y, place_top + half[2]]
         places.append(T)
+        table = world.add_body(name=f"place_station_{i}", pos=[x, y, 0.0])
+        foot = np.abs(T[:2, :2]) @ half[:2] + 0.05  # the box's footprint + 5 cm
+        _box_geom(table, f"place_top_{i}", np.array([foot[0], foot[1], 0.5 * place_top]), (0.0, 0.0, 0.5 * place_top),
+                  (0.3, 0.45, 0.35, 1))
     names, welds = [], {}
     inertia = trial.box_mass / 12.0 * np.array([size[1] ** 2 + size[2] ** 2, size[0] ** 2 + size[2] ** 2,
                                                  size[0] ** 2 + size[1] ** 2])

@@ -1,0 +1,36 @@
+"""Trial sampling and the report summary (no simulation)."""
+import numpy as np
+import pytest
+
+from lalo.task.episode import EpisodeResult
+from lalo.task.scene import TrialConfig
+from lalo.task.trials import sample_trials, summarize, write_report
+
+
+def _result(success, scenario="pallet", reason="", place=(0.05,), cycle=(30.0,), fell=False, drops=0):
+    return EpisodeResult(scenario=scenario, success=success, reason=reason, cycles_done=len(place), cycles=2,
+                         cycle_times=list(cycle), fell=fell, drops=drops, placement_error=list(place),
+                         placement_yaw_error_deg=[1.0] * len(place), pose_error=[0.01], pose_yaw_error_deg=[1.0],
+                         height_error={"walk": 0.002, "pick": 0.004}, duration=60.0, transitions=[],
+                         trial=TrialConfig(scenario=scenario))
+
+
+def test_sampled_trials_cover_the_ranges_and_are_reproducible():
+    a = sample_trials("rack", 200, seed=3)
+    b = sample_trials("rack", 200, seed=3)
+    assert a == b
+    m = np.array([t.box_mass for t in a])
+    assert 2.0 <= m.min() < 3.0 and 9.0 < m.max() <= 10.0
+    assert all(0.70 <= t.rack_height <= 0.90 and abs(t.box_yaw_deg) <= 10.0 for t in a)
+    assert len({t.seed for t in a}) == 200
+
+
+def test_summary_counts_success_failures_and_means(tmp_path):
+    rs = [_result(True), _result(True, place=(0.03, 0.07)),
+          _result(False, reason="robot fell", fell=True, place=()), _result(False, reason="place refused: slot 0: x")]
+    s = summarize(rs)["pallet"]
+    assert s["trials"] == 4 and s["success_rate"] == pytest.approx(0.5)
+    assert s["falls"] == 1 and s["failures"] == {"robot fell": 1, "place refused": 1}
+    assert s["placement_error_m"] == pytest.approx(np.mean([0.05, 0.03, 0.07, 0.05]))
+    out = write_report(rs, tmp_path / "r.json")
+    assert (tmp_path / "r.json").is_file() and out == summarize(rs)
