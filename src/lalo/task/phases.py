@@ -525,7 +525,7 @@ class BoxTaskMachine:
             try:
                 plan = self.planner.plan_place(np.linalg.inv(T_wp) @ target, self.pick, self.cfg.nominal_mass,
                                                q_now=obs.q_upper)
-            except UnreachableError as e:
+            except (UnreachableError, ValueError) as e:  # ValueError: the target is tilted in the pelvis frame
                 errors.append(f"slot {i}: {e}")
                 continue
             self.slot = i
