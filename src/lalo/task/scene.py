@@ -8,19 +8,20 @@ One layout, two sources, in the world frame (the robot starts at the origin faci
   of ``num_boxes`` free boxes on it. The static layer stands for the stack's lower boxes: a robot
   squatting in front of a stack of free boxes down to the pallet hits the lower boxes with its
   knees (it has no waist pitch to lean over them, and its arms reach the box only from 0.45-0.50 m).
-* **place station** ``place_x`` m behind the start: a platform of height ``place_height`` with one
-  slot per box along y (scenario a: a low platform, the robot squats to place; b: a table).
+* **place station** (``carry="walk"``) ``place_x`` m behind the start: a platform of height
+  ``place_height`` with one slot per box along y (scenario a: a low platform, the robot squats to
+  place; b: a table).
 
 With ``carry="waist"`` the place slots are tables beside the pick pose (``side_offset`` to its left,
 then to its right, then one behind it): the robot turns its waist a quarter turn to put the box down
 and never walks with it (see docs/task.md for why). Their tops (0.78 m) are below the paddles of the
 walking robot's ready pose, which passes over them.
 
-The stations face each other on one line because the shipped policy walks forward and turns, but
+With ``carry="walk"`` the stations face each other on one line because the shipped policy walks forward and turns, but
 cannot step back or sideways, and turning in place it drifts forward on an arc of about 0.26 m
 radius: long straight approach lines let its line following remove the drift of the turns.
 
-Boxes are free bodies (``box_0`` ... ``box_{n-1}``, top of the pallet column last) with the trial's
+Boxes are free bodies (``box_0`` ... ``box_{n-1}`` in pick order: ``box_0`` tops the pallet column) with the trial's
 mass, friction, position offset and yaw. Furniture collides only with boxes and paddles (collision
 bit 2, like ``scene_warehouse.xml``: the legs pass through it). Each box has two weld equalities to
 the paddles (``grasp_<box>_left`` / ``_right``), inactive until the grasp model activates them.
@@ -54,8 +55,8 @@ class TrialConfig:
     rack_height: float = 0.80              # m, shelf top (scenario a)
     pallet_height: float = 0.45            # m, top of the static part of the stack (pallet + lower layer), scenario b
     place_height: float | None = None      # m, place platform top; None: 0.40 (a) / 0.75 (b) / 0.78 (b, carry="waist")
-    carry: str = "walk"                    # "walk": carry to a station behind the start; "waist": to a station
-                                           # right behind the pick pose, turning the waist (no walking with the box)
+    carry: str = "waist"                   # "waist": place on slots beside the pick pose, turning the waist (no
+                                           # walking with the box); "walk": carry it to a station behind the start
     perception_pos_std: float = 0.0        # m, noise of the estimated box position (ground-truth estimator)
     perception_yaw_std_deg: float = 0.0    # deg, noise of the estimated box yaw
     seed: int = 0
