@@ -9,7 +9,7 @@
 #   bash experiments/gpu_ab.sh poll <seconds>     wait, then copy each run's newest checkpoint + a tgz of the events
 #   bash experiments/gpu_ab.sh finish <eval_s>    stop all, export each newest checkpoint, lalo-eval them as one grouped
 #       report (EVAL_ENVS worlds x 20 s, default 2000) -> $OUT/ab_eval.tgz
-# Env: NUM_ENVS (4096), SAVE (25), SEED (1), START_WAIT (60 s).
+# Env: NUM_ENVS (4096), SAVE (25), SEED (1), START_WAIT (60 s), CUDA_TESTS_K (pytest -k of the CUDA tests to run first).
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 AB=/root/ab
@@ -34,6 +34,11 @@ bring_back() {
 case "$cmd" in
 start)
   nvidia-smi --query-gpu=name,memory.total --format=csv,noheader | tee "$OUT/gpu.txt"
+  if [ -n "${CUDA_TESTS_K:-}" ]; then  # e.g. "test_cuda_graph_replay": the graph_update CUDA test (~5 s + compile)
+    timeout 150 python3 -m pytest -q -p no:cacheprovider tests/env/test_step_graph.py tests/learning/test_graphed_update.py \
+      -k "$CUDA_TESTS_K" -rA --tb=short 2>&1 | grep -v "^Module" > "$OUT/cuda_tests.log"
+    grep -E "^(FAILED|ERROR|PASSED)|passed|failed" "$OUT/cuda_tests.log" | tail -8
+  fi
   [ -d "$AB" ] && mv "$AB" "$AB.$(date +%s)"  # never delete a run's checkpoints
   mkdir -p "$AB"
   for spec in "$@"; do
