@@ -269,11 +269,11 @@ def test_policy_json_carries_the_armature_the_plant_must_have(policy_dir, tmp_pa
 
 # ------------------------------------------------------------------------------------------ frames, CLI
 def _gl_available() -> bool:
-    from lalo.eval.sim2sim import _make_renderer
+    from lalo.eval.sim2sim import make_renderer
 
     try:
         m = mujoco.MjModel.from_xml_string("<mujoco/>")
-        _make_renderer(m, 16, 16).close()
+        make_renderer(m, 16, 16).close()
         return True
     except Exception:
         return False

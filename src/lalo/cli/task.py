@@ -5,50 +5,46 @@
     lalo-task rack --boxes 2              # scenario (a): rack -> low platform (squat to place)
     lalo-task trials pallet -n 100        # randomized trials one after the other (CPU), JSON report
 
-Perception: the box poses reach the phase machine only through a ``BoxPoseEstimator``. Until the depth
-camera estimator is merged, the estimator here is :class:`TruthWithNoise`: the scene's true box poses
-with the trial's Gaussian position / yaw noise (``TrialConfig.perception_*``).
+Perception (``--perception``): the box poses reach the phase machine only through a ``BoxPoseEstimator``.
+``depth`` (default): the head depth camera is rendered (EGL/OSMesa) while the machine looks for the box and
+:class:`lalo.task.depth_perception.DepthBoxEstimator` fits the boxes to it (tracking its target; the top box of
+the pallet, the nearest on the rack). ``truth``: :class:`lalo.task.perception.GroundTruthBoxEstimator`, the true
+poses with ``--pos-noise`` / ``--rot-noise`` / ``--latency`` / ``--dropout`` (randomized trials: the trial's noise).
 """
 from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 from pathlib import Path
 
-import numpy as np
+PERCEPTION_HZ = {"depth": 4.0, "truth": 10.0}   # camera frames per second while the machine looks for the box
 
 
-class TruthWithNoise:
-    """Stand-in estimator: every true box pose (``CameraObservation.ground_truth``) with Gaussian noise on its
-    position (``pos_std`` m per axis) and yaw (``yaw_std_deg``), nearest to the camera first."""
+def make_estimator(trial, perception: str, latency: float = 0.0, dropout: float = 0.0):
+    """The estimator of ``--perception`` for ``trial`` (its target rule: the pallet's top box, the rack's nearest)."""
+    from lalo.task.depth_perception import DepthBoxEstimator, DepthBoxEstimatorConfig
+    from lalo.task.perception import GroundTruthBoxEstimator, GroundTruthEstimatorConfig
 
-    def __init__(self, pos_std: float = 0.0, yaw_std_deg: float = 0.0, seed: int = 0):
-        self.pos_std, self.yaw_std = float(pos_std), math.radians(float(yaw_std_deg))
-        self.rng = np.random.default_rng(seed)
-
-    def estimate(self, obs):
-        from lalo.task.perception import BoxDetection
-
-        if obs.ground_truth is None:
-            raise ValueError("TruthWithNoise needs CameraObservation.ground_truth")
-        cam = obs.T_world_camera[:3, 3]
-        out = []
-        for T in sorted(obs.ground_truth, key=lambda T: float(np.linalg.norm(T[:3, 3] - cam))):
-            E = np.array(T, dtype=np.float64, copy=True)
-            E[:3, 3] += self.rng.normal(0.0, self.pos_std, 3) if self.pos_std > 0 else 0.0
-            if self.yaw_std > 0:
-                a = self.rng.normal(0.0, self.yaw_std)
-                c, s = math.cos(a), math.sin(a)
-                E[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]) @ E[:3, :3]
-            out.append(BoxDetection(E, 1.0))
-        return out
+    target = "topmost" if trial.scenario == "pallet" else "nearest"
+    if perception == "depth":
+        return DepthBoxEstimator(DepthBoxEstimatorConfig(box_size=trial.box_size, target=target, track=True,
+                                                         seed=trial.seed))
+    if perception == "truth":
+        return GroundTruthBoxEstimator(GroundTruthEstimatorConfig(
+            translation_std=trial.perception_pos_std, rotation_std_deg=trial.perception_yaw_std_deg, latency=latency,
+            dropout=dropout, target=target, box_size=trial.box_size, seed=trial.seed + 1))
+    raise ValueError(f"--perception must be 'depth' or 'truth', got {perception!r}")
 
 
-def _estimator(trial):
-    return TruthWithNoise(trial.perception_pos_std, trial.perception_yaw_std_deg, seed=trial.seed + 1)
+def _episode_kwargs(args: argparse.Namespace) -> dict:
+    from lalo.task.episode import TASK_HEAD_CAMERA
+
+    hz = args.perception_hz or PERCEPTION_HZ[args.perception]
+    if not hz > 0:
+        raise SystemExit(f"lalo-task: --perception-hz must be > 0, got {hz}")
+    return dict(camera=TASK_HEAD_CAMERA if args.perception == "depth" else None, perception_period=1.0 / hz)
 
 
 def _episode(args: argparse.Namespace) -> int:
@@ -66,9 +62,16 @@ def _episode(args: argparse.Namespace) -> int:
     policy = resolve_policy_arg(args.policy)
     print(f"scenario {trial.scenario} (carry: {trial.carry}): {trial.num_boxes} box(es) of {trial.box_mass:g} kg, "
           f"policy {policy.name}, "
-          f"MuJoCo C (policy 100 Hz, PD 500 Hz, 20 ms latency), estimator TruthWithNoise "
-          f"({trial.perception_pos_std * 100:.1f} cm, {trial.perception_yaw_std_deg:.1f} deg)", flush=True)
-    ep = TaskEpisode(policy, trial, _estimator(trial))
+          f"MuJoCo C (policy 100 Hz, PD 500 Hz, 20 ms latency), perception {args.perception} "
+          + (f"(DepthBoxEstimator on the rendered head depth camera, "
+             f"{args.perception_hz or PERCEPTION_HZ['depth']:g} Hz while looking for the box)"
+             if args.perception == "depth" else
+             f"(GroundTruthBoxEstimator: {trial.perception_pos_std * 100:.1f} cm, "
+             f"{trial.perception_yaw_std_deg:.1f} deg, latency {args.latency:g} s, dropout {args.dropout:g})"),
+          flush=True)
+    estimator = lambda: make_estimator(trial, args.perception, args.latency, args.dropout)
+    kw = _episode_kwargs(args)
+    ep = TaskEpisode(policy, trial, estimator(), **kw)
     video = None if args.no_video else out / f"{trial.scenario}.mp4"
     try:
         res = ep.run(max_time=args.max_time, video=video, size=tuple(args.video_size), fps=10)
@@ -76,7 +79,10 @@ def _episode(args: argparse.Namespace) -> int:
         if video is None or "GL" not in f"{type(e).__name__}{e}":
             raise
         print(f"video skipped ({type(e).__name__}: {e}); set MUJOCO_GL=egl or osmesa", flush=True)
-        res = TaskEpisode(policy, trial, _estimator(trial)).run(max_time=args.max_time)
+        if args.perception == "depth":
+            raise SystemExit(f"lalo-task: depth perception needs an OpenGL backend ({e}); set MUJOCO_GL=egl or "
+                             "osmesa, or use --perception truth")
+        res = TaskEpisode(policy, trial, estimator(), **kw).run(max_time=args.max_time)
     for t, a, b, why in res.transitions:
         print(f"  {t:7.2f} s  {a:>13} -> {b:<13} {why}")
     print(res.metrics_line())
@@ -97,7 +103,8 @@ def _trials(args: argparse.Namespace) -> int:
     def progress(i, r):
         print(f"[{i + 1}/{len(trials)}] mass {r.trial.box_mass:.1f} kg: {r.metrics_line()}", flush=True)
 
-    results = run_trials(policy, trials, _estimator, max_time=args.max_time, progress=progress)
+    results = run_trials(policy, trials, lambda tr: make_estimator(tr, args.perception, args.latency, args.dropout),
+                         max_time=args.max_time, progress=progress, **_episode_kwargs(args))
     summary = write_report(results, Path(args.out) / f"trials_{args.scenario}.json")
     print(json.dumps(summary, indent=1))
     return 0
@@ -115,8 +122,9 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--rack-height", type=float, default=None)
         q.add_argument("--pallet-height", type=float, default=None)
         q.add_argument("--place-height", type=float, default=None)
-        q.add_argument("--pos-noise", type=float, default=0.0, help="perception position noise, m (std)")
-        q.add_argument("--yaw-noise", type=float, default=0.0, help="perception yaw noise, deg (std)")
+        q.add_argument("--pos-noise", type=float, default=0.0, help="--perception truth: position noise, m (std)")
+        q.add_argument("--yaw-noise", "--rot-noise", dest="yaw_noise", type=float, default=0.0,
+                       help="--perception truth: rotation noise, deg (std per axis of a rotation vector)")
         q.add_argument("--no-video", action="store_true")
         q.add_argument("--video-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
     t = sub.add_parser("trials", help="randomized trials of a scenario (CPU, sequential) with a JSON report")
@@ -127,6 +135,13 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--mass-min", type=float, default=2.0)
     t.add_argument("--mass-max", type=float, default=10.0)
     for q in [*sub.choices.values()]:
+        q.add_argument("--perception", choices=("depth", "truth"), default="depth",
+                       help="depth: the rendered head depth camera and DepthBoxEstimator (default); truth: the true "
+                            "poses with noise (GroundTruthBoxEstimator)")
+        q.add_argument("--perception-hz", type=float, default=None,
+                       help="camera frames per second while looking for the box (default 4 depth, 10 truth)")
+        q.add_argument("--latency", type=float, default=0.0, help="--perception truth: estimate latency, s")
+        q.add_argument("--dropout", type=float, default=0.0, help="--perception truth: frame dropout probability")
         q.add_argument("--policy", default="default", help="exported policy dir (default: the shipped policy)")
         q.add_argument("--out", default="outputs/task")
         q.add_argument("--seed", type=int, default=0)

@@ -57,9 +57,13 @@ __all__ = [
     "DeploymentSpec",
     "MetadataError",
     "ObservationBuilder",
+    "SampleDelay",
     "Sim2SimRunner",
+    "TargetDelay",
     "TerminationSpec",
+    "make_renderer",
     "metrics",
+    "render_frame",
     "quat_rotate_inverse",
     "save_frames",
     "trajectory_to_jsonable",
@@ -454,7 +458,7 @@ class _Plant:
         return any(float(d.sensordata[s][0]) > 0 for s in self.s_contacts)
 
 
-class _SampleDelay:
+class SampleDelay:
     """Sensor samples of every physics step; ``read(L)`` gives the one L steps before the newest."""
 
     def __init__(self, delay: int, first: np.ndarray):
@@ -470,7 +474,7 @@ class _SampleDelay:
         return self.buf[max(self.newest - delay, 0) % self.size]
 
 
-class _TargetDelay:
+class TargetDelay:
     """PD targets issued at policy ticks; the one applied at physics step j was issued at or before j - L."""
 
     def __init__(self, delay: int, decimation: int, initial: np.ndarray):
@@ -673,8 +677,8 @@ class Sim2SimRunner:
             mujoco.mj_step1(m, d)
         obs = ObservationBuilder(spec, E, phase0)
         samples = np.stack([plant.sample(d) for d in datas])
-        obs_line = _SampleDelay(Lo, samples)
-        act_line = _TargetDelay(La, dec, np.stack([d.ctrl[plant.act_ids].copy() for d in datas]))
+        obs_line = SampleDelay(Lo, samples)
+        act_line = TargetDelay(La, dec, np.stack([d.ctrl[plant.act_ids].copy() for d in datas]))
         nj = spec.num_joints
         nan = np.nan
         out: dict[str, Any] = {
@@ -696,13 +700,13 @@ class Sim2SimRunner:
         ticks = np.zeros(E, dtype=np.int64)
         phys_steps = np.zeros(E, dtype=np.int64)
         frames: list[np.ndarray] = []
-        renderer = _make_renderer(m, height, width) if render else None
+        renderer = make_renderer(m, height, width) if render else None
         cmd = np.repeat(c0[None], E, axis=0)
         actions = np.zeros((E, spec.num_actions))
         n_calls = 0
         try:
             if renderer is not None:
-                frames.append(_render(renderer, datas[0], camera, shadows))
+                frames.append(render_frame(renderer, datas[0], camera, shadows))
             for j in range(P + 1):
                 # state at time j: kinematics + pos/vel sensors valid (mj_step1 ran for every live world)
                 if j > 0:
@@ -725,7 +729,7 @@ class Sim2SimRunner:
                             alive[e] = False
                             fall_time[e] = out["time"][k]
                     if renderer is not None and (k + 1) % render_every == 0 and alive[0]:
-                        frames.append(_render(renderer, datas[0], camera, shadows))
+                        frames.append(render_frame(renderer, datas[0], camera, shadows))
                 if j == P or not alive.any():
                     break
                 if j % dec == 0:  # policy tick
@@ -850,7 +854,7 @@ def trajectory_to_jsonable(traj: Mapping[str, Any]) -> dict[str, Any]:
     return {k: conv(v) for k, v in traj.items() if k != "frames"}
 
 
-def _make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
+def make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Renderer:
     """``mujoco.Renderer``, headless when there is no display.
 
     mujoco picks its GL backend from ``MUJOCO_GL`` when it is first imported (``import lalo`` already
@@ -874,7 +878,7 @@ def _make_renderer(model: mujoco.MjModel, height: int, width: int) -> mujoco.Ren
     return mujoco.Renderer(model, height, width)
 
 
-def _render(renderer: mujoco.Renderer, data: mujoco.MjData, camera: str, shadows: bool) -> np.ndarray:
+def render_frame(renderer: mujoco.Renderer, data: mujoco.MjData, camera: str, shadows: bool) -> np.ndarray:
     renderer.update_scene(data, camera=camera)
     if not shadows:  # shadows and reflections are ~3/4 of the time of a software (CPU) render
         renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = False

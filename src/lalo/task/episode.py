@@ -6,7 +6,9 @@ step the :class:`lalo.task.phases.BoxTaskMachine` turns the robot's state and th
 detections into the command ``[vx, vy, wz, z_b*]`` (observed by the policy) and the 15 upper-body
 targets (gravity-compensated, then sent to the PD with the policy's leg targets); the
 :class:`lalo.task.grasp.WeldGrasp` closes and opens the grasp. The head camera gives a
-:class:`lalo.task.perception.CameraObservation` every ``perception_period`` s.
+:class:`lalo.task.perception.CameraObservation` every ``perception_period`` s while the machine looks for
+the box (:attr:`BoxTaskMachine.needs_box_pose`: SEEK, the walk to the pick pose, SQUAT); with ``camera``
+set it is the rendered depth camera (:class:`lalo.task.camera.HeadCamera`, :data:`TASK_HEAD_CAMERA`).
 
 What the controller reads from the plant: IMU and joint encoders (policy), the pelvis pose (the
 task's odometry; taken from the simulator -- a real robot would use its state estimator), the
@@ -33,13 +35,19 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from lalo.task.camera import HeadCamera, HeadCameraConfig
 from lalo.task.grasp import WeldGrasp
 from lalo.task.manipulation import ArmPlanner, GraspConfig
-from lalo.task.perception import BoxPoseEstimator, CameraObservation
+from lalo.task.perception import BoxPoseEstimator, CameraObservation, box_pose_error
 from lalo.task.phases import NAV_PHASES, BoxTaskMachine, MachineConfig, Phase, TaskGoal, TaskObservation
 from lalo.task.scene import TaskLayout, TrialConfig, build_task_model
 
-__all__ = ["EpisodeResult", "TaskEpisode", "head_camera_observation", "write_video"]
+__all__ = ["EpisodeResult", "TASK_HEAD_CAMERA", "TaskEpisode", "head_camera_observation"]
+
+# The task's head camera: a D435-like depth stream (87 x 58 deg) mounted in portrait and pitched 45 deg down,
+# so that it sees the pallet's top box from the start (2 m, ~15 deg below the horizontal) and the next box
+# from the pick pose (0.34 m ahead, ~75 deg below); the landscape default sees only one of the two.
+TASK_HEAD_CAMERA = HeadCameraConfig(width=192, height=320, fovy_deg=87.0, pitch_deg=45.0, depth_noise_at_1m=0.002)
 
 CAMERA_PITCH_DEG = 35.0          # the head camera looks this far down (stand-in pose until the perception's camera)
 CAMERA_SIZE = (640, 480)
@@ -89,6 +97,9 @@ class EpisodeResult:
     placement_yaw_error_deg: list[float]
     pose_error: list[float]            # m, estimated vs true box position when the pick was planned
     pose_yaw_error_deg: list[float]
+    estimate_error: list[float]        # m, every estimate the machine used (a frame's target) vs the true box
+    estimate_rot_error_deg: list[float]
+    frames: int                        # camera frames given to the estimator
     height_error: dict[str, float]     # phase group -> mean |h - z*| (m)
     duration: float
     transitions: list[tuple[float, str, str, str]]
@@ -100,9 +111,12 @@ class EpisodeResult:
         pe = f"{100 * np.mean(self.placement_error):.1f}" if self.placement_error else "n/a"
         po = f"{100 * np.mean(self.pose_error):.1f}" if self.pose_error else "n/a"
         he = " ".join(f"{k}={100 * v:.1f}" for k, v in self.height_error.items())
+        ee = (f"{100 * np.mean(self.estimate_error):.1f}/{np.mean(self.estimate_rot_error_deg):.1f}"
+              if self.estimate_error else "n/a")
         return (f"scenario={self.scenario} success={int(self.success)} cycles={self.cycles_done}/{self.cycles} "
                 f"cycle_time_s={ct} drops={self.drops} falls={int(self.fell)} placement_err_cm={pe} "
-                f"pose_err_cm={po} height_err_cm[{he}] t={self.duration:.1f}s"
+                f"pose_err_cm={po} est_err_cm/deg={ee} frames={self.frames} height_err_cm[{he}] "
+                f"t={self.duration:.1f}s"
                 + ("" if self.success else f" reason=\"{self.reason}\""))
 
     def to_json(self) -> dict[str, Any]:
@@ -122,16 +136,20 @@ class TaskEpisode:
         policy_dir: exported policy (``policy.pt`` + ``policy.json``), e.g. ``lalo.default_policy()``.
         trial: the scene and its randomization (:class:`lalo.task.scene.TrialConfig`).
         estimator: any :class:`lalo.task.perception.BoxPoseEstimator`.
-        observe: ``(model, data, box_body_ids, time) -> CameraObservation``; default
-            :func:`head_camera_observation` (camera pose + ground truth, no images).
+        observe: ``(model, data, box_body_ids, time) -> CameraObservation``; default: the rendered head
+            camera when ``camera`` is set, else :func:`head_camera_observation` (camera pose + ground truth,
+            no images).
+        camera: the head depth camera to add to the scene and render (e.g. :data:`TASK_HEAD_CAMERA`);
+            ``None``: no camera (ground-truth estimators only).
         latency_ms: action and observation latency of the deployment loop.
-        perception_period: seconds between camera frames.
+        perception_period: seconds between camera frames (only while the machine needs the box pose).
     """
 
     def __init__(self, policy_dir: str | os.PathLike, trial: TrialConfig, estimator: BoxPoseEstimator,
                  observe: Callable[..., CameraObservation] | None = None, latency_ms: float = 20.0,
                  perception_period: float = 0.1, machine: MachineConfig | None = None,
-                 grasp: GraspConfig | None = None, planner: ArmPlanner | None = None):
+                 grasp: GraspConfig | None = None, planner: ArmPlanner | None = None,
+                 camera: HeadCameraConfig | None = None):
         from lalo.eval.sim2sim import DeploymentSpec
         from lalo.learning.export import load_exported_policy
         from lalo.robot import load_robot
@@ -142,7 +160,10 @@ class TaskEpisode:
         self.spec = DeploymentSpec.from_metadata(self.policy.metadata)
         self.robot = load_robot(self.spec.robot)
         self.trial = trial
-        self.model, self.layout = build_task_model(self.robot, trial)
+        if not perception_period > 0:
+            raise ValueError(f"perception_period must be > 0 s, got {perception_period}")
+        self.camera_cfg = camera
+        self.model, self.layout = build_task_model(self.robot, trial, camera=camera)
         m = self.model
         if abs(m.opt.timestep - self.spec.physics_dt) > 1e-12:
             raise ValueError(f"policy physics_dt {self.spec.physics_dt} != scene timestep {m.opt.timestep}")
@@ -153,7 +174,7 @@ class TaskEpisode:
         if [self.spec.joint_names[i] for i in self.spec.other_ids] != upper:
             raise ValueError("the policy's non-leg joints are not the robot's upper body (waist + arms) in order")
         self.estimator = estimator
-        self.observe = observe or head_camera_observation
+        self.observe = observe
         self.latency_ms = float(latency_ms)
         self.perception_period = float(perception_period)
         mcfg = machine or MachineConfig(nominal_mass=trial.box_mass)
@@ -237,7 +258,7 @@ class TaskEpisode:
         """Run until the machine is done or failed, the robot falls, or ``max_time`` s; optionally film it."""
         import torch
 
-        from lalo.eval.sim2sim import ObservationBuilder, _make_renderer, _render, _SampleDelay, _TargetDelay
+        from lalo.eval.sim2sim import ObservationBuilder, SampleDelay, TargetDelay, make_renderer, render_frame
 
         spec, m, mach = self.spec, self.model, self.machine
         prev_threads = torch.get_num_threads()
@@ -250,29 +271,45 @@ class TaskEpisode:
         mujoco.mj_step1(m, d)
         sample = lambda: np.concatenate([d.sensordata[self.s_quat], d.sensordata[self.s_gyro], d.qpos[self.qadr],
                                          d.qvel[self.dadr]])
-        obs_line = _SampleDelay(La, sample()[None])
-        act_line = _TargetDelay(La, dec, d.ctrl[self.act_ids].copy()[None])
+        obs_line = SampleDelay(La, sample()[None])
+        act_line = TargetDelay(La, dec, d.ctrl[self.act_ids].copy()[None])
         cmd = np.array([0.0, 0.0, 0.0, mach.cfg.walk_height])
         perception_every = max(1, int(round(self.perception_period / spec.policy_dt)))
         renderer, frames, writer = None, [], None
         render_every = max(1, int(round(1.0 / (fps * spec.policy_dt))))
         if video is not None:
-            renderer = _make_renderer(m, size[1], size[0])
+            renderer = make_renderer(m, size[1], size[0])
             writer = _VideoSink(Path(video), fps=1.0 / (render_every * spec.policy_dt), size=size)
         fell, drops = False, 0
         h_err: dict[str, list[float]] = {k: [] for k in HEIGHT_GROUPS}
         pose_err, pose_yaw_err = [], []
+        est_err, est_rot_err, frames = [], [], 0
         placed: list[tuple[str, np.ndarray]] = []
         T = int(round(max_time / spec.policy_dt))
+        head = None
+        observe = self.observe
+        if observe is None and self.camera_cfg is not None:
+            head = HeadCamera(m, self.camera_cfg, seed=self.trial.seed)
+            observe = lambda m_, d_, ids, t_: head.observe(d_, ground_truth=[self._box_pose(d_, b) for b in ids],
+                                                           rgb=False)
+        observe = observe or head_camera_observation
+        reset = getattr(self.estimator, "reset", None)
+        if reset is not None:
+            reset()
+        seeking = True
         try:
             for k in range(T):
                 t = k * spec.policy_dt
                 # ---- task controller (policy rate) ----
                 xy, yaw, T_wp = self._pelvis(d)
                 dets = None
-                if k % perception_every == 0:
-                    cam = self.observe(m, d, self.box_ids, t)
+                if mach.phase == Phase.SEEK and not seeking and reset is not None:
+                    reset()  # a new cycle: forget the previous target (the estimator's track)
+                seeking = mach.phase == Phase.SEEK
+                if mach.needs_box_pose and k % perception_every == 0:
+                    cam = observe(m, d, self.box_ids, t)
                     dets = self.estimator.estimate(cam)
+                    frames += 1
                 name = self._held_box_name()
                 contact = self.grasp.contact(d, name) if name is not None else (False, False)
                 q_meas = d.qpos[self.qadr][spec.other_ids]
@@ -280,6 +317,13 @@ class TaskEpisode:
                 act = mach.step(TaskObservation(time=t, base_xy=xy, base_yaw=yaw, base_height=h, T_world_pelvis=T_wp,
                                                 q_upper=q_meas, detections=dets, contact=contact,
                                                 holding=self.grasp.held is not None))
+                used = [e for e in dets or () if mach.tracked is not None and np.array_equal(e.T_world_box, mach.tracked)]
+                if used:  # the estimate the machine took from this frame, against the true box nearest to it
+                    b = m.body(self._nearest_box(used[0].T_world_box[:3, 3])).id
+                    et, er = box_pose_error(used[0].T_world_box, self._box_pose(d, b), self.trial.box_size,
+                                            used[0].size)
+                    est_err.append(et)
+                    est_rot_err.append(er)
                 if act.attach and name is not None and self.grasp.attach(d, name):
                     true_T = self._box_pose(d, m.body(name).id)
                     est = mach.tracked_at_pick
@@ -318,7 +362,7 @@ class TaskEpisode:
                     mujoco.mj_step1(m, d)
                     obs_line.push(sample()[None])
                 if renderer is not None and k % render_every == 0:
-                    writer.add(_render(renderer, d, camera, shadows=False))  # shadows: ~8x the time on a CPU
+                    writer.add(render_frame(renderer, d, camera, shadows=False))  # shadows: ~8x the time on a CPU
                 if self._fell(d):
                     fell = True
                     if not mach.finished:
@@ -338,6 +382,8 @@ class TaskEpisode:
             torch.set_num_threads(prev_threads)
             if renderer is not None:
                 renderer.close()
+            if head is not None:
+                head.close()
             if writer is not None:
                 writer.close()
         place_err, place_yaw = [], []
@@ -358,7 +404,8 @@ class TaskEpisode:
             scenario=self.trial.scenario, success=bool(success), reason=reason, cycles_done=mach.cycle,
             cycles=mach.goal.cycles, cycle_times=list(mach.cycle_times), fell=fell, drops=drops,
             placement_error=place_err, placement_yaw_error_deg=place_yaw, pose_error=pose_err,
-            pose_yaw_error_deg=pose_yaw_err,
+            pose_yaw_error_deg=pose_yaw_err, estimate_error=est_err, estimate_rot_error_deg=est_rot_err,
+            frames=frames,
             height_error={g: float(np.mean(v)) for g, v in h_err.items() if v}, duration=float(d.time),
             transitions=list(mach.history), trial=self.trial,
             video=None if writer is None else str(writer.path))

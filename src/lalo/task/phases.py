@@ -198,6 +198,12 @@ class BoxTaskMachine:
     def finished(self) -> bool:
         return self.phase in (Phase.DONE, Phase.FAILED)
 
+    @property
+    def needs_box_pose(self) -> bool:
+        """Whether this phase reads detections: SEEK, the walk to the pick pose (re-estimated on the way) and
+        SQUAT (the pick is planned from a fresh frame). The episode renders the camera only then."""
+        return self.phase in (Phase.SEEK, Phase.SQUAT) or (self.phase in NAV_PHASES and self.nav_kind == "pick")
+
     # -- perception ------------------------------------------------------------------------------
     def _candidates(self, dets: list[BoxDetection]) -> list[np.ndarray]:
         src = np.asarray(self.goal.source_center, dtype=np.float64)

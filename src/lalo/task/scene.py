@@ -35,6 +35,7 @@ import mujoco
 import numpy as np
 
 from lalo.robot import Robot
+from lalo.task.camera import HeadCameraConfig, add_head_camera
 
 __all__ = ["SCENARIOS", "TaskLayout", "TrialConfig", "build_task_model"]
 
@@ -118,10 +119,11 @@ def _box_geom(body: mujoco.MjsBody, name: str, half: np.ndarray, pos=(0.0, 0.0, 
 
 
 def build_task_model(robot: Robot, trial: TrialConfig, source_x: float = 2.0, place_x: float | None = None,
-                     slot_spacing: float = 0.6, standoff: float = 0.44,
-                     side_offset: float = 0.56) -> tuple[mujoco.MjModel, TaskLayout]:
+                     slot_spacing: float = 0.6, standoff: float = 0.44, side_offset: float = 0.56,
+                     camera: HeadCameraConfig | None = None) -> tuple[mujoco.MjModel, TaskLayout]:
     """Compile the scene of ``trial`` (robot actuators from robot.yaml) and describe its layout. ``place_x``
-    None: -1.6 m (``carry="walk"``) or ``standoff`` behind the pick pose (``carry="waist"``)."""
+    None: -1.6 m (``carry="walk"``) or ``standoff`` behind the pick pose (``carry="waist"``). ``camera``: add
+    the head depth camera (:func:`lalo.task.camera.add_head_camera`) for image-based perception."""
     waist = trial.carry == "waist"
     if place_x is None:
         place_x = -1.6 if not waist else source_x - standoff - 0.38
@@ -199,6 +201,8 @@ def build_task_model(robot: Robot, trial: TrialConfig, source_x: float = 2.0, pl
             pair.append(wname)
         welds[name] = tuple(pair)
         names.append(name)
+    if camera is not None:
+        add_head_camera(spec, camera)
     model = spec.compile()
     src = np.array([source_x, 0.0, top]) + off
     layout = TaskLayout(tuple(names), size, src, tuple(places), place_yaw, 0.0, welds)

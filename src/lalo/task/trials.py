@@ -31,11 +31,13 @@ def sample_trials(scenario: str, n: int, seed: int = 0, mass: tuple[float, float
 
 def run_trials(policy_dir: str | os.PathLike, trials: Sequence[TrialConfig],
                estimator_for: Callable[[TrialConfig], BoxPoseEstimator], max_time: float = 150.0,
-               progress: Callable[[int, EpisodeResult], None] | None = None) -> list[EpisodeResult]:
-    """Run every trial as one MuJoCo C episode; ``estimator_for(trial)`` gives its estimator (noise per trial)."""
+               progress: Callable[[int, EpisodeResult], None] | None = None,
+               **episode_kwargs: Any) -> list[EpisodeResult]:
+    """Run every trial as one MuJoCo C episode; ``estimator_for(trial)`` gives its estimator (noise per trial);
+    ``episode_kwargs`` go to :class:`TaskEpisode` (e.g. ``camera=TASK_HEAD_CAMERA, perception_period=0.25``)."""
     out = []
     for i, trial in enumerate(trials):
-        res = TaskEpisode(policy_dir, trial, estimator_for(trial)).run(max_time=max_time)
+        res = TaskEpisode(policy_dir, trial, estimator_for(trial), **episode_kwargs).run(max_time=max_time)
         out.append(res)
         if progress is not None:
             progress(i, res)
@@ -69,6 +71,8 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
             "placement_error_m": _mean([e for r in rs for e in r.placement_error]),
             "pose_error_m": _mean([e for r in rs for e in r.pose_error]),
             "pose_yaw_error_deg": _mean([e for r in rs for e in r.pose_yaw_error_deg]),
+            "estimate_error_m": _mean([e for r in rs for e in r.estimate_error]),
+            "estimate_rot_error_deg": _mean([e for r in rs for e in r.estimate_rot_error_deg]),
             "height_error_m": {k: float(np.mean(v)) for k, v in heights.items()},
             "failures": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
         }
