@@ -1,30 +1,71 @@
-"""lalo-task: scenario (b) with one box from the command line, with its video and metrics line."""
+"""lalo-task: scenario (b) with one box from the command line, with its video and metrics line; the
+--perception option (depth by default, truth with its noise options)."""
 import json
 
-from lalo.cli.task import TruthWithNoise, main
+import pytest
+
+import lalo.task.episode as episode_mod
+from lalo.cli.task import main, make_estimator
+from lalo.task.depth_perception import DepthBoxEstimator
+from lalo.task.perception import GroundTruthBoxEstimator
+from lalo.task.scene import TrialConfig
 
 
 def test_lalo_task_pallet_one_box_writes_video_and_metrics(tmp_path, capsys):
-    rc = main(["pallet", "--boxes", "1", "--out", str(tmp_path), "--max-time", "45", "--video-size", "160", "120"])
+    rc = main(["pallet", "--boxes", "1", "--out", str(tmp_path), "--max-time", "45", "--video-size", "160", "120",
+               "--perception", "truth", "--pos-noise", "0.005", "--yaw-noise", "1"])
     out = capsys.readouterr().out
     line = next(s for s in out.splitlines() if s.startswith("scenario=pallet"))
     assert rc == 0, out
     assert "success=1" in line and "cycles=1/1" in line and "falls=0" in line
+    assert "perception truth (GroundTruthBoxEstimator: 0.5 cm, 1.0 deg" in out
     video = next(tmp_path.glob("pallet.*"))
     assert video.suffix in (".mp4", ".gif") and video.stat().st_size > 1000
     res = json.loads((tmp_path / "pallet.json").read_text())
     assert res["success"] and res["trial"]["scenario"] == "pallet"
+    assert res["frames"] > 0 and 0.0 < max(res["estimate_error"]) < 0.05  # the noise shows in the used estimates
 
 
-def test_truth_with_noise_perturbs_by_the_given_std():
-    import numpy as np
+class _FakeEpisode:
+    """Stands in for TaskEpisode to check what the CLI builds (no simulation)."""
 
-    from lalo.task.perception import CameraObservation
+    made: list = []
 
-    T = np.eye(4)
-    T[:3, 3] = [1.0, 0.0, 0.8]
-    est = TruthWithNoise(pos_std=0.01, yaw_std_deg=2.0, seed=0)
-    obs = CameraObservation(time=0.0, T_world_camera=np.eye(4), intrinsics=np.eye(3), ground_truth=[T])
-    errs = np.array([est.estimate(obs)[0].T_world_box[:3, 3] - T[:3, 3] for _ in range(400)])
-    assert 0.008 < errs.std() < 0.012
-    assert np.allclose(TruthWithNoise().estimate(obs)[0].T_world_box, T)
+    def __init__(self, policy, trial, estimator, **kw):
+        _FakeEpisode.made.append((trial, estimator, kw))
+
+    def run(self, **kw):
+        trial = _FakeEpisode.made[-1][0]
+        return episode_mod.EpisodeResult(
+            scenario=trial.scenario, success=True, reason="", cycles_done=1, cycles=1, cycle_times=[30.0], fell=False,
+            drops=0, placement_error=[0.02], placement_yaw_error_deg=[1.0], pose_error=[0.01],
+            pose_yaw_error_deg=[1.0], estimate_error=[0.003], estimate_rot_error_deg=[0.2], frames=12,
+            height_error={}, duration=30.0, transitions=[], trial=trial)
+
+
+def test_perception_option_picks_the_estimator_and_camera(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(episode_mod, "TaskEpisode", _FakeEpisode)
+    _FakeEpisode.made.clear()
+    assert main(["pallet", "--no-video", "--out", str(tmp_path)]) == 0
+    trial, est, kw = _FakeEpisode.made[-1]
+    assert isinstance(est, DepthBoxEstimator) and est.cfg.track and est.cfg.target == "topmost"
+    assert kw["camera"] is episode_mod.TASK_HEAD_CAMERA and kw["perception_period"] == pytest.approx(0.25)
+    assert "est_err_cm/deg=0.3/0.2 frames=12" in capsys.readouterr().out
+
+    assert main(["rack", "--no-video", "--out", str(tmp_path), "--perception", "truth", "--pos-noise", "0.01",
+                 "--yaw-noise", "2", "--latency", "0.1", "--dropout", "0.2", "--perception-hz", "5"]) == 0
+    trial, est, kw = _FakeEpisode.made[-1]
+    assert isinstance(est, GroundTruthBoxEstimator) and kw["camera"] is None
+    assert kw["perception_period"] == pytest.approx(0.2)
+    c = est.cfg
+    assert (c.translation_std, c.rotation_std_deg, c.latency, c.dropout, c.target) == (0.01, 2.0, 0.1, 0.2, "nearest")
+
+
+def test_bad_perception_options_are_refused(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["pallet", "--perception", "lidar", "--out", str(tmp_path)])
+    assert "invalid choice: 'lidar'" in capsys.readouterr().err
+    with pytest.raises(SystemExit, match="perception-hz must be > 0"):
+        main(["pallet", "--perception-hz", "0", "--no-video", "--out", str(tmp_path)])
+    with pytest.raises(ValueError, match="--perception must be"):
+        make_estimator(TrialConfig(), "lidar")

@@ -1,26 +1,37 @@
-"""One short scenario (b) episode end to end in MuJoCo C with the shipped policy: walk to the pallet, squat,
-grasp (weld on contact), lift 5 kg, turn it over the table with the waist, put it down (about 35 s simulated)."""
+"""One short scenario (b) episode end to end in MuJoCo C with the shipped policy and the rendered depth camera:
+find the top box in the depth image, walk to the pallet, squat, grasp (weld on contact), lift 5 kg, turn it over
+the table with the waist, put it down (about 35 s simulated)."""
 import json
 
 import numpy as np
 import pytest
 
 import lalo
-from lalo.task.episode import TaskEpisode, _VideoSink
-from lalo.task.perception import BoxDetection
+from lalo.task.depth_perception import DepthBoxEstimator, DepthBoxEstimatorConfig
+from lalo.task.episode import TASK_HEAD_CAMERA, TaskEpisode, _VideoSink
+from lalo.task.perception import GroundTruthBoxEstimator, GroundTruthEstimatorConfig
 from lalo.task.scene import TrialConfig
 
+LOOKING = ("seek", "nav_turn", "nav_walk", "nav_align", "nav_approach", "nav_stop", "squat")
 
-class TruthEstimatorForTests:
-    """The scene's true box poses (a reference estimator; the perception branch brings the real ones)."""
+
+class RecordingDepthEstimator(DepthBoxEstimator):
+    """DepthBoxEstimator that records the frames it gets."""
+
+    def __init__(self, cfg):
+        super().__init__(cfg)
+        self.frames = []
 
     def estimate(self, obs):
-        return [BoxDetection(T, 1.0) for T in obs.ground_truth]
+        self.frames.append((obs.time, None if obs.depth is None else obs.depth.shape, int((obs.depth > 0).sum())))
+        return super().estimate(obs)
 
 
-def test_scenario_b_one_box_end_to_end():
+def test_scenario_b_one_box_end_to_end_with_depth_perception():
     trial = TrialConfig(scenario="pallet", num_boxes=1, carry="waist", box_mass=5.0)
-    ep = TaskEpisode(lalo.default_policy(), trial, TruthEstimatorForTests())
+    est = RecordingDepthEstimator(DepthBoxEstimatorConfig(target="topmost", track=True))
+    period = 0.25
+    ep = TaskEpisode(lalo.default_policy(), trial, est, camera=TASK_HEAD_CAMERA, perception_period=period)
     box = ep.model.body("box_0").id
     lifted = []
     orig = ep.machine.step
@@ -40,14 +51,24 @@ def test_scenario_b_one_box_end_to_end():
     phases = [b for _, _, b, _ in res.transitions]
     assert phases[-1] == "done" and "grasp" in phases and "swing" in phases
     line = res.metrics_line()
-    assert "success=1" in line and "placement_err_cm=" in line
+    assert "success=1" in line and "placement_err_cm=" in line and "est_err_cm/deg=" in line
     json.dumps(res.to_json(), default=str)
+    # the estimator saw rendered depth images, at the perception rate, only while the machine looked for the box
+    assert est.frames and all(shape == (TASK_HEAD_CAMERA.height, TASK_HEAD_CAMERA.width) and valid > 1000
+                              for _, shape, valid in est.frames)
+    t_planned = next(t for t, a, b, _ in res.transitions if a == "squat" and b == "reach")
+    assert res.frames == len(est.frames)
+    assert 0.6 * t_planned / period <= res.frames <= t_planned / period + 2
+    assert max(t for t, _, _ in est.frames) <= t_planned + 1e-6
+    # the estimates it used, against the true box
+    assert res.estimate_error and max(res.estimate_error) < 0.03 and max(res.estimate_rot_error_deg) < 5.0
+    assert res.pose_error[0] < 0.03
 
 
 def test_box_mass_loads_the_hands():
     """With the weld active, the box weight reaches the arms: shoulder torque rises by about the box's moment."""
     trial = TrialConfig(scenario="pallet", num_boxes=1, carry="waist", box_mass=5.0)
-    ep = TaskEpisode(lalo.default_policy(), trial, TruthEstimatorForTests())
+    ep = TaskEpisode(lalo.default_policy(), trial, GroundTruthBoxEstimator(GroundTruthEstimatorConfig(target="topmost")))
     res = ep.run(max_time=12.0)  # up to the lift
     assert any(b == "lift" for _, _, b, _ in res.transitions), res.transitions
     d, m = ep._data, ep.model

@@ -11,6 +11,7 @@ def _result(success, scenario="pallet", reason="", place=(0.05,), cycle=(30.0,),
     return EpisodeResult(scenario=scenario, success=success, reason=reason, cycles_done=len(place), cycles=2,
                          cycle_times=list(cycle), fell=fell, drops=drops, placement_error=list(place),
                          placement_yaw_error_deg=[1.0] * len(place), pose_error=[0.01], pose_yaw_error_deg=[1.0],
+                         estimate_error=[0.004, 0.006], estimate_rot_error_deg=[0.5], frames=10,
                          height_error={"walk": 0.002, "pick": 0.004}, duration=60.0, transitions=[],
                          trial=TrialConfig(scenario=scenario))
 
@@ -32,5 +33,6 @@ def test_summary_counts_success_failures_and_means(tmp_path):
     assert s["trials"] == 4 and s["success_rate"] == pytest.approx(0.5)
     assert s["falls"] == 1 and s["failures"] == {"robot fell": 1, "place refused": 1}
     assert s["placement_error_m"] == pytest.approx(np.mean([0.05, 0.03, 0.07, 0.05]))
+    assert s["estimate_error_m"] == pytest.approx(0.005) and s["estimate_rot_error_deg"] == pytest.approx(0.5)
     out = write_report(rs, tmp_path / "r.json")
     assert (tmp_path / "r.json").is_file() and out == summarize(rs)

@@ -41,7 +41,7 @@ def make_estimator(trial, perception: str, latency: float = 0.0, dropout: float 
 def _episode_kwargs(args: argparse.Namespace) -> dict:
     from lalo.task.episode import TASK_HEAD_CAMERA
 
-    hz = args.perception_hz or PERCEPTION_HZ[args.perception]
+    hz = PERCEPTION_HZ[args.perception] if args.perception_hz is None else args.perception_hz
     if not hz > 0:
         raise SystemExit(f"lalo-task: --perception-hz must be > 0, got {hz}")
     return dict(camera=TASK_HEAD_CAMERA if args.perception == "depth" else None, perception_period=1.0 / hz)
@@ -60,17 +60,17 @@ def _episode(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     policy = resolve_policy_arg(args.policy)
+    kw = _episode_kwargs(args)
     print(f"scenario {trial.scenario} (carry: {trial.carry}): {trial.num_boxes} box(es) of {trial.box_mass:g} kg, "
           f"policy {policy.name}, "
           f"MuJoCo C (policy 100 Hz, PD 500 Hz, 20 ms latency), perception {args.perception} "
           + (f"(DepthBoxEstimator on the rendered head depth camera, "
-             f"{args.perception_hz or PERCEPTION_HZ['depth']:g} Hz while looking for the box)"
+             f"{1.0 / kw['perception_period']:g} Hz while looking for the box)"
              if args.perception == "depth" else
              f"(GroundTruthBoxEstimator: {trial.perception_pos_std * 100:.1f} cm, "
              f"{trial.perception_yaw_std_deg:.1f} deg, latency {args.latency:g} s, dropout {args.dropout:g})"),
           flush=True)
     estimator = lambda: make_estimator(trial, args.perception, args.latency, args.dropout)
-    kw = _episode_kwargs(args)
     ep = TaskEpisode(policy, trial, estimator(), **kw)
     video = None if args.no_video else out / f"{trial.scenario}.mp4"
     try:
