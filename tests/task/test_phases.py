@@ -148,7 +148,9 @@ def test_full_cycle_reaches_done(planner):
     mach = BoxTaskMachine(goal, planner, MachineConfig())
     robot = KinematicRobot()
     t, holding = 0.0, False
+    looks: dict[tuple[str, bool], set[bool]] = {}   # (phase, carrying) -> needs_box_pose seen
     while not mach.finished and t < 120.0:
+        looks.setdefault((mach.phase.value, mach.pick is not None), set()).add(mach.needs_box_pose)
         act = mach.step(robot.obs(t, [BoxDetection(box, 1.0)], holding=holding, contact=(True, True)))
         if act.attach:
             holding = True
@@ -161,6 +163,11 @@ def test_full_cycle_reaches_done(planner):
     for p in ("squat", "reach", "grasp", "lift", "place_squat", "lower", "release", "retract", "done"):
         assert p in phases
     assert len(mach.cycle_times) == 1
+    # the camera is needed only while looking for the box: SEEK, walking to it, the squat before the pick
+    for (phase, carrying), need in looks.items():
+        want = phase in ("seek", "squat") or (phase.startswith("nav_") and not carrying)
+        assert need == {want}, (phase, carrying, need)
+    assert ("nav_walk", True) in looks and ("seek", False) in looks
 
 
 def test_bad_goal_is_rejected(planner):
