@@ -51,6 +51,7 @@ def height_offset(policy_dir: str, num_envs: int = 32, steps: int = 600, skip: i
     env, policy = _policy_env(policy_dir, num_envs, "cpu")
     gen = torch.Generator().manual_seed(seed)
     obs, rows = env.get_observations(), []
+    h = env.frames["est_target"].index("height")  # the estimate [v (3), z_b (1), latent] starts with the same columns
     for t in range(steps):
         with torch.no_grad():
             est = policy.estimate(obs["history"])
@@ -58,7 +59,7 @@ def height_offset(policy_dir: str, num_envs: int = 32, steps: int = 600, skip: i
             if action_std > 0:
                 action = action + action_std * torch.randn(action.shape, generator=gen)
         if t >= skip:
-            rows.append(torch.stack([est[:, 3] - obs["est_target"][:, 3], obs["est_target"][:, 3],
+            rows.append(torch.stack([est[:, h] - obs["est_target"][:, h], obs["est_target"][:, h],
                                      env.commands.mode.float()], 1))
         obs, _, _, _ = env.step(action)
     R = torch.cat(rows)

@@ -18,7 +18,7 @@ __all__ = ["DEPLOYMENT_KEYS", "MODEL_KEYS", "OPTIONAL_KEYS", "MetadataError", "c
 
 DEPLOYMENT_KEYS = (
     "robot", "joint_names", "leg_joint_ids", "default_joint_pos", "kp", "kd", "effort_limit", "policy_dt",
-    "physics_dt", "action_scale", "action_clip", "offset", "offset_table", "observation_layout",
+    "physics_dt", "action_scale", "action_clip", "offset", "offset_table", "observation_layout", "frame_layouts",
     "observation_scales", "joint_pos_obs", "history_length", "gait_cycle_time", "height_range", "offset_nodes",
     "phase", "command", "imu", "last_actions", "history_init", "upper_body", "trained_latency_ms", "pd_convention",
     "armature", "model",

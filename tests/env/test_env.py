@@ -8,6 +8,7 @@ import torch
 import lalo
 from lalo.env.config import EnvConfigError, env_config_from_dict
 from lalo.env.observations import POLICY_DIM, ActionDelay, ProprioceptionDelay
+from lalo.frames import POLICY_LAYOUT
 
 N = 4
 
@@ -25,7 +26,8 @@ def test_observation_groups(env):
     assert obs["est_target"].shape == (N, 4)
     assert obs["critic"].shape[1] > 78 + 4 and obs["successor"].shape == obs["critic"].shape
     # est_target = true base velocity (3) and true base height (1)
-    assert torch.allclose(obs["est_target"][:, 3], obs["critic"][:, 78 + 3])
+    h = env.frames["critic"].index("height")
+    assert torch.allclose(obs["est_target"][:, env.frames["est_target"].index("height")], obs["critic"][:, h])
     assert (obs["est_target"][:, 3] > 0.5).all()
 
 
@@ -40,8 +42,8 @@ def test_step_rewards_and_logs(env):
         assert f"Episode_Reward/{term}" in log
     assert "Curriculum/rho" in log and "Sim/nonfinite_resets_total" in log
     # command in the observation, phase features on the unit circle
-    assert torch.allclose(obs["policy"][:, 62:66], env.commands.command)
-    assert torch.allclose(obs["policy"][:, :2].norm(dim=1), torch.ones(N), atol=1e-5)
+    assert torch.allclose(obs["policy"][:, POLICY_LAYOUT.slice("command")], env.commands.command)
+    assert torch.allclose(obs["policy"][:, POLICY_LAYOUT.slice("phase")].norm(dim=1), torch.ones(N), atol=1e-5)
 
 
 def test_direction_ratios_log_a_standing_robot_as_zero():
@@ -117,7 +119,8 @@ def test_fall_terminates_and_resets(env):
     assert env.episode_length_buf[0] == 0
     assert env.sim.qpos[0, 2] > 0.5       # reset to a standing pose
     # the successor observation was taken before the reset (the fallen state): gravity sideways
-    assert obs["successor"][0, 2:4].norm() > 0.8 > obs["critic"][0, 2:4].norm()
+    g = [env.frames["critic"].index("projected_gravity", i) for i in (0, 1)]  # its x, y components
+    assert obs["successor"][0, g].norm() > 0.8 > obs["critic"][0, g].norm()
 
 
 def test_nan_state_is_counted_and_reset(env):
@@ -277,19 +280,21 @@ def test_critic_frame_of_a_fresh_reset_is_the_reset_pose():
     """Right after a reset the sensors still hold the pre-reset state: the critic/estimator frame
     must give the reset pose's height (the commanded z_b*) and no foot contact instead."""
     env = lalo.make_env(sim={"num_worlds": 4, "device": "cpu"}, terminations={"episode_length_s": 0.05})
-    h = POLICY_DIM + 3  # critic layout: policy frame, base lin vel (3), base height, contacts (2), forces (2)
+    lay = env.frames["critic"]
+    h, feet = lay.index("height"), slice(lay.slice("foot_contact").start, lay.slice("foot_force").stop)
     for _ in range(3):
         env.step(torch.zeros(4, 12))
     obs = env.get_observations()
-    assert (obs["critic"][:, h + 1:h + 5] > 0).any(), "feet should be loaded while standing"
+    assert (obs["critic"][:, feet] > 0).any(), "feet should be loaded while standing"
     for _ in range(2):
         obs, _, dones, _ = env.step(torch.zeros(4, 12))  # step 5 times out every world
     assert dones.all()
     critic = obs["critic"]
     torch.testing.assert_close(critic[:, h], env.commands.command[:, 3], atol=1e-5, rtol=0)
-    assert torch.all(critic[:, h + 1:h + 5] == 0)
+    assert torch.all(critic[:, feet] == 0)
     # the estimator's label of the frame is the same (est_target = [v_b, z_b])
-    torch.testing.assert_close(obs["est_target"][:, 3], env.commands.command[:, 3], atol=1e-5, rtol=0)
+    torch.testing.assert_close(obs["est_target"][:, env.frames["est_target"].index("height")],
+                               env.commands.command[:, 3], atol=1e-5, rtol=0)
 
 
 def test_randomization_levels_follow_each_worlds_episodes():

@@ -76,13 +76,13 @@ def test_the_run_finishes(faulty_run):
 
 
 def test_every_observation_group_stays_finite_and_physical(faulty_run):
-    _, _, groups, _ = faulty_run
+    runner, _, groups, _ = faulty_run
     for i, obs in enumerate(groups):
         for name, t in obs.items():
             assert torch.isfinite(t).all(), f"step {i + 1}: group {name!r} is not finite"
             # the base velocity columns of the privileged frames: nothing a robot reaches is above 10 m/s
             if name in ("critic", "successor"):
-                assert t[:, 78:81].abs().max() < 20, f"step {i + 1}: group {name!r} carries a non-physical speed"
+                assert t[:, runner.env.frames[name].slice("lin_vel")].abs().max() < 20, f"step {i + 1}: group {name!r} carries a non-physical speed"
 
 
 def test_normaliser_statistics_stay_bounded(faulty_run):
@@ -130,4 +130,5 @@ def test_a_world_above_the_height_bound_is_a_numerical_failure():
     obs, rew, dones, extras = env.step(torch.zeros(2, 12))
     assert dones[0] and not dones[1] and env.termination_reason[0] == env.NUMERICAL
     assert int(env.nonphysical_count) == 1 and int(env.nonfinite_count) == 0
-    assert rew[0] == 0 and obs["successor"][0, 78 + 3] < 1.5  # the reset pose's height, not 50 m
+    h = env.frames["successor"].index("height")
+    assert rew[0] == 0 and obs["successor"][0, h] < 1.5  # the reset pose's height, not 50 m

@@ -25,7 +25,8 @@ from tensordict import TensorDict
 from lalo.env.commands import DIRECTIONS, CommandSampler, command_direction
 from lalo.env.config import EnvConfig, EnvConfigError, env_config_from_dict
 from lalo.env.curriculum import UpperBodyTargets, tracking_success_ratio
-from lalo.env.observations import POLICY_DIM, ActionDelay, ProprioceptionDelay, projected_gravity, quat_rotate_inverse
+from lalo.env.observations import ActionDelay, ProprioceptionDelay, projected_gravity, quat_rotate_inverse
+from lalo.frames import frame_layouts
 from lalo.env.randomization import RandomizationConfig, Randomizer
 from lalo.env.randomization import load_config as load_randomization_config
 from lalo.env.reference import GaitReference, GaitReferenceConfig
@@ -112,7 +113,9 @@ class LaloEnv(VecEnv):
         self.last_last_actions = z(n, 12, **f32)
         self.joint_vel_prev = z(n, robot.num_joints, **f32)
         self.root_vel_prev = z(n, 3, **f32)
-        self.history = z(n, cfg.observations.history_length, POLICY_DIM, **f32)
+        self.frames = frame_layouts(robot.num_joints, 12, self.randomizer.privileged_names)
+        """The observation groups' column layouts (:mod:`lalo.frames`), by group name."""
+        self.history = z(n, cfg.observations.history_length, self.frames["policy"].dim, **f32)
         self.nonfinite_count = torch.zeros((), dtype=torch.long, device=dev)
         self.overflow_count = torch.zeros((), dtype=torch.long, device=dev)
         self.nonphysical_count = torch.zeros((), dtype=torch.long, device=dev)
@@ -388,6 +391,10 @@ class LaloEnv(VecEnv):
         )
 
     def _policy_frame(self, proprio: torch.Tensor, noisy: bool) -> torch.Tensor:
+        return torch.cat(self.frames["policy"].ordered(self._policy_fields(proprio, noisy)), dim=1)
+
+    def _policy_fields(self, proprio: torch.Tensor, noisy: bool) -> dict[str, torch.Tensor]:
+        """The policy frame's fields (``self.frames["policy"]``) by name."""
         nj, oc = self.robot.num_joints, self.cfg.observations
         quat, ang = proprio[:, 0:4], proprio[:, 4:7]
         qj, vj = proprio[:, 7:7 + nj] - self.default_pos, proprio[:, 7 + nj:7 + 2 * nj]
@@ -400,7 +407,8 @@ class LaloEnv(VecEnv):
         phase = torch.stack([torch.sin(phi), torch.cos(phi)], dim=1)
         if self.cfg.commands.step_in_place:  # the gait clock is off in the stand and squat modes: (0, 0)
             phase = phase * (~self.commands.standing).unsqueeze(1)
-        return torch.cat([phase, grav, ang, qj, vj, self.commands.command, self.actions], dim=1)
+        return {"phase": phase, "projected_gravity": grav, "ang_vel": ang, "joint_pos": qj, "joint_vel": vj,
+                "command": self.commands.command, "last_actions": self.actions}
 
     def _privileged_frame(self, state: RewardState | None = None, fresh_reset: torch.Tensor | None = None) -> torch.Tensor:
         """Noise-free, latency-free frame + true base velocity/height + contacts + randomization parameters.
@@ -409,7 +417,7 @@ class LaloEnv(VecEnv):
         that of the pre-reset state, so their height and contacts are those of the reset pose instead:
         soles ``RESET_CLEARANCE`` above the floor (height = pelvis z - clearance), no contact."""
         sim = self.sim
-        clean = self._policy_frame(self._proprio_now(), noisy=False)
+        clean = self._policy_fields(self._proprio_now(), noisy=False)
         lin_vel = quat_rotate_inverse(self.base_quat, sim.qvel[:, 0:3])
         height = self._base_height(self._sensor_stack(self._foot_pos_s)).unsqueeze(1)
         force = -self._sensor_stack(self._foot_force_s)
@@ -418,13 +426,14 @@ class LaloEnv(VecEnv):
             height = torch.where(m, sim.qpos[:, 2:3] - self.RESET_CLEARANCE, height)
             force = torch.where(m.unsqueeze(2), torch.zeros_like(force), force)
         contact = (force[:, :, 2] > 5.0).float()
-        return torch.cat([clean, lin_vel, height, contact, force[:, :, 2] / 500.0, self.randomizer.privileged(),
-                          self.upper_body.rho.expand(self.num_envs, 1)], dim=1)
+        return torch.cat(self.frames["critic"].ordered({
+            **clean, "lin_vel": lin_vel, "height": height, "foot_contact": contact, "foot_force": force[:, :, 2] / 500.0,
+            "randomization": self.randomizer.privileged(), "rho": self.upper_body.rho.expand(self.num_envs, 1)}), dim=1)
 
     def _observations(self, proprio: torch.Tensor, privileged: torch.Tensor, successor: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         frame = self._policy_frame(proprio, noisy=True)
         self.history.copy_(torch.cat([self.history[:, 1:], frame.unsqueeze(1)], dim=1))
-        est_target = privileged[:, POLICY_DIM:POLICY_DIM + 4]
+        est_target = privileged[:, self.frames["critic"].span(self.frames["est_target"].names)]
         if successor is None:
             successor = privileged
         return {"policy": frame, "history": self.history.flatten(1).clone(), "critic": privileged,
@@ -561,8 +570,6 @@ class LaloEnv(VecEnv):
 
     def metadata(self) -> dict:
         """What a deployment loop needs, for the exported policy."""
-        from lalo.env.observations import POLICY_LAYOUT
-
         rob = self.robot
         z = np.linspace(self.offsets.z_min, self.offsets.z_max, 64)
         return {
@@ -573,7 +580,9 @@ class LaloEnv(VecEnv):
             "action_scale": self.cfg.actions.scale, "action_clip": self.cfg.actions.clip, "offset": self.cfg.actions.offset,
             # the q_off the policy was trained with: IK(z) for "ik", the default leg pose at every z for "fixed"
             "offset_table": {"z": z.tolist(), "q_leg": self.leg_offset(torch.tensor(z, dtype=torch.float32, device=self.device)).expand(len(z), -1).cpu().tolist()},
-            "observation_layout": [[k, d] for k, d in POLICY_LAYOUT], "observation_scales": "none (raw SI units)",
+            "observation_layout": [[f.name, f.size] for f in self.frames["policy"].fields],
+            "frame_layouts": {k: v.to_json() for k, v in self.frames.items()},  # every group's columns by name
+            "observation_scales": "none (raw SI units)",
             "joint_pos_obs": "q - default_joint_pos", "history_length": self.cfg.observations.history_length,
             "gait_cycle_time": self.cfg.reference.cycle_time, "height_range": [self.offsets.z_min, self.offsets.z_max],
             # the exact q_off(z) nodes ("ik" only): cubic Hermite between nodes with the given slopes dq/dz (float64)

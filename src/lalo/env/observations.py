@@ -1,15 +1,12 @@
-"""Observation groups (Table I) and the physics-step-resolution observation latency.
+"""Observation helpers (Table I) and the physics-step-resolution observation latency.
 
-``policy`` frame (78): phase (2) | projected gravity (3) | base angular velocity (3) |
-joint pos - default (27) | joint vel (27) | command (4) | last actions (12).
+The frames' layouts (policy, critic, successor, est_target) are declared in :mod:`lalo.frames`.
 """
 from __future__ import annotations
 
 import torch
 
-POLICY_LAYOUT = (("phase", 2), ("projected_gravity", 3), ("ang_vel", 3), ("joint_pos", 27), ("joint_vel", 27),
-                 ("command", 4), ("last_actions", 12))
-POLICY_DIM = sum(d for _, d in POLICY_LAYOUT)
+from lalo.frames import POLICY_DIM, POLICY_LAYOUT  # noqa: F401  (re-exported)
 
 
 def quat_rotate_inverse(q: torch.Tensor, v: torch.Tensor) -> torch.Tensor:

@@ -125,13 +125,6 @@ COMMAND_FACTORS = command_factors(CommandConfig())
 """The command factors of the default command config (an env's own come from :func:`metric_config_for_env`)."""
 
 
-# critic / successor layout (docs/environment.md): policy frame (78) | lin vel (3) | height (1) | ...
-_COMMAND = slice(62, 66)
-_ANG_VEL_Z = 7
-_LIN_VEL = slice(78, 81)
-_HEIGHT = 81
-
-
 def height_bin_edges(lo: float, hi: float, width: float = 0.05) -> list[float]:
     """Bin edges of width ``width`` on a grid of multiples of ``width`` that covers [lo, hi]."""
     if not (width > 0 and math.isfinite(width)):
@@ -604,7 +597,7 @@ def sample_from_env(env: Any, obs: Mapping[str, torch.Tensor], est: torch.Tensor
     ``episode_step`` are read before ``env.step``; the foot forces and velocities are the K physics
     substeps of the step (``sim.sensordata_substeps``).
     """
-    succ = obs["successor"]
+    succ, lay = obs["successor"], env.frames["successor"]  # columns by name (lalo.frames)
     sim = env.sim
     sub = sim.sensordata_substeps
     force_s = env.foot_force_sensors
@@ -613,7 +606,8 @@ def sample_from_env(env: Any, obs: Mapping[str, torch.Tensor], est: torch.Tensor
     vel = torch.stack([sim.sensor(n, sub) for n in vel_s], dim=2)
     dones = dones.bool()
     return StepSample(
-        command=succ[:, _COMMAND], lin_vel=succ[:, _LIN_VEL], yaw_rate=succ[:, _ANG_VEL_Z], height=succ[:, _HEIGHT],
+        command=succ[:, lay.slice("command")], lin_vel=succ[:, lay.slice("lin_vel")],
+        yaw_rate=succ[:, lay.index("ang_vel", 2)], height=succ[:, lay.index("height")],
         mode=mode, standing=standing, episode_step=episode_step, est=est[:, :4], est_target=est_target[:, :4],
         actions=actions.clamp(-env.cfg.actions.clip, env.cfg.actions.clip), done=dones, fell=dones & ~time_outs.bool(),  # conservative: numerical-failure resets count as falls
         foot_force=force, foot_vel=vel, recent_push=recent_push, factors=factors,

@@ -51,6 +51,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from lalo.frames import POLICY_LAYOUT, policy_layout
 from lalo.policy_json import DEPLOYMENT_KEYS, MetadataError, check_policy_json
 
 __all__ = [
@@ -66,7 +67,7 @@ __all__ = [
 ]
 
 # Entries of the policy frame the controller knows how to fill (names of metadata["observation_layout"]).
-KNOWN_BLOCKS = ("phase", "projected_gravity", "ang_vel", "joint_pos", "joint_vel", "command", "last_actions")
+KNOWN_BLOCKS = POLICY_LAYOUT.names
 REQUIRED_KEYS = DEPLOYMENT_KEYS  # every key of policy.json (lalo.policy_json): none missing, none unknown
 
 
@@ -203,8 +204,10 @@ class DeploymentSpec:
             "metadata gives nodes only (no method, no slopes): not-a-knot cubic spline through the nodes, "
             "heights clamped to the table range")
         layout = tuple((str(n), int(d)) for n, d in meta["observation_layout"])
-        expect = {"phase": 2, "projected_gravity": 3, "ang_vel": 3, "joint_pos": nj, "joint_vel": nj, "command": 4,
-                  "last_actions": num_actions}
+        expect = {f.name: f.size for f in policy_layout(nj, num_actions).fields}
+        named = [(str(f["name"]), int(f["size"])) for f in meta["frame_layouts"]["policy"]]
+        if named != list(layout):
+            raise MetadataError(f"frame_layouts.policy {named} disagrees with observation_layout {list(layout)}")
         for name, dim in layout:
             if name not in expect:
                 raise MetadataError(f"observation_layout entry {name!r} is unknown to this loop; known: {KNOWN_BLOCKS}")

@@ -29,6 +29,8 @@ import torch.nn.functional as F
 from rsl_rl.modules import MLP, EmpiricalNormalization
 from rsl_rl.utils import resolve_nn_activation
 
+from lalo.frames import EST_TARGET_LAYOUT
+
 __all__ = [
     "EstimatorConfig",
     "HistoryEstimator",
@@ -42,11 +44,11 @@ __all__ = [
     "EST_TARGET_DIM",
 ]
 
-VEL_DIM = 3
+VEL_DIM = EST_TARGET_LAYOUT.field("lin_vel").size
 """Base linear velocity in the base frame (v̂)."""
-HEIGHT_DIM = 1
+HEIGHT_DIM = EST_TARGET_LAYOUT.field("height").size
 """Base height (ẑ)."""
-EST_TARGET_DIM = VEL_DIM + HEIGHT_DIM
+EST_TARGET_DIM = EST_TARGET_LAYOUT.dim
 """Regression labels per sample: [v_x, v_y, v_z, z_b] ("est_target" group)."""
 SWAP_REDUCTIONS = ("mean", "batchmean")
 
@@ -340,8 +342,8 @@ class HistoryEstimator(nn.Module):
             c.sinkhorn_iters,
             c.swap_reduction,
         )
-        vel_sq = (vel - est_target[:, :VEL_DIM]).square()  # [B, 3]
-        height_sq = (height - est_target[:, VEL_DIM:]).square()  # [B, 1]
+        vel_sq = (vel - est_target[:, EST_TARGET_LAYOUT.slice("lin_vel")]).square()  # [B, 3]
+        height_sq = (height - est_target[:, EST_TARGET_LAYOUT.slice("height")]).square()  # [B, 1]
         vel_loss = vel_sq.sum(dim=-1).mean()  # ‖v̂ − v‖²
         height_loss = height_sq.sum(dim=-1).mean()  # (ẑ − z)²
         loss = c.vel_loss_coef * vel_loss + c.height_loss_coef * height_loss + c.swap_loss_coef * swap
