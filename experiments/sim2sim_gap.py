@@ -29,7 +29,8 @@ KEYS = ("survival_rate", "height_error", "lin_vel_error", "yaw_rate_error")
 
 def warp_run(policy_dir: str, command: list[float], episodes: int, duration: float, latency_ms: float, seed: int) -> dict:
     import lalo
-    from lalo.cli.eval import EvalOptions, env_config, load_policy, resolve_source, set_upper_body
+    from lalo.eval.options import EvalOptions
+    from lalo.eval.sources import env_config, load_policy, resolve_source, set_upper_body
     from lalo.eval.metrics import rollout
 
     source = resolve_source(policy_dir)

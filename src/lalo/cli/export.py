@@ -26,7 +26,8 @@ def export_checkpoint(path: str | Path, out: str | Path | None = None) -> dict[s
     :func:`lalo.learning.export.export_policy`). Raises ``FileNotFoundError`` / ``CheckpointError``
     for a missing or corrupt checkpoint and ``ValueError`` for an exported policy given as input.
     """
-    from lalo.cli.eval import EvalOptions, build_env, load_runner, resolve_source
+    from lalo.eval.options import EvalOptions
+    from lalo.eval.sources import build_env, load_runner, resolve_source
     from lalo.learning.export import export_policy
 
     source = resolve_source(path)

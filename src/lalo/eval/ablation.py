@@ -101,7 +101,8 @@ def find_runs(sweeps: Sequence[str | os.PathLike]) -> list[dict[str, Any]]:
 def evaluate_sweep(runs: Sequence[Mapping[str, Any]], out: str | os.PathLike, eval_args: Sequence[str] = ()) -> str:
     """``lalo-eval <every run> --group-by variant --out <out> <eval_args>`` (the final policy of each run: its
     newest checkpoint, else its export); returns the eval.json path."""
-    from lalo.cli.eval import evaluate, make_parser, options_from_args
+    from lalo.eval.options import make_parser, options_from_args
+    from lalo.eval.protocol import evaluate
 
     args = make_parser().parse_args([*(r["run_dir"] for r in runs), "--group-by", "variant", "--out", str(out),
                                      *eval_args])

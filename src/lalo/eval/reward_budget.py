@@ -45,7 +45,8 @@ class RewardBudget:
 def _policy_env(policy_dir: str, num_envs: int, device: str):
     """The env an exported policy was trained for (lalo-eval's config), nominal, no noise; and the policy."""
     import lalo
-    from lalo.cli.eval import EvalOptions, env_config, load_policy, resolve_source, set_upper_body
+    from lalo.eval.options import EvalOptions
+    from lalo.eval.sources import env_config, load_policy, resolve_source, set_upper_body
 
     source = resolve_source(policy_dir)
     cfg = env_config(source, EvalOptions(num_envs=num_envs, randomization=False), 0, device, "default")

@@ -1,6 +1,6 @@
 """A resumable sweep of ``lalo-train`` runs into one directory (the §IV-B ablation: experiments/ablation.py).
 
-Every run of the plan trains in ``<sweep>/<name>`` with ``resume=auto`` (:data:`lalo.cli.train.AUTO_RESUME`), so a
+Every run of the plan trains in ``<sweep>/<name>`` with ``resume=auto`` (:data:`lalo.learning.launch.AUTO_RESUME`), so a
 rerun of the same sweep -- after a time limit, in another command or session, on another machine -- skips the
 finished runs, continues the partial ones from their newest checkpoint up to the same iteration budget, and starts
 the rest. Several runs may train at once on one GPU (``jobs``): each is its own ``lalo-train`` process.
@@ -23,7 +23,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from lalo.cli.train import AUTO_RESUME, newest_checkpoint, run_finished
+from lalo.learning.launch import AUTO_RESUME, newest_checkpoint, run_finished
 
 VARIANTS = ("lalo", "fixed_offset_ref", "fixed_offset_no_ref")
 """The §IV-B arms (conf/variant), "Ours" first."""
