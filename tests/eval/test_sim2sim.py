@@ -232,7 +232,11 @@ def test_missing_or_inconsistent_metadata_is_named(policy_dir):
         DeploymentSpec.from_metadata(bad)
     bad = copy.deepcopy(meta)
     bad["observation_layout"][3][1] = 26
-    with pytest.raises(MetadataError, match="joint_pos"):
+    with pytest.raises(MetadataError, match="'joint_pos' has 26 entries"):
+        DeploymentSpec.from_metadata(bad)
+    bad = copy.deepcopy(meta)  # the named layouts (lalo.frames) must say what observation_layout says
+    bad["frame_layouts"]["policy"][1], bad["frame_layouts"]["policy"][2] = meta["frame_layouts"]["policy"][2:0:-1]
+    with pytest.raises(MetadataError, match="frame_layouts.policy .* disagrees with observation_layout"):
         DeploymentSpec.from_metadata(bad)
 
 

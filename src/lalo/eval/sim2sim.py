@@ -205,9 +205,6 @@ class DeploymentSpec:
             "heights clamped to the table range")
         layout = tuple((str(n), int(d)) for n, d in meta["observation_layout"])
         expect = {f.name: f.size for f in policy_layout(nj, num_actions).fields}
-        named = [(str(f["name"]), int(f["size"])) for f in meta["frame_layouts"]["policy"]]
-        if named != list(layout):
-            raise MetadataError(f"frame_layouts.policy {named} disagrees with observation_layout {list(layout)}")
         for name, dim in layout:
             if name not in expect:
                 raise MetadataError(f"observation_layout entry {name!r} is unknown to this loop; known: {KNOWN_BLOCKS}")
@@ -215,6 +212,9 @@ class DeploymentSpec:
                 raise MetadataError(f"observation_layout: {name!r} has {dim} entries, expected {expect[name]}")
         if len({n for n, _ in layout}) != len(layout):
             raise MetadataError("observation_layout lists an entry twice")
+        named = [(str(f["name"]), int(f["size"])) for f in meta["frame_layouts"]["policy"]]
+        if named != list(layout):
+            raise MetadataError(f"frame_layouts.policy {named} disagrees with observation_layout {list(layout)}")
         frame_dim = sum(d for _, d in layout)
         if frame_dim != int(model["frame_dim"]):
             raise MetadataError(f"observation_layout sums to {frame_dim}, model.frame_dim is {model['frame_dim']}")
