@@ -26,7 +26,6 @@ from lalo.env.commands import DIRECTIONS, CommandSampler, command_direction
 from lalo.env.config import EnvConfig, EnvConfigError, env_config_from_dict
 from lalo.env.curriculum import UpperBodyTargets, tracking_success_ratio
 from lalo.env.observations import ActionDelay, ProprioceptionDelay, projected_gravity, quat_rotate_inverse
-from lalo.frames import frame_layouts
 from lalo.env.randomization import RandomizationConfig, Randomizer
 from lalo.env.randomization import load_config as load_randomization_config
 from lalo.env.reference import GaitReference, GaitReferenceConfig
@@ -34,6 +33,7 @@ from lalo.env.reward_state import RewardState
 from lalo.env.step_graph import StepGraphs
 from lalo.env.rewards import REFERENCE_TERMS, RewardManager
 from lalo.env.rewards import load_config as load_reward_config
+from lalo.frames import frame_layouts
 from lalo.kinematics.offset import HeightOffsetTable
 from lalo.robot import RESET_CLEARANCE, load_robot
 from lalo.sim import FATAL_OVERFLOW, Simulator
