@@ -75,6 +75,11 @@ class Robot:
             q[self.joint_names.index(j)] = v
         return q
 
+    def weight(self, model: mujoco.MjModel) -> float:
+        """The robot's weight (N) in a compiled scene: the mass below its base body times |g|."""
+        base = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, self.base_body)
+        return float(model.body_subtreemass[base]) * float(-model.opt.gravity[2])
+
     def spec(self, scene: str = "flat") -> mujoco.MjSpec:
         """The scene as an ``MjSpec`` (actuators and armature from the MJCF, checked against robot.yaml
         at load) plus the keyframe ``"default"``."""

@@ -30,6 +30,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from lalo.learning.launch import (AUTO_RESUME, build_train_cfg, newest_checkpoint,  # noqa: F401 (re-exported)
                                  resolve_checkpoint, resolve_device, run_finished)
+from lalo.learning.launch import env_config as launch_env_config
 from lalo.learning.run_record import RunDirectoryError, append_start, claim_segment, hydra_subdir, record_name
 from lalo.paths import conf_dir
 
@@ -145,11 +146,9 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     if info.is_distributed:
         log.info("rank %d/%d: device %s, seed %d, run dir %s", info.rank, info.world_size, device, seed, run_dir)
     torch.manual_seed(seed)
-    env_cfg = OmegaConf.to_container(cfg.env, resolve=True)
+    env_cfg = launch_env_config(cfg)
     env_cfg["sim"] = {**env_cfg.get("sim", {}), "num_worlds": int(cfg.num_envs), "device": device}
     env_cfg["seed"] = seed
-    env_cfg["reward"] = OmegaConf.to_container(cfg.reward, resolve=True)
-    env_cfg["randomization"] = OmegaConf.to_container(cfg.randomization, resolve=True)
     segment = run_on_main(lambda: _start_segment(run_dir, ckpt, cfg.resume == AUTO_RESUME), info)  # 0, or k
     if info.is_main:
         with open(os.path.join(run_dir, record_name("config.yaml", segment)), "x") as f:

@@ -579,8 +579,7 @@ def metric_config_for_env(env: Any, *, trace_steps: int = 0, trace_env: int | No
     dt = float(env.dt)
     factors = command_factors(c) + tuple(env.randomizer.factor_spec())
     overrides.setdefault("factors", factors)
-    mjm = env.sim.mjm
-    overrides.setdefault("body_weight", float(mjm.body_subtreemass[1]) * float(-mjm.opt.gravity[2]))  # body 1: the robot
+    overrides.setdefault("body_weight", env.robot.weight(env.sim.mjm))
     return MetricConfig(policy_dt=dt, physics_dt=float(env.sim.physics_dt),
                         height_edges=tuple(height_bin_edges(lo, hi, height_bin)),
                         settle_steps=int(round(settle_s / dt)), steady_steps=int(round(steady_after_s / dt)),

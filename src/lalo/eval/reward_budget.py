@@ -20,6 +20,7 @@ F_max below the robot's weight, which charged the reference gait 1.09/s and stan
 from __future__ import annotations
 
 import argparse
+import contextlib
 import dataclasses
 import json
 from pathlib import Path
@@ -40,6 +41,25 @@ class RewardBudget:
     @property
     def total(self) -> float:
         return sum(self.per_second.values())
+
+
+@contextlib.contextmanager
+def recorded_terms(env):
+    """Within the block, the returned dict holds the weighted reward terms of the env's latest step (eager steps
+    only: build the env with ``sim.graph_step`` off)."""
+    last: dict[str, torch.Tensor] = {}
+    compute = env.rewards.compute
+
+    def recording(state, accumulate: bool = True):
+        total, terms = compute(state, accumulate)
+        last.update(terms)
+        return total, terms
+
+    env.rewards.compute = recording
+    try:
+        yield last
+    finally:
+        env.rewards.compute = compute
 
 
 def _policy_env(policy_dir: str, num_envs: int, device: str):
@@ -81,22 +101,13 @@ def reward_budget(behaviour: str, command: list[float], num_envs: int = 8, durat
     cmd = torch.tensor(command, dtype=torch.float32, device=env.device).repeat(num_envs, 1)
     env.set_command(cmd)
 
-    last: dict[str, torch.Tensor] = {}
-    compute = env.rewards.compute
-
-    def recording(state, accumulate: bool = True):
-        total, terms = compute(state, accumulate)
-        last.update(terms)
-        return total, terms
-
-    env.rewards.compute = recording  # eager steps only (graph_step is off)
     sums: dict[str, torch.Tensor] = {}
     alive = torch.ones(num_envs, dtype=torch.bool, device=env.device)
     up_steps = torch.zeros(num_envs, device=env.device)
     steps_per_phase = env.reference.cfg.cycle_time / env.dt
     zero = torch.zeros(num_envs, env.num_actions, device=env.device)
     obs = env.get_observations()
-    try:
+    with recorded_terms(env) as last:
         for _ in range(int(round(duration / env.dt))):
             if behaviour == "policy":
                 with torch.no_grad():
@@ -113,8 +124,6 @@ def reward_budget(behaviour: str, command: list[float], num_envs: int = 8, durat
                 sums[name] = sums.get(name, 0.0) + (value * alive).sum()
             up_steps += alive
             alive &= ~dones
-    finally:
-        env.rewards.compute = compute
     up_s = float(up_steps.sum()) * env.dt
     return RewardBudget(
         behaviour=behaviour, command=[float(c) for c in command],

@@ -145,17 +145,9 @@ class Landscape:
 
 def compose_env_config(overrides: list[str] | None = None) -> dict:
     """The env config ``lalo-train <overrides>`` would build (reward and randomization included)."""
-    from hydra import compose, initialize_config_dir
-    from omegaconf import OmegaConf
+    from lalo.learning.launch import compose_train_config, env_config
 
-    from lalo.paths import conf_dir
-
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        cfg = compose(config_name="config", overrides=list(overrides or []))
-    env_cfg = OmegaConf.to_container(cfg.env, resolve=True)
-    env_cfg["reward"] = OmegaConf.to_container(cfg.reward, resolve=True)
-    env_cfg["randomization"] = OmegaConf.to_container(cfg.randomization, resolve=True)
-    return env_cfg
+    return env_config(compose_train_config(overrides or []))
 
 
 def _quat_yaw(yaw: torch.Tensor) -> torch.Tensor:
@@ -169,6 +161,7 @@ def reward_landscape(env_overrides: list[str] | None = None, classes: tuple[Comm
     seconds (the start from the stand pose) are not counted."""
     import lalo
     from lalo.env.commands import MODES
+    from lalo.eval.reward_budget import recorded_terms
     from lalo.env.randomization import NOMINAL_CONFIG_PATH, load_config
 
     if duration <= 0 or warmup < 0:
@@ -213,21 +206,12 @@ def reward_landscape(env_overrides: list[str] | None = None, classes: tuple[Comm
     mocap_pos[:, 0, :2], mocap_pos[:, 0, 2] = p_ref, z_ref
     mocap_quat[:, 0] = _quat_yaw(yaw_ref)
     eq_active[:, 0] = harnessed.to(eq_active.dtype)
-    last: dict[str, torch.Tensor] = {}
-    compute = env.rewards.compute
-
-    def recording(state, accumulate: bool = True):
-        total, terms = compute(state, accumulate)
-        last.update(terms)
-        return total, terms
-
-    env.rewards.compute = recording
     sums: dict[str, torch.Tensor] = {}
     alive = torch.ones(n, dtype=torch.bool, device=dev)
     up = torch.zeros(n, device=dev)
     force_sum, torque_sum = torch.zeros(n, device=dev), torch.zeros(n, device=dev)
     warm_steps = int(round(warmup / env.dt))
-    try:
+    with recorded_terms(env) as last:
         for k in range(warm_steps + int(round(duration / env.dt))):
             # legs: the reference of each behaviour's own command at the next policy step
             ref = env.reference.compute(own, own_standing, phase=env.reference.phase + 1.0 / steps_per_cycle)
@@ -236,17 +220,17 @@ def reward_landscape(env_overrides: list[str] | None = None, classes: tuple[Comm
             # harness: the mocap body on the behaviour's commanded path (the weld pulls the pelvis to it)
             c, s_ = torch.cos(yaw_ref), torch.sin(yaw_ref)
             v_ref = torch.stack([c * own[:, 0] - s_ * own[:, 1], s_ * own[:, 0] + c * own[:, 1]], 1)
-            mocap_pos[:, 0, :2] = p_ref + v_ref * env.dt
+            p_ref = p_ref + v_ref * env.dt  # where the pelvis should be after this step
+            yaw_ref = yaw_ref + own[:, 2] * env.dt
+            mocap_pos[:, 0, :2] = p_ref
             mocap_pos[:, 0, 2] = z_ref
-            mocap_quat[:, 0] = _quat_yaw(yaw_ref + own[:, 2] * env.dt)
+            mocap_quat[:, 0] = _quat_yaw(yaw_ref)
             _, _, dones, _ = env.step(actions)
             env.set_command(cmd, mode=mode)
             is_eq = (efc_type == 0) & (row < nefc.unsqueeze(1))  # the weld's rows: 3 translation, then 3 rotation
             eq_row = is_eq.cumsum(1) * is_eq
             f_z = torch.where(eq_row == 3, efc_force, 0.0).sum(1)  # > 0 presses the pelvis down
             z_ref += HEIGHT_GAIN * f_z
-            p_ref = p_ref + v_ref * env.dt
-            yaw_ref = yaw_ref + own[:, 2] * env.dt
             if k < warm_steps:
                 continue
             for name, value in last.items():
@@ -255,12 +239,7 @@ def reward_landscape(env_overrides: list[str] | None = None, classes: tuple[Comm
             force_sum += torch.where((eq_row >= 1) & (eq_row <= 3), efc_force, 0.0).norm(dim=1) * alive
             torque_sum += torch.where(eq_row >= 4, efc_force, 0.0).norm(dim=1) * alive
             alive &= ~dones
-    finally:
-        env.rewards.compute = compute
-    import mujoco
-
-    pelvis = mujoco.mj_name2id(env.sim.mjm, mujoco.mjtObj.mjOBJ_BODY, env.robot.base_body)
-    weight = float(env.sim.mjm.body_subtreemass[pelvis]) * 9.81
+    weight = env.robot.weight(env.sim.mjm)
     cells = []
     up_s = up.clamp(min=1) * env.dt
     for i, (k, b) in enumerate(cases):

@@ -745,7 +745,7 @@ class Sim2SimRunner:
                         c[3] = cmd[0, 3] + np.clip(c[3] - cmd[0, 3], -step, step)
                     cmd = np.repeat(c[None], E, axis=0)
                     prop = obs_line.read(Lo)
-                    standing = (np.abs(cmd[:, :3]).sum(1) == 0) & (not self.step_in_place)
+                    standing = np.zeros(E, dtype=bool) if self.step_in_place else None  # None: a zero command stands
                     hist = obs.observe(prop[:, 0:4], prop[:, 4:7], prop[:, 7:7 + nj], prop[:, 7 + nj:7 + 2 * nj], cmd,
                                        standing)
                     if record_observations:

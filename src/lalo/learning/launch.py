@@ -14,7 +14,28 @@ from omegaconf import DictConfig, OmegaConf
 
 from lalo.learning import run_record
 
-__all__ = ["AUTO_RESUME", "build_train_cfg", "newest_checkpoint", "resolve_checkpoint", "resolve_device", "run_finished"]
+__all__ = ["AUTO_RESUME", "build_train_cfg", "compose_train_config", "env_config", "newest_checkpoint",
+           "resolve_checkpoint", "resolve_device", "run_finished"]
+
+
+def compose_train_config(overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
+    """The config ``lalo-train <overrides>`` runs with (Hydra's compose, outside a Hydra app)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from lalo.paths import conf_dir
+
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        return compose(config_name="config", overrides=list(overrides))
+
+
+def env_config(cfg: DictConfig) -> dict[str, Any]:
+    """The env section of a lalo-train config as a plain mapping, with its reward and randomization groups."""
+    out = OmegaConf.to_container(cfg.env, resolve=True)
+    out["reward"] = OmegaConf.to_container(cfg.reward, resolve=True)
+    out["randomization"] = OmegaConf.to_container(cfg.randomization, resolve=True)
+    return out
 
 
 def resolve_device(name: str, local_rank: int = 0) -> str:

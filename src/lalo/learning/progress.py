@@ -20,7 +20,8 @@ import torch
 CONSOLE_MODES = ("line", "full", "none")
 
 
-def _mean_extra(ep_extras: list[dict[str, Any]], key: str) -> float | None:
+def mean_extra(ep_extras: list[dict[str, Any]], key: str) -> float | None:
+    """The iteration's mean of ``key`` over rsl-rl's ``ep_extras`` (None if no entry has it)."""
     vals = [torch.as_tensor(e[key], dtype=torch.float32).reshape(-1) for e in ep_extras if key in e]
     return float(torch.cat(vals).mean()) if vals else None  # one host read per iteration
 
@@ -52,7 +53,7 @@ class ProgressLine:
         lg = self.logger
         if lg.writer is None:  # rsl-rl logs nothing without a writer (ranks > 0, no log_dir)
             return self._log(**kw)
-        extras = {k: _mean_extra(lg.ep_extras, k) for k in
+        extras = {k: mean_extra(lg.ep_extras, k) for k in
                   ("Metrics/base_height_error", "Metrics/lin_vel_error", "Curriculum/rho",
                    "Curriculum/randomization_level", "Estimator/vx_mse", *DIRECTION_KEYS)}
         with contextlib.redirect_stdout(io.StringIO()):

@@ -65,15 +65,9 @@ def ablation_plan(variants: Sequence[str] = VARIANTS, seeds: Sequence[int] = (1,
 
 def compose(spec: RunSpec, overrides: Sequence[str] = ()) -> Any:
     """The run's lalo-train config (validates the overrides before anything is launched)."""
-    from hydra import compose as hydra_compose
-    from hydra import initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
+    from lalo.learning.launch import compose_train_config
 
-    from lalo.paths import conf_dir
-
-    GlobalHydra.instance().clear()
-    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
-        return hydra_compose(config_name="config", overrides=[*spec.overrides, *overrides])
+    return compose_train_config([*spec.overrides, *overrides])
 
 
 def _iteration(ckpt: str | None) -> int | None:

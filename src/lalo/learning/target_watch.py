@@ -15,7 +15,7 @@ import time
 from dataclasses import asdict, dataclass
 from typing import Any, Callable
 
-import torch
+from lalo.learning.progress import mean_extra
 
 TRAINING_PROXIES: dict[str, str] = {
     "lin_vel_error": "Metrics/lin_vel_error",
@@ -104,22 +104,13 @@ class TargetWatch:
         return new
 
 
-def mean_extras(ep_extras: list[dict[str, Any]], keys: list[str]) -> dict[str, float | None]:
-    """The iteration's mean of each key over rsl-rl's ``ep_extras`` (one host read per key)."""
-    out: dict[str, float | None] = {}
-    for key in keys:
-        vals = [torch.as_tensor(e[key], dtype=torch.float32).reshape(-1) for e in ep_extras if key in e]
-        out[key] = float(torch.cat(vals).mean()) if vals else None
-    return out
-
-
 def wrap_logger(logger: Any, watch: TargetWatch, max_episode_length: float, on_pass: Callable[[FirstPass], None]) -> None:
     """Make ``logger.log`` feed ``watch`` (the extras are read before rsl-rl's log clears them)."""
     log = logger.log
     keys = [k for _, k, _, _ in watch.targets if not k.startswith("Train/")]
 
     def log_and_watch(*args: Any, **kwargs: Any) -> None:
-        values = mean_extras(logger.ep_extras, keys) if logger.writer is not None else {}
+        values = {k: mean_extra(logger.ep_extras, k) for k in keys} if logger.writer is not None else {}
         log(*args, **kwargs)
         if logger.writer is None:
             return
