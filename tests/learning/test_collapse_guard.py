@@ -98,7 +98,7 @@ def make(make_env, tmp_path):
 def test_a_collapsed_run_is_rolled_back_and_goes_on(make, tmp_path, graph_update):
     r, env = make(graph_update=graph_update)
     r.learn(12)  # healthy: episodes of ~30 steps (the toy's time-out)
-    healthy = r._mean_episode_length()
+    healthy = r.logger.mean_episode_length()
     assert healthy is not None and healthy > 20
     graphed_before = r.alg._graphed
     env.collapsed = lambda: r.collapse_guard.rollbacks == 0  # until the guard acts, every episode lasts one step

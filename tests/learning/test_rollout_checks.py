@@ -39,7 +39,6 @@ def _logger(n: int) -> Logger:
     lg.rewbuffer, lg.lenbuffer = deque(maxlen=100), deque(maxlen=100)
     lg.cur_reward_sum = torch.zeros(n)
     lg.cur_episode_length = torch.zeros(n)
-    lg.log = lambda *a, **k: None
     return lg
 
 
@@ -54,10 +53,10 @@ def test_episode_buffers_match_rsl_rl():
         with ref_reads:
             Logger.process_env_step(ref, rew, done, {"log": {}})
         with reads:
-            new.process_env_step(rew, done, {"log": {}})
+            deferred.process_env_step(rew, done, {"log": {}})
     assert ref_reads.reads >= steps and reads.reads == 0  # rsl-rl reads back every step; the deferred one never
     assert len(new.rewbuffer) == 0
-    new.log()  # flushes
+    deferred.flush()  # LaloLogger.log calls it first
     assert list(new.rewbuffer) == pytest.approx(list(ref.rewbuffer)) and len(ref.rewbuffer) > 20
     assert list(new.lenbuffer) == list(ref.lenbuffer)
     assert torch.equal(new.cur_reward_sum, ref.cur_reward_sum) and len(new.ep_extras) == steps

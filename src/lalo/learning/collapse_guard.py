@@ -6,7 +6,7 @@ randomization levels fell to 0, and 175 iterations later the policy was still fa
 checkpoint of 300 iterations before. rsl-rl keeps going; here :class:`CollapseGuard` watches the mean episode
 length of the logger's last 100 finished episodes (no extra host read) and, when it stays below
 ``drop_ratio`` x its peak over the last ``window`` iterations for ``patience`` iterations, names the newest
-checkpoint written before the drop began whose own episode length was healthy. :class:`LaloRunner` then
+checkpoint written before the drop began whose own episode length was healthy. :class:`RunnerGuard` then
 loads it (weights, optimisers, normalisers, env curriculum state), keeps counting iterations and env steps
 from where the run is, sets the learning rate to ``lr_factor`` x the checkpoint's, writes the event to
 ``rollbacks.jsonl`` and ``Train/rollbacks``, and goes on. After ``max_rollbacks`` it stops with :class:`TrainingCollapsedError`.
@@ -18,12 +18,19 @@ single-process run; multi-GPU runs skip it with a warning, as their ranks would 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import os
+import time
+import warnings
 from collections import deque
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-__all__ = ["CollapseGuard", "CollapseGuardConfig", "LossExplosionError", "TrainingCollapsedError", "exploded_losses"]
+import torch
+
+__all__ = ["CollapseGuard", "CollapseGuardConfig", "LossExplosionError", "RunnerGuard", "SavedCheckpoint",
+           "TrainingCollapsedError", "exploded_losses"]
 
 
 class TrainingCollapsedError(RuntimeError):
@@ -164,3 +171,109 @@ class CollapseGuard:
         self.no_target_warnings += 1
         self._below = 0  # checked again after another `patience` iterations
         return None
+
+
+class RunnerGuard:
+    """The runner's side: checks every update's losses (always) and, when the guard is on, watches every logged
+    iteration and rolls ``runner`` (a :class:`~lalo.learning.runner.LaloRunner`) back to the checkpoint
+    :class:`CollapseGuard` names."""
+
+    def __init__(self, runner: Any, cfg: CollapseGuardConfig) -> None:
+        self.runner, self.max_loss = runner, cfg.max_loss
+        self.guard: CollapseGuard | None = None
+        """None when off (``enabled: false``, no log directory, or multi-GPU)."""
+        if cfg.enabled and runner.logger.log_dir is not None:
+            if runner.is_distributed:
+                warnings.warn("collapse_guard is off in multi-GPU training (every rank would have to roll back together)")
+            else:
+                self.guard = CollapseGuard(cfg, max_episode_length=float(getattr(runner.env, "max_episode_length", 0)),
+                                           steps_per_iteration=int(runner.cfg["num_steps_per_env"]))
+        self._updates = 0  # updates of this runner, for the iteration an explosion is reported at
+        self._learn_start = self._updates_before_learn = 0
+
+    def start_learn(self, first_iteration: int) -> None:
+        """``learn`` starts at ``first_iteration`` (its first update belongs to that iteration)."""
+        self._learn_start, self._updates_before_learn = first_iteration, self._updates
+
+    def check_losses(self, losses: dict[str, float]) -> None:
+        """Stop (:class:`LossExplosionError`) when an update's losses exploded, before its weights are logged or
+        saved: the newest checkpoint stays the last good one."""
+        r = self.runner
+        self._updates += 1
+        bad = exploded_losses(losses, self.max_loss)
+        if r.is_distributed:  # every rank stops together (one rank alone would leave the others in a collective)
+            flag = torch.tensor(float(bool(bad)), device=r.device)
+            torch.distributed.all_reduce(flag, op=torch.distributed.ReduceOp.MAX)
+            if flag.item() > 0 and not bad:
+                bad = {"(another rank's losses)": float("nan")}
+        if not bad:
+            return
+        it = self._learn_start + self._updates - self._updates_before_learn - 1
+        last = r.last_saved
+        where = (f"the last good checkpoint is {last[1]} (iteration {last[0]})"
+                 if last is not None else "no checkpoint was written before it")
+        found = ", ".join(f"{k} = {v:.3g}" for k, v in bad.items())
+        raise LossExplosionError(
+            f"the learning phase of iteration {it} exploded: {found} (limit agent.collapse_guard.max_loss = "
+            f"{self.max_loss:.3g}; learning rate {r.alg.update_start_lr:.3g} at "
+            f"the start of the update). Training stopped without saving these "
+            f"weights; {where}. Lower agent.algorithm.learning_rate and resume from it.")
+
+    def after_log(self, log_args: Mapping[str, Any], means: Mapping[str, float | None]) -> None:
+        """The :class:`~lalo.learning.logger.LaloLogger` hook: watch the iteration just logged."""
+        self.watch_iteration(int(log_args["it"]))
+
+    def watch_iteration(self, it: int) -> None:
+        guard, logger = self.guard, self.runner.logger
+        if guard is None or logger.writer is None:
+            return
+        warned = guard.no_target_warnings
+        target = guard.observe(it, logger.mean_episode_length())
+        if target is None:
+            if guard.no_target_warnings > warned:
+                warnings.warn(f"collapse_guard: the episode length collapsed at iteration {it} but no healthy "
+                              "checkpoint was written before it; training goes on")
+            return
+        if guard.rollbacks >= guard.cfg.max_rollbacks:
+            raise TrainingCollapsedError(
+                f"training collapsed at iteration {it} after {guard.rollbacks} rollback(s) "
+                f"(collapse_guard.max_rollbacks = {guard.cfg.max_rollbacks}); the last healthy checkpoint is "
+                f"{target.path} (iteration {target.iteration}); every checkpoint is kept in {logger.log_dir}")
+        self.roll_back(target, it)
+
+    def roll_back(self, target: SavedCheckpoint, it: int) -> None:
+        """Load ``target`` (weights, optimisers, normalisers, env curriculum state) in the middle of a run, keeping
+        the run's iteration and env-step counts; scale the learning rate by ``collapse_guard.lr_factor``."""
+        guard, r = self.guard, self.runner
+        assert guard is not None
+        alg, logger = r.alg, r.logger
+        now_len, peak = logger.mean_episode_length(), guard.peak()
+        steps = logger.tot_timesteps
+        r.load(target.path)
+        r.current_learning_iteration = it
+        logger.tot_timesteps = steps
+        # the checkpoint's learning rate (its optimiser's), not the collapsed run's: the adaptive schedule has
+        # usually driven that to ~0 by the time the collapse is seen
+        alg.learning_rate = float(alg.optimizer.param_groups[0]["lr"]) * guard.cfg.lr_factor
+        for group in alg.optimizer.param_groups:
+            group["lr"] = alg.learning_rate
+        alg.discard_graphed_update()  # graph_update: re-captured on the loaded optimiser state at the next update
+        logger.clear_episodes()
+        guard.rollbacks += 1
+        guard.restart(seed=(it, target.mean_episode_length))
+        event = {"iteration": it, "restored": target.path, "restored_iteration": target.iteration,
+                 "restored_mean_episode_length": target.mean_episode_length, "mean_episode_length": now_len,
+                 "peak_mean_episode_length": peak[1] if peak else None, "peak_iteration": peak[0] if peak else None,
+                 "learning_rate": alg.learning_rate, "rollback": guard.rollbacks, "time": time.time()}
+        with open(os.path.join(logger.log_dir, "rollbacks.jsonl"), "a") as f:
+            f.write(json.dumps(event) + "\n")
+        logger.writer.add_scalar("Train/rollbacks", guard.rollbacks, it)
+
+        def steps_of(n: float | None) -> str:
+            return "n/a" if n is None else f"{n:.0f}"
+
+        msg = (f"collapse_guard: mean episode length {steps_of(now_len)} steps at iteration {it} against a peak of "
+               f"{steps_of(event['peak_mean_episode_length'])}; rolled back to {target.path} (iteration {target.iteration}), "
+               f"learning rate {alg.learning_rate:.3g} (rollback {guard.rollbacks}/{guard.cfg.max_rollbacks})")
+        warnings.warn(msg)
+        print(msg, flush=True)

@@ -124,7 +124,7 @@ def _resolve_modules(runner_or_modules: Any) -> tuple[HistoryEstimator, Any, lis
 
 def make_deployable_policy(runner_or_modules: Any) -> DeployablePolicy:
     """Build a CPU, eval-mode :class:`DeployablePolicy` from deep copies of the trained modules."""
-    from lalo.learning.runner import ESTIMATE_GROUP, POLICY_GROUP
+    from lalo.learning.algorithm import ESTIMATE_GROUP, POLICY_GROUP
 
     estimator, actor, groups = _resolve_modules(runner_or_modules)
     if sorted(groups) != sorted([POLICY_GROUP, ESTIMATE_GROUP]):

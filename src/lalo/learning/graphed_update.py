@@ -30,10 +30,10 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from lalo.learning.runner import EST_TARGET_GROUP, HISTORY_GROUP, SUCCESSOR_GROUP
+from lalo.learning.algorithm import EST_TARGET_GROUP, HISTORY_GROUP, SUCCESSOR_GROUP
 
 if TYPE_CHECKING:  # pragma: no cover
-    from lalo.learning.runner import LaloPPO
+    from lalo.learning.algorithm import LaloPPO
 
 log = logging.getLogger(__name__)
 

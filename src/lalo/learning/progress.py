@@ -8,9 +8,7 @@ keeps rsl-rl's block, ``console=none`` prints nothing.
 """
 from __future__ import annotations
 
-import contextlib
 import datetime
-import io
 import statistics
 import sys
 from typing import Any, TextIO
@@ -36,7 +34,12 @@ DIRECTION_KEYS = ("Metrics/speed_ratio_forward", "Metrics/speed_ratio_backward",
 
 
 class ProgressLine:
-    """Replaces the printing of an rsl-rl ``Logger`` (TensorBoard logging is untouched)."""
+    """The console line of :class:`~lalo.learning.logger.LaloLogger`, which swallows rsl-rl's block (TensorBoard
+    logging is untouched) and calls :meth:`show` after each logged iteration."""
+
+    EXTRA_KEYS = ("Metrics/base_height_error", "Metrics/lin_vel_error", "Curriculum/rho",
+                  "Curriculum/randomization_level", "Estimator/vx_mse", *DIRECTION_KEYS)
+    """The ``ep_extras`` keys the line shows (their iteration means are passed to :meth:`show`)."""
 
     def __init__(self, logger: Any, mode: str = "line", dt: float | None = None, stream: TextIO | None = None) -> None:
         if mode not in CONSOLE_MODES:
@@ -44,20 +47,10 @@ class ProgressLine:
         self.logger, self.mode, self.dt = logger, mode, dt
         self.stream = stream if stream is not None else sys.stdout
         self._tty = bool(getattr(self.stream, "isatty", lambda: False)())
-        self._log = logger.log
         self._t_process = 0.0
-        if mode != "full":
-            logger.log = self.log
 
-    def log(self, **kw: Any) -> None:
-        lg = self.logger
-        if lg.writer is None:  # rsl-rl logs nothing without a writer (ranks > 0, no log_dir)
-            return self._log(**kw)
-        extras = {k: mean_extra(lg.ep_extras, k) for k in
-                  ("Metrics/base_height_error", "Metrics/lin_vel_error", "Curriculum/rho",
-                   "Curriculum/randomization_level", "Estimator/vx_mse", *DIRECTION_KEYS)}
-        with contextlib.redirect_stdout(io.StringIO()):
-            self._log(**kw)
+    def show(self, kw: dict[str, Any], extras: dict[str, float | None]) -> None:
+        """Print the iteration's line (``kw``: the arguments of rsl-rl's ``Logger.log``; nothing with ``none``)."""
         if self.mode == "none":
             return
         self._t_process += kw["collect_time"] + kw["learn_time"]

@@ -9,7 +9,7 @@ once per iteration:
 * :class:`DeferredNaNCheck` collects one flag per group and raises rsl-rl's ``ValueError`` (naming the group) when
   the rollout ends, before the returns are computed, so no update ever sees a NaN;
 * :class:`DeferredEpisodeStats` keeps the finished episodes' returns and lengths of each step on the device and
-  moves them into the logger's ``rewbuffer`` / ``lenbuffer`` when it logs: the same values in the same order as
+  moves them into the logger's ``rewbuffer`` / ``lenbuffer`` before it logs: the same values in the same order as
   rsl-rl's per-step code (tests/learning/test_rollout_checks.py).
 """
 from __future__ import annotations
@@ -48,23 +48,17 @@ class DeferredNaNCheck:
 
 
 class DeferredEpisodeStats:
-    """Replaces ``logger.process_env_step`` (without RND) and flushes into the logger's buffers before ``log``."""
+    """rsl-rl's ``Logger.process_env_step`` (without RND) on the logger's buffers, without a host read per step;
+    :meth:`flush` (called by :class:`~lalo.learning.logger.LaloLogger` before ``log``) moves the finished episodes."""
 
     def __init__(self, logger: Any) -> None:
         self.logger = logger
         self._pending: list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]] = []
-        self._process, self._log = logger.process_env_step, logger.log
-        logger.process_env_step = self.process_env_step
-        logger.log = self.log
 
-    def process_env_step(self, rewards: torch.Tensor, dones: torch.Tensor, extras: dict,
-                         intrinsic_rewards: torch.Tensor | None = None) -> None:
+    def process_env_step(self, rewards: torch.Tensor, dones: torch.Tensor, extras: dict) -> None:
         lg = self.logger
         if lg.writer is None:
             return
-        if intrinsic_rewards is not None:  # RND's extra buffers: rsl-rl's own bookkeeping
-            self.flush()
-            return self._process(rewards, dones, extras, intrinsic_rewards)
         if "episode" in extras:
             lg.ep_extras.append(extras["episode"])
         elif "log" in extras:
@@ -85,7 +79,3 @@ class DeferredEpisodeStats:
         for d, r, n in zip(done, ret, length):
             self.logger.rewbuffer.extend(r[d].tolist())
             self.logger.lenbuffer.extend(n[d].tolist())
-
-    def log(self, *args: Any, **kwargs: Any) -> None:
-        self.flush()
-        return self._log(*args, **kwargs)

@@ -13,9 +13,7 @@ import os
 import statistics
 import time
 from dataclasses import asdict, dataclass
-from typing import Any, Callable
-
-from lalo.learning.progress import mean_extra
+from typing import Any, Callable, Mapping
 
 TRAINING_PROXIES: dict[str, str] = {
     "lin_vel_error": "Metrics/lin_vel_error",
@@ -78,6 +76,11 @@ class TargetWatch:
         return cls(log_dir, rows + list(EXTRA_TARGETS), t0)
 
     @property
+    def extra_keys(self) -> list[str]:
+        """The training log keys (``ep_extras``) the targets are read from (``Train/*`` come from the logger)."""
+        return [k for _, k, _, _ in self.targets if not k.startswith("Train/")]
+
+    @property
     def path(self) -> str:
         return os.path.join(self.log_dir or ".", "first_pass.json")
 
@@ -104,21 +107,19 @@ class TargetWatch:
         return new
 
 
-def wrap_logger(logger: Any, watch: TargetWatch, max_episode_length: float, on_pass: Callable[[FirstPass], None]) -> None:
-    """Make ``logger.log`` feed ``watch`` (the extras are read before rsl-rl's log clears them)."""
-    log = logger.log
-    keys = [k for _, k, _, _ in watch.targets if not k.startswith("Train/")]
+def after_log_hook(logger: Any, watch: TargetWatch, max_episode_length: float,
+                   on_pass: Callable[[FirstPass], None]) -> Callable[[Mapping[str, Any], Mapping[str, float | None]], None]:
+    """A :meth:`lalo.learning.logger.LaloLogger.add_after_log` hook feeding ``watch`` (add it with
+    ``extras=watch.extra_keys``); ``on_pass`` is called with each target first met."""
 
-    def log_and_watch(*args: Any, **kwargs: Any) -> None:
-        values = {k: mean_extra(logger.ep_extras, k) for k in keys} if logger.writer is not None else {}
-        log(*args, **kwargs)
+    def observe(log_args: Mapping[str, Any], means: Mapping[str, float | None]) -> None:
         if logger.writer is None:
             return
+        values = {k: means.get(k) for k in watch.extra_keys}
         lengths = getattr(logger, "lenbuffer", None)
         if lengths and max_episode_length > 0:
             values["Train/mean_episode_length_fraction"] = statistics.mean(lengths) / max_episode_length
-        it = int(kwargs["it"]) if "it" in kwargs else int(args[0])
-        for fp in watch.observe(it, int(logger.tot_timesteps), values, logger.writer):
+        for fp in watch.observe(int(log_args["it"]), int(logger.tot_timesteps), values, logger.writer):
             on_pass(fp)
 
-    logger.log = log_and_watch
+    return observe
