@@ -209,26 +209,28 @@ def swapped_prediction_loss(
     return -0.5 * terms.mean()
 
 
-class HistorySourceEncoder(nn.Module):
+class _NormalizedMLP(nn.Module):
+    """Empirical input normalisation (optional) and an MLP: the body of both encoders."""
+
+    def __init__(self, input_dim: int, output_dim: int, hidden_dims: Sequence[int], activation: str,
+                 obs_normalization: bool) -> None:
+        super().__init__()
+        self.input_dim = input_dim
+        self.obs_normalization = obs_normalization
+        self.normalizer = EmpiricalNormalization(input_dim) if obs_normalization else nn.Identity()
+        self.mlp = MLP(input_dim, output_dim, list(hidden_dims), activation)
+
+
+class HistorySourceEncoder(_NormalizedMLP):
     """Source encoder: flattened history [B, H·F] → (v̂ [B, 3], ẑ [B, 1], z [B, D] with ‖z‖ = 1).
 
     This is the part of the estimator that is deployed with the policy (TorchScript-compatible).
     """
 
-    def __init__(
-        self,
-        input_dim: int,
-        latent_dim: int,
-        hidden_dims: Sequence[int] = (256, 256),
-        activation: str = "elu",
-        obs_normalization: bool = True,
-    ) -> None:
-        super().__init__()
-        self.input_dim = input_dim
+    def __init__(self, input_dim: int, latent_dim: int, hidden_dims: Sequence[int] = (256, 256),
+                 activation: str = "elu", obs_normalization: bool = True) -> None:
+        super().__init__(input_dim, VEL_DIM + HEIGHT_DIM + latent_dim, hidden_dims, activation, obs_normalization)
         self.latent_dim = latent_dim
-        self.obs_normalization = obs_normalization
-        self.normalizer = EmpiricalNormalization(input_dim) if obs_normalization else nn.Identity()
-        self.mlp = MLP(input_dim, VEL_DIM + HEIGHT_DIM + latent_dim, list(hidden_dims), activation)
 
     def forward(self, history: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         out = self.mlp(self.normalizer(history))
@@ -239,21 +241,12 @@ class HistorySourceEncoder(nn.Module):
         return vel, height, latent
 
 
-class SuccessorTargetEncoder(nn.Module):
+class SuccessorTargetEncoder(_NormalizedMLP):
     """Target encoder: privileged successor observation [B, S] → unit-norm embedding [B, D] (training only)."""
 
-    def __init__(
-        self,
-        input_dim: int,
-        latent_dim: int,
-        hidden_dims: Sequence[int] = (256, 256),
-        activation: str = "elu",
-        obs_normalization: bool = True,
-    ) -> None:
-        super().__init__()
-        self.input_dim = input_dim
-        self.normalizer = EmpiricalNormalization(input_dim) if obs_normalization else nn.Identity()
-        self.mlp = MLP(input_dim, latent_dim, list(hidden_dims), activation)
+    def __init__(self, input_dim: int, latent_dim: int, hidden_dims: Sequence[int] = (256, 256),
+                 activation: str = "elu", obs_normalization: bool = True) -> None:
+        super().__init__(input_dim, latent_dim, hidden_dims, activation, obs_normalization)
 
     def forward(self, successor: torch.Tensor) -> torch.Tensor:
         return F.normalize(self.mlp(self.normalizer(successor)), p=2.0, dim=-1)
