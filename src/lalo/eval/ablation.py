@@ -248,7 +248,7 @@ def base_height_probe(heights: Sequence[float] = (0.60, 0.65, 0.70, 0.75, 0.80, 
 # ---------------------------------------------------------------------------------------------- figures
 def plot_curves(stats: Mapping[str, Any], path: str | os.PathLike) -> str:
     """Fig. 4: (a) base-height reward, (b) mean episode length vs env steps, mean ± std over seeds per variant."""
-    from lalo.eval.report import _plt
+    from lalo.eval.figures import _plt
 
     plt = _plt()
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))

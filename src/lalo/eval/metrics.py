@@ -8,13 +8,16 @@ nothing back to the host. The only syncs are at the start (group sizes) and in
 
 Pieces:
 
-* :class:`StepSample` -- the tensors of one policy step that the metrics read (built from the env by
-  :func:`sample_from_env`, or by hand in tests).
-* :class:`MetricAccumulator` -- sums / counts / maxima per *group* of worlds (one group for the main
-  evaluation, one per grid cell in a payload sweep); :meth:`~MetricAccumulator.results` turns them
-  into plain Python dicts.
+* :data:`METRICS`, :class:`MetricConfig` (:mod:`lalo.eval.metric_config`) -- what is measured, and the rates,
+  thresholds and bins of the accumulators.
+* :class:`StepSample` (:mod:`lalo.eval.accumulator`) -- the tensors of one policy step that the metrics read
+  (built from the env by :func:`sample_from_env`, or by hand in tests).
+* :class:`MetricAccumulator` (:mod:`lalo.eval.accumulator`) -- sums / counts / maxima per *group* of worlds (one
+  group for the main evaluation, one per grid cell in a payload sweep); :meth:`~MetricAccumulator.results` turns
+  them into plain Python dicts.
 * :func:`rollout` -- runs a policy in a :class:`~lalo.env.env.LaloEnv` and accumulates.
 * :func:`payload_sweep` -- extra base mass x carried box mass grid, one grid cell per group of worlds.
+* :func:`level_sweep` -- the metrics over the randomization level.
 * :func:`aggregate` -- mean and sample standard deviation of metric dicts over runs (checkpoints, seeds).
 
 Definitions of every metric: :data:`METRICS` and ``docs/evaluation.md``.
