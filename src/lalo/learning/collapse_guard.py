@@ -184,7 +184,8 @@ class RunnerGuard:
         """None when off (``enabled: false``, no log directory, or multi-GPU)."""
         if cfg.enabled and runner.logger.log_dir is not None:
             if runner.is_distributed:
-                warnings.warn("collapse_guard is off in multi-GPU training (every rank would have to roll back together)")
+                warnings.warn("collapse_guard is off in multi-GPU training "
+                              "(every rank would have to roll back together)")
             else:
                 self.guard = CollapseGuard(cfg, max_episode_length=float(getattr(runner.env, "max_episode_length", 0)),
                                            steps_per_iteration=int(runner.cfg["num_steps_per_env"]))

@@ -4,8 +4,9 @@ rsl-rl's ``OnPolicyRunner.learn`` calls its ``Logger`` twice: ``process_env_step
 ``log`` once per iteration. A subclass of that logger is the one place where lalo adds to both (why a subclass,
 and not a public hook: see the list in :mod:`lalo.learning.runner`):
 
-* ``process_env_step`` keeps the finished episodes on the device (:class:`~lalo.learning.rollout_checks.DeferredEpisodeStats`)
-  and moves them into rsl-rl's ``rewbuffer`` / ``lenbuffer`` once per iteration, before ``log``;
+* ``process_env_step`` keeps the finished episodes on the device
+  (:class:`~lalo.learning.rollout_checks.DeferredEpisodeStats`) and moves them into rsl-rl's ``rewbuffer`` /
+  ``lenbuffer`` once per iteration, before ``log``;
 * ``log`` writes everything rsl-rl writes to TensorBoard; its console block is replaced by
   :class:`~lalo.learning.progress.ProgressLine` (``console=line`` or ``none``; ``full`` keeps the block);
 * after each iteration's log the hooks added with :meth:`LaloLogger.add_after_log` run, in the order they were
@@ -38,7 +39,8 @@ _LOG_SIGNATURE = inspect.signature(Logger.log)
 
 
 class LaloLogger(Logger):
-    """rsl-rl's :class:`~rsl_rl.utils.logger.Logger` (same arguments) plus ``console`` and ``dt`` for the progress line."""
+    """rsl-rl's :class:`~rsl_rl.utils.logger.Logger` (same arguments), plus ``console`` and ``dt`` for the
+    progress line."""
 
     def __init__(self, *args: Any, console: str = "line", dt: float | None = None, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)

@@ -107,8 +107,8 @@ class TargetWatch:
         return new
 
 
-def after_log_hook(logger: Any, watch: TargetWatch, max_episode_length: float,
-                   on_pass: Callable[[FirstPass], None]) -> Callable[[Mapping[str, Any], Mapping[str, float | None]], None]:
+def after_log_hook(logger: Any, watch: TargetWatch, max_episode_length: float, on_pass: Callable[[FirstPass], None]
+                   ) -> Callable[[Mapping[str, Any], Mapping[str, float | None]], None]:
     """A :meth:`lalo.learning.logger.LaloLogger.add_after_log` hook feeding ``watch`` (add it with
     ``extras=watch.extra_keys``); ``on_pass`` is called with each target first met."""
 
