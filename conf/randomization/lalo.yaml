@@ -14,7 +14,7 @@
 #   randomization.base_mass_offset.enabled=false
 #   randomization.pushes.interval_s=[4.0,6.0]
 #   randomization.enabled=false                      (all rows and pushes off)
-# Implementation and interpretations: src/lalo/env/randomization.py, docs/randomization.md.
+# Implementation (one declaration per row): src/lalo/env/randomization_table.py; docs/randomization.md.
 
 enabled: true
 max_latency_ms: 50.0          # longest latency the env's delay buffers hold (25 physics steps at 2 ms)

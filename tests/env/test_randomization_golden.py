@@ -5,7 +5,8 @@ Each scenario builds a small CPU env (8 worlds, fixed seed) and records, after s
 env steps and a forced push: the critic's randomization columns (``Randomizer.privileged()``), the fall-
 attribution factors, the ``log_stats`` scalars and every model field or runtime buffer the rows write (contact
 friction/solref, body mass/inertia/COM, dof friction/armature, actuator gains, latencies, joint offsets, pushes).
-The torch CPU generator is deterministic, so the values must agree to float32 rounding (rtol = atol = 1e-6). Regenerate (only for an intended behaviour change) with
+The torch CPU generator is deterministic, so the values must agree to float32 rounding (rtol = atol = 1e-6).
+Regenerate (only for an intended behaviour change) with
 ``LALO_REGEN_GOLDEN=1 pytest tests/env/test_randomization_golden.py``.
 """
 from __future__ import annotations

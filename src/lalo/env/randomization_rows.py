@@ -11,8 +11,9 @@ the sampling and writing as short functions, like MuJoCo Playground's randomize 
 * ``draw(d)``: new values for all worlds from the draw context :class:`Draw` (its uniform / integer
   samples, and ``d.at_level`` for how the value scales with the curriculum level ℓ);
 * ``writes`` and ``write(w, rz)``: the model :data:`TARGETS` it edits (each rebuilt from the nominal model
-  before the rows write, never compounded); rows whose values are runtime buffers read by the env
-  (joint offsets, latencies) write nothing; push rows ``kick`` the base velocity instead;
+  before the rows write, never compounded; a row may declare a new one in ``targets``); rows whose values
+  are runtime buffers read by the env (joint offsets, latencies) write nothing; push rows ``kick`` the base
+  velocity instead;
 * ``privileged``: its critic columns (:class:`Columns`: names, value, normalization, position in the
   shipped layout), ``factors`` (:class:`Factor`, for lalo-eval's fall attribution) and ``log`` keys.
 
@@ -205,7 +206,8 @@ class TableRow:
     operators: ClassVar[tuple[str, ...]] = ABSOLUTE
     timings: ClassVar[tuple[str, ...]] = STARTUP
     state: ClassVar[Mapping[str, State]] = {}
-    writes: ClassVar[tuple[str, ...]] = ()     # keys of TARGETS
+    writes: ClassVar[tuple[str, ...]] = ()     # keys of TARGETS or of ``targets``
+    targets: ClassVar[Mapping[str, Target]] = {}  # model quantities only this row writes (new fields)
     write_when_off: ClassVar[bool] = True      # False: an inactive row leaves the nominal model field as is
     privileged: ClassVar[tuple[Columns, ...]] = ()
     factors: ClassVar[tuple[Factor, ...]] = ()

@@ -1,4 +1,6 @@
-"""The generic sampler and writer of the randomization rows (:class:`Randomizer`; rows: :mod:`lalo.env.randomization_table`).
+"""The generic sampler and writer of the randomization rows: :class:`Randomizer`.
+
+The rows it runs are declarations (:mod:`lalo.env.randomization_table`, :class:`TableRow`).
 
 =================  ==========================================================================
 ``startup()``      draws the ``sampled: startup`` rows, rebuilds every model target from the nominal
@@ -25,7 +27,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from lalo.env.randomization_rows import TARGETS, Columns, Draw, TableRow, suggest
+from lalo.env.randomization_rows import TARGETS, Columns, Draw, TableRow, Target, suggest
 from lalo.env.randomization_table import LEGS, PUSH_ACTIVE
 
 log = logging.getLogger("lalo.env.randomization")
@@ -75,6 +77,8 @@ class Randomizer:
             seed = int(torch.randint(0, 2**62, (1,), generator=generator))
             self.gen = torch.Generator(device=dev).manual_seed(seed)
         self.num_joints = robot.num_joints
+        self.targets: dict[str, Target] = {**TARGETS, **{k: t for r in self.rows for k, t in r.targets.items()}}
+        """The model targets rows write: :data:`TARGETS` and those a row declares itself."""
         self._index_model(sim.mjm, robot, ground_geoms)
         for row in self.rows:
             if cfg.is_on(row.name):
@@ -82,7 +86,7 @@ class Randomizer:
         self._bind_targets()
         self._active = {r.name: cfg.is_on(r.name) for r in self.rows}  # rows written to the model (+ set_param)
         self._reset_rows = tuple(r for r in self.rows if self._active[r.name] and r.sampled(self._row(r)) == "reset")
-        self._reset_targets = tuple(t for t in TARGETS if any(t in r.writes for r in self._reset_rows))
+        self._reset_targets = tuple(t for t in self.targets if any(t in r.writes for r in self._reset_rows))
         self._interval_rows = tuple(r for r in self.rows if r.sampled(self._row(r)) == "interval")
 
         self.max_delay_steps = int(math.floor(cfg.max_latency_ms * 1e-3 / self.physics_dt + 1e-6))
@@ -151,7 +155,7 @@ class Randomizer:
         self._links_t, self._hands_t = lt(self._links), lt(self._hands)
         self._leg_ids = lt(np.arange(LEGS))
         f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32), device=dev)  # noqa: E731
-        self._nom = {f: f32(getattr(mjm, f)) for f in {f for t in TARGETS.values() for f in t.fields}}
+        self._nom = {f: f32(getattr(mjm, f)) for t in self.targets.values() for f in t.fields}
         self._kp, self._kd = f32(robot.kp), f32(robot.kd)
         self._m_base = float(mjm.body_mass[self._base])
         self._m_hand = np.asarray(mjm.body_mass[self._hands], dtype=np.float64)
@@ -166,7 +170,12 @@ class Randomizer:
         self._fields: dict[str, Tensor | None] = {}
         self._targets_on: dict[str, bool] = {}
         const = False
-        for name, target in TARGETS.items():
+        for r in self.rows:
+            unknown = [t for t in r.writes if t not in self.targets]
+            if unknown:
+                raise ValueError(f"randomization.{r.name}: writes unknown model target(s) {unknown}; "
+                                 f"known: {list(self.targets)}")
+        for name, target in self.targets.items():
             on = [r.name for r in self.rows if name in r.writes and c.is_on(r.name)]
             const |= bool(on) and target.set_const
             ok = True
@@ -229,7 +238,7 @@ class Randomizer:
         """Rebuild ``target`` from the nominal model, apply the rows that write it (in order), store it."""
         if not self._targets_on[target]:
             return
-        t = TARGETS[target]
+        t = self.targets[target]
         w = t.start(self)
         for row in self.rows:
             if target in row.writes and (row.write_when_off or self._active[row.name]):
@@ -245,7 +254,7 @@ class Randomizer:
         for row in self.rows:
             if self.cfg.is_on(row.name) and row.sampled(self._row(row)) == "startup":
                 self._assign(self._draw(row))
-        for target in TARGETS:
+        for target in self.targets:
             self._write(target)
         self.sim.set_const()
         self.reset(self._all)
@@ -338,8 +347,8 @@ class Randomizer:
         if torch.is_tensor(levels) and levels.shape == self.level.shape:
             self.level.copy_(levels.to(self.level))
         else:
-            why = (f"it holds {levels.shape[0]} worlds' levels, this env has {self.num_worlds}" if torch.is_tensor(levels)
-                   else "it holds one global level")
+            why = (f"it holds {levels.shape[0]} worlds' levels, this env has {self.num_worlds}"
+                   if torch.is_tensor(levels) else "it holds one global level")
             log.warning("randomization curriculum: %s, so every world starts at the saved mean level %.3f",
                         why, float(state["level"]))
             self.level.fill_(float(state["level"]))
@@ -358,13 +367,13 @@ class Randomizer:
         if v.dim() == 1 and cur.dim() > 1 and v.shape[0] == self.num_worlds:
             v = v[:, None]
         row.set_value(self, name, v.expand_as(cur))
-        off = [f for t in row.writes if not self._targets_on[t] for f in TARGETS[t].fields]
+        off = [f for t in row.writes if not self._targets_on[t] for f in self.targets[t].fields]
         if off:
             raise ValueError(f"randomization.{row.name}: model fields {tuple(off)} are not batched per world")
         self._active[row.name] = True
         for target in row.writes:
             self._write(target)
-        if any(TARGETS[t].set_const for t in row.writes):
+        if any(self.targets[t].set_const for t in row.writes):
             self.sim.set_const()
 
     # -- critic / logging -----------------------------------------------------------------------------
