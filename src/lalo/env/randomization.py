@@ -165,7 +165,7 @@ class _Settings:
     def with_rows(cls, *rows: TableRow) -> type:
         """A config class with ``rows`` declared after this class's rows (e.g. a test-local row); the global
         Table III is untouched. ``Randomizer`` runs the rows of its config's class."""
-        return config_class((*cls.TABLE, *rows), base=cls)
+        return config_class((*cls.TABLE, *rows), base=cls, name="_".join((cls.__name__, *(r.name for r in rows))))
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -8,6 +8,7 @@ not in the paper), give it a YAML entry in ``conf/randomization/lalo.yaml`` and 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
@@ -21,7 +22,6 @@ from lalo.env.randomization_rows import (
     OPERATORS,
     RESET_OR_STARTUP,
     SCALING,
-    STARTUP,
     STARTUP_OR_RESET,
     Columns,
     Draw,
@@ -282,6 +282,8 @@ class _DofRow(TableRow):
 
 
 class JointFriction(_DofRow):
+    """``dof_frictionloss`` (Nm) of the 27 joints, per joint."""
+
     name, title, field = "joint_friction", "Joint Friction", "dof_frictionloss"
     config = Row(range=(0.01, 1.15), unit="-", operator="absolute", sampled="startup")
     timings = STARTUP_OR_RESET
@@ -290,6 +292,8 @@ class JointFriction(_DofRow):
 
 
 class JointArmature(_DofRow):
+    """``dof_armature`` (kg m²) of the 27 joints, per joint (absolute: replaces robot.yaml's values)."""
+
     name, title, field = "joint_armature", "Joint Armature", "dof_armature"
     config = Row(range=(0.008, 0.06), unit="-", operator="absolute", sampled="startup")
     state = {"joint_armature": State(("joints",), init=lambda rz: rz._nom["dof_armature"][rz._dofs])}
@@ -310,21 +314,20 @@ class _ActuatorFactors(TableRow):
         return d.at_level(d.uniform(nj if d.row.per_joint else 1), 1.0).expand(n, nj)
 
 
-def _factor_parts(attr: str, at: int, unit: str = "-"):
-    """The state, critic columns (leg joints), fall-attribution factor and log key of one factor ``attr``."""
-    return ({attr: State(("joints",), init=1.0)},
-            Columns(_legs(attr), lambda rz: getattr(rz, attr).index_select(1, rz._leg_ids), at=at),
-            Factor(attr, unit, (f"{attr}_",)), {attr: _mean(attr)})
-
-
-_KP, _KD, _TAU = _factor_parts("kp_factor", 8), _factor_parts("kd_factor", 20), _factor_parts("torque_factor", 32)
+def _leg_columns(attr: str, at: int) -> Columns:
+    """The critic columns ``<attr>_<joint>`` of a per-joint factor: its 12 leg joints."""
+    return Columns(_legs(attr), lambda rz: getattr(rz, attr).index_select(1, rz._leg_ids), at=at)
 
 
 class PDFactors(_ActuatorFactors):
+    """kp and kd factors, drawn separately."""
+
     name, title = "pd_factors", "PD Factors"
     config = FactorRow(range=(0.9, 1.1), unit="-", operator="scaling", sampled="reset")
-    state = {**_KP[0], **_KD[0]}
-    privileged, factors, log = (_KP[1], _KD[1]), (_KP[2], _KD[2]), {**_KP[3], **_KD[3]}
+    state = {"kp_factor": State(("joints",), init=1.0), "kd_factor": State(("joints",), init=1.0)}
+    privileged = (_leg_columns("kp_factor", at=8), _leg_columns("kd_factor", at=20))
+    factors = (Factor("kp_factor", "-", ("kp_factor_",)), Factor("kd_factor", "-", ("kd_factor_",)))
+    log = {"kp_factor": _mean("kp_factor"), "kd_factor": _mean("kd_factor")}
 
     def draw(self, d):
         return {"kp_factor": self.factor(d), "kd_factor": self.factor(d)}  # kp first, then kd
@@ -335,9 +338,14 @@ class PDFactors(_ActuatorFactors):
 
 
 class TorqueScaling(_ActuatorFactors):
+    """One factor on the whole PD torque (kp and kd)."""
+
     name, title = "torque_scaling", "Torque Output Scaling"
     config = FactorRow(range=(0.8, 1.2), unit="-", operator="scaling", sampled="reset")
-    state, privileged, factors, log = _TAU[0], (_TAU[1],), (_TAU[2],), _TAU[3]
+    state = {"torque_factor": State(("joints",), init=1.0)}
+    privileged = (_leg_columns("torque_factor", at=32),)
+    factors = (Factor("torque_factor", "-", ("torque_factor_",)),)
+    log = {"torque_factor": _mean("torque_factor")}
 
     def draw(self, d):
         return {"torque_factor": self.factor(d)}
@@ -369,27 +377,34 @@ class _Latency(TableRow):
         getattr(rz, name).copy_(value)
 
 
-def _latency_parts(attr: str, at: int):
-    return ({attr: State(dtype=torch.long)},
-            (Columns((attr.replace("_delay", "_latency"),), lambda rz: (getattr(rz, attr).to(torch.float32)
-                                                                        * rz.physics_dt)[:, None], at=at,
-                     unit_scale=1e-3),),
-            (Factor(attr.replace("_delay", "_latency"), "s", (attr.replace("_delay", "_latency"),)),),
-            {f"{attr}_ms": lambda rz: getattr(rz, attr).to(torch.float32).mean() * (1e3 * rz.physics_dt)})
+def _seconds(attr: str) -> Callable[[Randomizer], Tensor]:
+    """A delay in physics steps as seconds, [N, 1] (the critic's latency column)."""
+    return lambda rz: (getattr(rz, attr).to(torch.float32) * rz.physics_dt)[:, None]
+
+
+def _ms(attr: str) -> Callable[[Randomizer], Tensor]:
+    """The mean delay in ms (log)."""
+    return lambda rz: getattr(rz, attr).to(torch.float32).mean() * (1e3 * rz.physics_dt)
 
 
 class ActionLatency(_Latency):
     """Physics steps between the policy output and the PD target taking effect (``action_delay``)."""
 
     name, title, attr = "action_latency", "Action Latency", "action_delay"
-    state, privileged, factors, log = _latency_parts("action_delay", 44)
+    state = {"action_delay": State(dtype=torch.long)}
+    privileged = (Columns(("action_latency",), _seconds("action_delay"), at=44, unit_scale=1e-3),)
+    factors = (Factor("action_latency", "s", ("action_latency",)),)
+    log = {"action_delay_ms": _ms("action_delay")}
 
 
 class ObsLatency(_Latency):
     """Age in physics steps of the motor/IMU reading the policy sees (``obs_delay``)."""
 
     name, title, attr = "obs_latency", "Motor/IMU Observation Latency", "obs_delay"
-    state, privileged, factors, log = _latency_parts("obs_delay", 45)
+    state = {"obs_delay": State(dtype=torch.long)}
+    privileged = (Columns(("obs_latency",), _seconds("obs_delay"), at=45, unit_scale=1e-3),)
+    factors = (Factor("obs_latency", "s", ("obs_latency",)),)
+    log = {"obs_delay_ms": _ms("obs_delay")}
 
 
 @dataclass
