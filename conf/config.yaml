@@ -1,7 +1,8 @@
 # lalo-train: the paper's training setup. Every group can be swapped or overridden from the
 # command line, e.g.  lalo-train variant=fixed_offset_ref num_envs=4096 reward.terms.foot_slip.weight=-0.5
 defaults:
-  - env: lalo            # LaloEnv (commands, actions, observations, terminations, curriculum, reference)
+  - base_config          # the typed schema of all of it (lalo.learning.schemas): Hydra checks every key and type
+  - env: lalo            # LaloEnv (commands, actions, observations, terminations, upper_body_curriculum, reference)
   - reward: lalo         # Table II
   - randomization: lalo  # Table III
   - agent: ppo           # Table IV (PPO + history estimator)

@@ -2,6 +2,8 @@
 robot: tiangong2pro
 scene: flat
 sim:
+  num_worlds: ${num_envs}  # lalo-train's num_envs and device (auto: resolved when training starts)
+  device: ${device}
   decimation: 5          # 5 x 2 ms physics steps (PD at 500 Hz) per 10 ms policy step (100 Hz)
   nconmax: 32
   njmax: 160
@@ -38,7 +40,7 @@ terminations:
   max_base_speed: 10.0      # m/s; faster = non-physical: reset as a numerical failure, counted
   max_base_ang_speed: 50.0  # rad/s; likewise
   max_base_height: 3.0      # m, pelvis z; likewise
-curriculum:
+upper_body_curriculum:   # §III-C-2 (HOMIE): random upper-body targets of intensity rho (not randomization.curriculum)
   mode: curriculum       # curriculum (training) | external (manipulation controller) | default
   interval_s: 1.0
   rho_init: 0.0
@@ -48,5 +50,5 @@ curriculum:
 reference:
   enabled: true          # set by conf/variant
   cycle_time: 0.64
-  clearance: 0.08
+  clearance: 0.08        # m: peak swing clearance H of the sole above the ground
   double_support: 0.1

@@ -40,7 +40,7 @@ def test_recipes_differ_only_in_commands_tracking_and_exploration():
     assert omni.recipe.name == "omni" and paper.recipe.name == "paper"
     assert omni.env.commands.step_in_place and not paper.env.commands.get("step_in_place", False)
     assert omni.reward.terms.vel_tracking_hard.enabled and not paper.reward.terms.vel_tracking_hard.enabled
-    for key in ("actions", "observations", "terminations", "curriculum", "reference", "sim"):
+    for key in ("actions", "observations", "terminations", "upper_body_curriculum", "reference", "sim"):
         assert omni.env[key] == paper.env[key], key
     assert omni.randomization == paper.randomization
     assert {k: v for k, v in omni.reward.terms.items() if k != "vel_tracking_hard"} == \

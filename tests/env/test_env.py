@@ -188,12 +188,12 @@ def test_bad_height_rate_is_named():
 
 
 def test_upper_body_curriculum_intensity():
-    from lalo.env.config import CurriculumConfig
+    from lalo.env.config import UpperBodyCurriculumConfig
     from lalo.env.curriculum import UpperBodyTargets
 
     g = torch.Generator().manual_seed(0)
     lo, hi, q0 = -torch.ones(15), torch.ones(15), torch.zeros(15)
-    ub = UpperBodyTargets(CurriculumConfig(), q0, lo, hi, 512, 0.01, g)
+    ub = UpperBodyTargets(UpperBodyCurriculumConfig(), q0, lo, hi, 512, 0.01, g)
     small = ub._sample_goal().abs().mean()
     ub.rho.fill_(1.0)
     large = ub._sample_goal().abs().mean()
@@ -245,7 +245,7 @@ def test_randomization_level_in_the_env_state_and_logs():
 
 
 def test_external_upper_body_targets():
-    e = lalo.make_env(sim={"num_worlds": 2, "device": "cpu"}, curriculum={"mode": "external"},
+    e = lalo.make_env(sim={"num_worlds": 2, "device": "cpu"}, upper_body_curriculum={"mode": "external"},
                       randomization={"enabled": False})
     carry = torch.tensor(e.robot.pose("carry"), dtype=torch.float32)[e.upper_ids]
     e.set_upper_body_targets(carry)

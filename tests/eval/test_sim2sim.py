@@ -36,7 +36,7 @@ def _make_env(randomization):
     import lalo
 
     return lalo.make_env(sim={"num_worlds": 2, "device": "cpu"}, observations={"noise": False},
-                         randomization=randomization, curriculum={"mode": "default"},
+                         randomization=randomization, upper_body_curriculum={"mode": "default"},
                          commands={"step_in_place": True})  # as the smoke run's default recipe (omni)
 
 

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import torch
 
-from lalo.env.config import WALK_KINDS, CommandConfig
-
-MODES = ("walk", "stand", "squat")
+from lalo.env.config import MODES, WALK_KINDS, CommandConfig
 DIRECTIONS = ("forward", "backward", "sideways", "turn", "still")
 """Command directions, for tracking by direction (lalo-eval, ``Metrics/speed_ratio_*``): forward c_vx >= t;
 backward c_vx <= -t; sideways |c_vx| < t and |c_vy| >= t; turn |c_xy| < t and |c_wz| >= t; still: none of them."""

@@ -1,12 +1,16 @@
-"""Typed configuration of LaloEnv. Built from the Hydra config (``conf/env/*.yaml``) by
-:func:`env_config_from_dict`, which rejects unknown keys and impossible ranges by name."""
+"""Typed configuration of LaloEnv: one set of dataclasses that is both Hydra's schema of the ``env`` config group
+(``conf/env/*.yaml``, :mod:`lalo.learning.schemas`: Hydra rejects a wrong type or an unknown key when it composes)
+and the env's runtime config. :func:`env_config_from_dict` builds it from a mapping through the same schema, then
+:meth:`EnvConfig.validate` checks the domains (ranges lo <= hi, positive rates, known modes) by name."""
 from __future__ import annotations
 
 import dataclasses
-import difflib
-import math
-from typing import Any, Literal, Mapping
+from typing import Any, Mapping
 
+from omegaconf import OmegaConf
+from omegaconf.errors import ConfigKeyError, OmegaConfBaseException
+
+from lalo.config_checks import check_choice, check_in, check_number, check_positive_int, check_range, did_you_mean
 from lalo.sim import SimConfig
 
 
@@ -15,6 +19,10 @@ class EnvConfigError(ValueError):
 
 
 Range = tuple[float, float]
+ACTION_OFFSETS = ("ik", "fixed")
+UPPER_BODY_MODES = ("curriculum", "external", "default")
+MODES = ("walk", "stand", "squat")
+"""Command modes, keys of ``commands.mode_probs`` (:mod:`lalo.env.commands` samples them)."""
 WALK_KINDS = ("omni", "sagittal", "lateral", "turn", "in_place")
 """Walk-mode command kinds of ``commands.walk_mix``: which of (vx*, vy*, wz*) are drawn (the rest are 0)."""
 
@@ -50,7 +58,7 @@ class CommandConfig:
 class ActionConfig:
     """12 leg residuals (§III-B): q_cmd = q_off + scale * a."""
 
-    offset: Literal["ik", "fixed"] = "ik"  # "ik": q_off(z_b*) (ours); "fixed": default pose
+    offset: str = "ik"  # "ik": q_off(z_b*) (ours); "fixed": default pose (ACTION_OFFSETS)
     scale: float = 0.25
     clip: float = 10.0
 
@@ -84,10 +92,11 @@ class TerminationConfig:
 
 
 @dataclasses.dataclass
-class CurriculumConfig:
-    """Upper-body curriculum (§III-C-2, HOMIE): random upper-body targets, intensity rho."""
+class UpperBodyCurriculumConfig:
+    """Upper-body curriculum (§III-C-2, HOMIE): random upper-body targets, intensity rho (``env.upper_body_curriculum``;
+    not the randomization's per-world level curriculum, ``randomization.curriculum``)."""
 
-    mode: Literal["curriculum", "external", "default"] = "curriculum"
+    mode: str = "curriculum"             # curriculum (training) | external (manipulation controller) | default
     interval_s: float = 1.0
     rho_init: float = 0.0
     rho_step: float = 0.05
@@ -101,95 +110,130 @@ class ReferenceConfig:
 
     enabled: bool = True
     cycle_time: float = 0.64
-    clearance: float = 0.08
+    clearance: float = 0.08              # peak swing clearance H of the sole above the ground (m)
     double_support: float = 0.1
 
 
 @dataclasses.dataclass
-class EnvConfig:
+class EnvSettings:
+    """The ``env`` config group (conf/env/lalo.yaml); Hydra's schema for it."""
+
     robot: str = "tiangong2pro"
     scene: str = "flat"
-    seed: int = 0
     sim: SimConfig = dataclasses.field(default_factory=SimConfig)
     commands: CommandConfig = dataclasses.field(default_factory=CommandConfig)
     actions: ActionConfig = dataclasses.field(default_factory=ActionConfig)
     observations: ObservationConfig = dataclasses.field(default_factory=ObservationConfig)
     terminations: TerminationConfig = dataclasses.field(default_factory=TerminationConfig)
-    curriculum: CurriculumConfig = dataclasses.field(default_factory=CurriculumConfig)
+    upper_body_curriculum: UpperBodyCurriculumConfig = dataclasses.field(default_factory=UpperBodyCurriculumConfig)
     reference: ReferenceConfig = dataclasses.field(default_factory=ReferenceConfig)
+
+
+@dataclasses.dataclass
+class EnvConfig(EnvSettings):
+    """What a :class:`~lalo.env.env.LaloEnv` is built from: the ``env`` group, the seed, and the ``reward`` and
+    ``randomization`` groups (checked by their own classes)."""
+
+    seed: int = 0
     reward: dict[str, Any] | None = None          # conf/reward (Table II); None = packaged default
     randomization: dict[str, Any] | None = None   # conf/randomization (Table III); None = packaged default
 
     def validate(self) -> None:
+        """Domain checks, each error naming its key (the types are the schema's: :func:`env_config_from_dict`)."""
+        E = EnvConfigError
         self.sim.validate()
         c = self.commands
         for name in ("resample_interval_s", "lin_vel_x", "lin_vel_y", "ang_vel_z", "walk_height", "squat_height"):
-            lo, hi = getattr(c, name)
-            if not (math.isfinite(lo) and math.isfinite(hi)) or lo > hi:
-                raise EnvConfigError(f"commands.{name} = [{lo}, {hi}] is not a range (need lo <= hi)")
+            check_range(getattr(c, name), f"commands.{name}", E)
         if c.resample_interval_s[0] <= 0:
-            raise EnvConfigError("commands.resample_interval_s must be > 0")
-        unknown = set(c.mode_probs) - {"walk", "stand", "squat"}
-        if unknown:
-            raise EnvConfigError(f"commands.mode_probs: unknown mode(s) {sorted(unknown)}; known: walk, stand, squat")
-        if any(p < 0 for p in c.mode_probs.values()) or sum(c.mode_probs.values()) <= 0:
-            raise EnvConfigError(f"commands.mode_probs must be >= 0 and not all zero, got {c.mode_probs}")
-        unknown = set(c.walk_mix) - set(WALK_KINDS)
-        if unknown:
-            raise EnvConfigError(f"commands.walk_mix: unknown kind(s) {sorted(unknown)}; known: {', '.join(WALK_KINDS)}")
-        if any(not math.isfinite(p) or p < 0 for p in c.walk_mix.values()) or sum(c.walk_mix.values()) <= 0:
-            raise EnvConfigError(f"commands.walk_mix must be finite, >= 0 and not all zero, got {c.walk_mix}")
-        if c.height_rate is not None and not (isinstance(c.height_rate, (int, float)) and c.height_rate > 0):
-            raise EnvConfigError(f"commands.height_rate must be > 0 m/s or null (steps), got {c.height_rate!r}")
-        if self.actions.offset not in ("ik", "fixed"):
-            raise EnvConfigError(f"actions.offset must be 'ik' or 'fixed', got {self.actions.offset!r}")
-        if self.actions.scale <= 0:
-            raise EnvConfigError(f"actions.scale must be > 0, got {self.actions.scale}")
-        if self.observations.history_length < 1:
-            raise EnvConfigError("observations.history_length must be >= 1")
+            raise E("commands.resample_interval_s must be > 0")
+        for key, probs, known in (("mode_probs", c.mode_probs, MODES), ("walk_mix", c.walk_mix, WALK_KINDS)):
+            for k in probs:
+                check_choice(k, f"a key of commands.{key}", known, E)
+            for k, p in probs.items():
+                check_number(p, f"commands.{key}.{k}", E, nonnegative=True)
+            if sum(probs.values()) <= 0:
+                raise E(f"commands.{key} must not be all zero, got {probs}")
+        if c.height_rate is not None:
+            check_number(c.height_rate, "commands.height_rate (m/s, or null for steps)", E, positive=True)
+        check_choice(self.actions.offset, "actions.offset", ACTION_OFFSETS, E)
+        check_number(self.actions.scale, "actions.scale", E, positive=True)
+        check_positive_int(self.observations.history_length, "observations.history_length", E)
         t = self.terminations
-        if t.episode_length_s <= 0:
-            raise EnvConfigError("terminations.episode_length_s must be > 0")
+        check_number(t.episode_length_s, "terminations.episode_length_s", E, positive=True)
         for name in ("max_base_speed", "max_base_ang_speed", "max_base_height"):
-            v = getattr(t, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
-                raise EnvConfigError(f"terminations.{name} must be a finite number > 0, got {v!r}")
+            check_number(getattr(t, name), f"terminations.{name}", E, positive=True)
         if t.max_base_height <= t.min_base_height:
-            raise EnvConfigError(f"terminations.max_base_height ({t.max_base_height}) must be above "
-                                 f"terminations.min_base_height ({t.min_base_height})")
-        if self.curriculum.mode not in ("curriculum", "external", "default"):
-            raise EnvConfigError(f"curriculum.mode must be curriculum|external|default, got {self.curriculum.mode!r}")
-        if not 0.0 <= self.curriculum.rho_init <= 1.0:
-            raise EnvConfigError(f"curriculum.rho_init must lie in [0, 1], got {self.curriculum.rho_init}")
-        if self.reference.cycle_time <= 0 or self.reference.clearance < 0:
-            raise EnvConfigError("reference.cycle_time must be > 0 and reference.clearance >= 0")
+            raise E(f"terminations.max_base_height ({t.max_base_height}) must be above "
+                    f"terminations.min_base_height ({t.min_base_height})")
+        u = self.upper_body_curriculum
+        check_choice(u.mode, "upper_body_curriculum.mode", UPPER_BODY_MODES, E)
+        check_in(u.rho_init, "upper_body_curriculum.rho_init", 0.0, 1.0, E)
+        check_positive_int(u.update_interval_steps, "upper_body_curriculum.update_interval_steps", E)
+        check_number(self.reference.cycle_time, "reference.cycle_time", E, positive=True)
+        check_number(self.reference.clearance, "reference.clearance", E, nonnegative=True)
 
 
-def _build(cls, data: Mapping[str, Any], path: str):
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in data.items():
-        if key not in fields:
-            close = difflib.get_close_matches(str(key), list(fields), n=1)
-            hint = f" (did you mean {path}{close[0]!r}?)" if close else ""
-            raise EnvConfigError(f"unknown config key {path}{key!r}{hint}; known: {sorted(fields)}")
-        f = fields[key]
-        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default  # type: ignore[misc]
-        if dataclasses.is_dataclass(default) and isinstance(value, Mapping):
-            kwargs[key] = _build(type(default), value, f"{path}{key}.")
-        elif isinstance(default, tuple) and value is not None:
-            kwargs[key] = tuple(value)
-        elif isinstance(value, Mapping) and not isinstance(value, dict):
-            kwargs[key] = dict(value)
-        else:
-            kwargs[key] = value
-    return cls(**kwargs)
+RENAMED_KEYS = {"curriculum": "upper_body_curriculum"}
+"""Env keys renamed since earlier runs (old name -> new name): :func:`upgrade_renamed_keys` reads the config.yaml
+of a run saved before the rename; anywhere else the old name is an error that names the new one."""
+
+
+def upgrade_renamed_keys(data: Mapping[str, Any]) -> dict[str, Any]:
+    """``data`` (an env config saved by an earlier lalo-train) with its renamed keys under their new names."""
+    out = dict(data)
+    for old, new in RENAMED_KEYS.items():
+        if old in out:
+            out[new] = {**(out.pop(old) or {}), **(out.get(new) or {})}
+    return out
 
 
 def env_config_from_dict(data: Mapping[str, Any] | None = None, **overrides: Any) -> EnvConfig:
-    """Build and validate an :class:`EnvConfig` from a (nested) mapping, e.g. Hydra's ``cfg.env``."""
+    """Build and validate an :class:`EnvConfig` from a (nested) mapping, e.g. Hydra's ``cfg.env``: merged into the
+    dataclasses' schema as Hydra does (a wrong type or an unknown key is an :class:`EnvConfigError` naming it,
+    with a did-you-mean hint), then :meth:`EnvConfig.validate`."""
     merged = dict(data or {})
     merged.update(overrides)
-    cfg = _build(EnvConfig, merged, "env.")
+    groups = {k: merged.pop(k) for k in ("reward", "randomization") if k in merged}  # checked by their own classes
+    for old, new in RENAMED_KEYS.items():
+        if old in merged:
+            raise EnvConfigError(f"env.{old} was renamed env.{new}")
+    if isinstance(merged.get("sim"), SimConfig):
+        merged["sim"] = dataclasses.asdict(merged["sim"])
+    try:
+        node = OmegaConf.merge(OmegaConf.structured(EnvConfig), merged)
+        plain = OmegaConf.to_container(node, resolve=True)
+    except ConfigKeyError as exc:
+        raise EnvConfigError(_unknown_key_message(exc)) from None
+    except OmegaConfBaseException as exc:
+        raise EnvConfigError(f"env.{exc.full_key}: {str(exc.msg).splitlines()[0]}") from None
+    cfg = _instantiate(EnvConfig, {**plain, **groups})
     cfg.validate()
     return cfg
+
+
+def _unknown_key_message(exc: ConfigKeyError) -> str:
+    """``unknown config key env.<path>'<key>' (did you mean ...?); known: [...]`` for an OmegaConf key error."""
+    path = [p for p in str(exc.full_key).split(".") if p]
+    cls: Any = EnvConfig
+    for part in path[:-1]:
+        cls = {f.name: f for f in dataclasses.fields(cls)}[part].default_factory  # type: ignore[misc]
+    known = [f.name for f in dataclasses.fields(cls)]
+    prefix = "env." + "".join(f"{p}." for p in path[:-1])
+    return f"unknown config key {prefix}{path[-1]!r}{did_you_mean(path[-1], known, prefix)}; known: {sorted(known)}"
+
+
+def _instantiate(cls: type, data: Mapping[str, Any]) -> Any:
+    """The dataclass ``cls`` from schema-checked plain data (tuples where the dataclass holds tuples)."""
+    kwargs = {}
+    for f in dataclasses.fields(cls):
+        if f.name not in data:
+            continue
+        value = data[f.name]
+        default = f.default_factory() if f.default_factory is not dataclasses.MISSING else f.default  # type: ignore[misc]
+        if dataclasses.is_dataclass(default) and isinstance(value, Mapping):
+            value = _instantiate(type(default), value)
+        elif isinstance(default, tuple) and value is not None:
+            value = tuple(value)
+        kwargs[f.name] = value
+    return cls(**kwargs)

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import torch
 
-from lalo.env.config import CurriculumConfig
+from lalo.env.config import UpperBodyCurriculumConfig
 
 
 def tracking_success_ratio(mean_episode_sum: torch.Tensor, max_episode_steps: int, step_max: float) -> torch.Tensor:
@@ -22,7 +22,7 @@ def tracking_success_ratio(mean_episode_sum: torch.Tensor, max_episode_steps: in
 class UpperBodyTargets:
     """Upper-body joint targets [N, n_upper] for the waist and both arms."""
 
-    def __init__(self, cfg: CurriculumConfig, default: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+    def __init__(self, cfg: UpperBodyCurriculumConfig, default: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
                  num_envs: int, dt: float, generator: torch.Generator):
         self.cfg, self.n, self.dt, self.gen = cfg, num_envs, dt, generator
         self.device = default.device

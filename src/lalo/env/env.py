@@ -13,18 +13,19 @@ Data flow of one ``step(actions)`` (one policy step, 100 Hz):
 from __future__ import annotations
 
 import dataclasses
-import json
 import logging
+from collections.abc import Mapping
 from typing import Any
 
-import numpy as np
 import torch
 from rsl_rl.env import VecEnv
 from tensordict import TensorDict
 
-from lalo.env.commands import DIRECTIONS, CommandSampler, command_direction
+from lalo.env.commands import CommandSampler
 from lalo.env.config import EnvConfig, EnvConfigError, env_config_from_dict
-from lalo.env.curriculum import UpperBodyTargets, tracking_success_ratio
+from lalo.env.curriculum import UpperBodyTargets
+from lalo.env.episode_log import EpisodeLog
+from lalo.env.metadata import env_metadata
 from lalo.env.observations import ActionDelay, ProprioceptionDelay, projected_gravity, quat_rotate_inverse
 from lalo.env.randomization import RandomizationConfig, Randomizer
 from lalo.env.randomization import load_config as load_randomization_config
@@ -36,12 +37,12 @@ from lalo.env.rewards import load_config as load_reward_config
 from lalo.frames import frame_layouts
 from lalo.kinematics.offset import HeightOffsetTable
 from lalo.robot import RESET_CLEARANCE, load_robot
-from lalo.sim import FATAL_OVERFLOW, Simulator
+from lalo.sim import FATAL_OVERFLOW, SimConfig, Simulator
 
 log = logging.getLogger(__name__)
 
 
-class LaloEnv(VecEnv):
+class LaloEnv(EpisodeLog, VecEnv):
     """N humanoids carrying loads; see the module docstring for the data flow."""
 
     RUNNING, TIME_OUT, FALL, NUMERICAL = 0, 1, 2, 3  # values of ``termination_reason``
@@ -81,12 +82,12 @@ class LaloEnv(VecEnv):
         # parts
         self.commands = CommandSampler(cfg.commands, n, self.dt, dev, self.gen, (self.offsets.z_min, self.offsets.z_max))
         rc = cfg.reference
-        self.reference = GaitReference(n, GaitReferenceConfig(cycle_time=rc.cycle_time, swing_height=rc.clearance,
+        self.reference = GaitReference(n, GaitReferenceConfig(cycle_time=rc.cycle_time, clearance=rc.clearance,
                                                               double_support=rc.double_support, dt=self.dt,
                                                               stand_when_still=not cfg.commands.step_in_place,
                                                               height_range=(self.offsets.z_min, self.offsets.z_max)),
                                        robot=robot, device=dev, generator=self.gen)
-        self.upper_body = UpperBodyTargets(cfg.curriculum, self.default_pos[self.upper_ids], self.joint_lower[self.upper_ids],
+        self.upper_body = UpperBodyTargets(cfg.upper_body_curriculum, self.default_pos[self.upper_ids], self.joint_lower[self.upper_ids],
                                            self.joint_upper[self.upper_ids], n, self.dt, self.gen)
         rand_cfg = cfg.randomization if cfg.randomization is not None else load_randomization_config()
         self.randomizer = Randomizer(RandomizationConfig.from_dict(rand_cfg), sim, robot, generator=self.gen)
@@ -135,7 +136,7 @@ class LaloEnv(VecEnv):
         self._rho_ratio = torch.zeros((), **f32)   # curriculum statistic of the last log step
         self._rho_any = torch.zeros((), dtype=torch.bool, device=dev)
         tracks = bool(self.rewards.weights.get("lin_vel_tracking"))
-        self._rho_update_on = tracks and cfg.curriculum.mode == "curriculum"
+        self._rho_update_on = tracks and cfg.upper_body_curriculum.mode == "curriculum"
         self._level_update_on = tracks and self.randomizer.cfg.curriculum.enabled
         self._graph_wanted = dev.type == "cuda" and cfg.sim.use_graph and cfg.sim.graph_step
         self._graphs: StepGraphs | None = None
@@ -312,7 +313,7 @@ class LaloEnv(VecEnv):
         self._step_count += 1
         self._steps_since_rho += 1
         if with_log:
-            if self._steps_since_rho >= self.cfg.curriculum.update_interval_steps:
+            if self._steps_since_rho >= self.cfg.upper_body_curriculum.update_interval_steps:
                 self._steps_since_rho = 0
                 if self._rho_update_on:
                     self.upper_body.update_rho(self._rho_ratio, self._rho_any)
@@ -472,70 +473,11 @@ class LaloEnv(VecEnv):
         self.proprio.fill(mask, self._proprio_now())
         self.history.copy_(torch.where(mask.view(-1, 1, 1), torch.zeros_like(self.history), self.history))
 
-    def _episode_log(self, dones: torch.Tensor, state: RewardState, with_log: bool) -> dict[str, torch.Tensor]:
-        """extras['log']: per-term episode means of finished worlds (per second), curriculum, randomization.
-
-        Computed every ``LOG_INTERVAL_STEPS`` policy steps (the episodes finishing on those steps are
-        the logged sample); on the other steps the finished worlds' sums are only zeroed. The
-        curriculum statistic goes to ``_rho_ratio``/``_rho_any``; :meth:`_finish_step` applies it.
-        """
-        if not with_log:
-            self.rewards.zero_episode_sums(dones)
-            return {}
-        out: dict[str, torch.Tensor] = {}
-        finished = dones.float().sum()
-        any_done = finished > 0
-        sums = self.rewards.reset_episode_sum_means(dones)  # [n_terms], None before the first compute
-        if sums is not None:
-            # hold the latest finished-episode means so steps without a finished episode don't log zeros
-            self._ep_held.copy_(torch.where(any_done, sums / self.cfg.terminations.episode_length_s, self._ep_held))
-            snapshot = self._ep_held.clone()
-            for i, k in enumerate(self.rewards.weights):
-                out[f"Episode_Reward/{k}"] = snapshot[i]
-        # curriculum: lin-vel tracking of finished episodes vs a full-length episode at the maximum (weight * dt per step)
-        if self._rho_update_on:
-            w = self.rewards.weights["lin_vel_tracking"]
-            # held mean of the latest finished episodes (per second) -> episode sum, vs a full episode at the maximum
-            mean_sum = out["Episode_Reward/lin_vel_tracking"] * self.cfg.terminations.episode_length_s
-            self._rho_ratio.copy_(tracking_success_ratio(mean_sum, self.max_episode_length, w))
-            self._rho_any.copy_(any_done)
-        out["Episode/terminations"] = (dones & (self.episode_length_buf < self.max_episode_length)).float().sum()
-        out["Sim/nonfinite_resets_total"] = self.nonfinite_count.float()
-        out["Sim/overflow_resets_total"] = self.overflow_count.float()
-        out["Sim/nonphysical_resets_total"] = self.nonphysical_count.float()
-        ok = ~self._failed  # the metrics leave out worlds whose state was garbage this step
-        n_ok = ok.float().sum().clamp(min=1.0)
-        height_err = (state.base_height - state.command[:, 3]).abs()
-        vel_err = (state.base_lin_vel[:, :2] - state.command[:, :2]).norm(dim=1)
-        out["Metrics/base_height_error"] = torch.where(ok, height_err, 0.0).sum() / n_ok
-        out["Metrics/lin_vel_error"] = torch.where(ok, vel_err, 0.0).sum() / n_ok
-        out.update(self._direction_ratios(state))
-        for k, v in self.randomizer.log_stats().items():
-            out[k if "/" in k else f"Randomization/{k}"] = v
-        return out
-
-    def _direction_ratios(self, state: RewardState) -> dict[str, torch.Tensor]:
-        """Achieved / commanded velocity by command direction (lalo.env.commands.DIRECTIONS), as lalo-eval's
-        speed_ratio_* and yaw_ratio_turn: 1 goes as told, 0 stands. A direction no world has this step keeps
-        its last value."""
-        c = state.command
-        onehot = (command_direction(c).unsqueeze(1) == self._dir_index).to(c.dtype)  # [N, 4]; no one_hot (host checks)
-        onehot = onehot * (~self._failed).unsqueeze(1)  # not the worlds whose state was garbage this step
-        vc, cc = (state.base_lin_vel[:, :2] * c[:, :2]).sum(1), c[:, :2].square().sum(1)
-        wc, ww = state.base_ang_vel[:, 2] * c[:, 2], c[:, 2].square()
-        vc, wc = torch.where(self._failed, 0.0, vc), torch.where(self._failed, 0.0, wc)
-        num = (torch.stack([vc, vc, vc, wc], 1) * onehot).sum(0)
-        den = (torch.stack([cc, cc, cc, ww], 1) * onehot).sum(0)
-        self._dir_held.copy_(torch.where(den > 0, num / den.clamp(min=1e-9), self._dir_held))
-        held = self._dir_held.clone()
-        names = [f"Metrics/speed_ratio_{d}" for d in DIRECTIONS[:3]] + ["Metrics/yaw_ratio_turn"]
-        return dict(zip(names, held.unbind(0)))
-
     # ------------------------------------------------------------------ extra API --------
     def set_upper_body_targets(self, q: torch.Tensor, envs: torch.Tensor | None = None) -> None:
-        """External upper-body target interface (waist + arms, 15 joints; ``curriculum.mode=external``)."""
-        if self.cfg.curriculum.mode != "external":
-            raise RuntimeError("set_upper_body_targets needs curriculum.mode='external'")
+        """External upper-body target interface (waist + arms, 15 joints; ``upper_body_curriculum.mode=external``)."""
+        if self.cfg.upper_body_curriculum.mode != "external":
+            raise RuntimeError("set_upper_body_targets needs upper_body_curriculum.mode='external'")
         self.upper_body.set_targets(q, envs)
 
     def set_command(self, command: torch.Tensor, envs: torch.Tensor | None = None,
@@ -560,56 +502,18 @@ class LaloEnv(VecEnv):
 
     def get_state_dict(self) -> dict:
         """Training state saved with checkpoints (the curriculum's ρ, the randomization level ℓ)."""
-        return {"curriculum": self.upper_body.state_dict(), "randomization": self.randomizer.state_dict()}
+        return {"upper_body_curriculum": self.upper_body.state_dict(), "randomization": self.randomizer.state_dict()}
 
     def load_state_dict(self, state: dict) -> None:
-        if "curriculum" in state:
-            self.upper_body.load_state_dict(state["curriculum"])
+        ub = state.get("upper_body_curriculum", state.get("curriculum"))  # "curriculum": checkpoints of earlier versions
+        if ub is not None:
+            self.upper_body.load_state_dict(ub)
         if "randomization" in state:
             self.randomizer.load_state_dict(state["randomization"])
 
     def metadata(self) -> dict:
-        """What a deployment loop needs, for the exported policy."""
-        rob = self.robot
-        z = np.linspace(self.offsets.z_min, self.offsets.z_max, 64)
-        return {
-            "robot": rob.name, "joint_names": list(rob.joint_names), "leg_joint_ids": rob.ids("legs").tolist(),
-            "default_joint_pos": rob.default_pos.tolist(), "kp": rob.kp.tolist(), "kd": rob.kd.tolist(),
-            "effort_limit": rob.effort_limit.tolist(), "policy_dt": self.dt, "physics_dt": self.sim.physics_dt,
-            **rob.actuation_metadata(),  # the PD convention and the armature (robot.xml carries both)
-            "action_scale": self.cfg.actions.scale, "action_clip": self.cfg.actions.clip, "offset": self.cfg.actions.offset,
-            # the q_off the policy was trained with: IK(z) for "ik", the default leg pose at every z for "fixed"
-            "offset_table": {"z": z.tolist(), "q_leg": self.leg_offset(torch.tensor(z, dtype=torch.float32, device=self.device)).expand(len(z), -1).cpu().tolist()},
-            "observation_layout": [[f.name, f.size] for f in self.frames["policy"].fields],
-            "frame_layouts": {k: v.to_json() for k, v in self.frames.items()},  # every group's columns by name
-            "observation_scales": "none (raw SI units)",
-            "joint_pos_obs": "q - default_joint_pos", "history_length": self.cfg.observations.history_length,
-            "gait_cycle_time": self.cfg.reference.cycle_time, "height_range": [self.offsets.z_min, self.offsets.z_max],
-            # the exact q_off(z) nodes ("ik" only): cubic Hermite between nodes with the given slopes dq/dz (float64)
-            "offset_nodes": ({"z": self.offsets.z_nodes.tolist(), "q_leg": self.offsets.q_nodes.tolist(),
-                              "dq_dz": self.offsets.dq_nodes.tolist(), "interpolation": "cubic_hermite"}
-                             if self.cfg.actions.offset == "ik" else None),
-            "phase": {"formula": "phi = frac(k * policy_dt / gait_cycle_time + phi0), k = policy ticks since reset",
-                      "features": ["sin(2 pi phi)", "cos(2 pi phi)"], "advances_while_standing": True,
-                      # "zero": the features are (0, 0) in the stand and squat modes; a zero walk command steps in place
-                      "in_stand_modes": "zero" if self.cfg.commands.step_in_place else "clock",
-                      "phi0": "uniform [0, 1) per episode in training; any value at deployment"},
-            "command": {"order": ["vx", "vy", "wz", "z_b"], "units": ["m/s", "m/s", "rad/s", "m"],
-                        "modes": (["walk", "stand", "squat"] if self.cfg.commands.step_in_place
-                                  else "a zero velocity command stands"),
-                        "frame": "base (pelvis) frame; z_b = pelvis height above the lower sole",
-                        # trained with z_b slewing to new heights at this rate (m/s); null = steps
-                        "height_rate": self.cfg.commands.height_rate,
-                        # the command distribution it was trained on (lalo-eval of an export samples from it)
-                        "training_distribution": json.loads(json.dumps(dataclasses.asdict(self.cfg.commands)))},
-            "imu": {"frame": "pelvis", "orientation_sensor": "imu_quat", "gyro_sensor": "imu_gyro",
-                    "projected_gravity": "R_pelvis^T (0, 0, -1)"},
-            "last_actions": "the previous policy outputs after clipping to +-action_clip (not scaled)",
-            "history_init": "frames before the first tick are zeros",
-            "upper_body": "waist and arm targets come from the manipulation controller; default pose when idle",
-            "trained_latency_ms": {"action": list(self.randomizer.cfg.action_latency.range),
-                                   "observation": list(self.randomizer.cfg.obs_latency.range)},
-        }
+        """What a deployment loop needs, for the exported policy (``policy.json``; :mod:`lalo.env.metadata`)."""
+        return env_metadata(self)
 
 
 def _check_variant(cfg: EnvConfig, rewards: RewardManager) -> None:
@@ -634,8 +538,9 @@ def _clone(tree: Any) -> Any:
     return tree
 
 
-def make_env(cfg: EnvConfig | dict | None = None, **overrides: Any) -> LaloEnv:
-    """Build a :class:`LaloEnv` from an :class:`EnvConfig`, a (Hydra) mapping, or keyword overrides.
+def make_env(cfg: EnvConfig | Mapping[str, Any] | None = None, **overrides: Any) -> LaloEnv:
+    """Build a :class:`LaloEnv` from an :class:`EnvConfig`, a (Hydra) mapping, or keyword overrides (``sim``
+    overrides are merged into the mapping's ``sim``).
 
     >>> env = make_env(sim={"num_worlds": 4, "device": "cpu"})
     """
@@ -645,18 +550,9 @@ def make_env(cfg: EnvConfig | dict | None = None, **overrides: Any) -> LaloEnv:
         from omegaconf import OmegaConf
 
         cfg = OmegaConf.to_container(cfg, resolve=True)  # type: ignore[assignment]
-    sim = dict((cfg or {}).get("sim", {}))
-    sim.update(overrides.pop("sim", {}))
     merged = {**(cfg or {}), **overrides}
-    if sim:
-        import dataclasses as _dc
-
-        from lalo.env.config import EnvConfigError
-        from lalo.sim import SimConfig
-
-        known = {f.name for f in _dc.fields(SimConfig)}
-        unknown = set(sim) - known
-        if unknown:
-            raise EnvConfigError(f"unknown config key(s) env.sim.{sorted(unknown)}; known: {sorted(known)}")
-        merged["sim"] = SimConfig(**{k: tuple(v) if k == "batched_fields" else v for k, v in sim.items()})
+    sims = [(cfg or {}).get("sim"), overrides.get("sim")]
+    sims = [dataclasses.asdict(x) if isinstance(x, SimConfig) else dict(x or {}) for x in sims]
+    if any(sims):
+        merged["sim"] = {**sims[0], **sims[1]}
     return LaloEnv(env_config_from_dict(merged))

@@ -59,7 +59,7 @@ __all__ = ["GaitReference", "GaitReferenceConfig", "GaitReferenceOutput", "swing
 class GaitReferenceConfig:
     cycle_time: float = 0.64
     """Gait cycle T_c (s)."""
-    swing_height: float = 0.08
+    clearance: float = 0.08
     """Peak swing clearance H of the sole above the ground (m)."""
     double_support: float = 0.1
     """Both feet in stance where |sin 2πφ| < this (humanoid-gym); 0 disables the band."""
@@ -84,8 +84,8 @@ class GaitReferenceConfig:
             raise ValueError("cycle_time and dt must be > 0")
         if not 0.0 <= self.double_support < 1.0:
             raise ValueError("double_support must be in [0, 1)")
-        if self.swing_height < 0:
-            raise ValueError("swing_height must be >= 0")
+        if self.clearance < 0:
+            raise ValueError("clearance must be >= 0")
 
 
 class GaitReferenceOutput(NamedTuple):
@@ -217,7 +217,7 @@ class GaitReference:
         z = cmd[:, 3]
         if c.height_range is not None:
             z = z.clamp(*c.height_range)
-        peak = torch.full_like(z, c.swing_height)
+        peak = torch.full_like(z, c.clearance)
         if c.min_leg_height is not None:
             peak = torch.minimum(peak, (z - c.min_leg_height).clamp_min(0.0))
         h = torch.where(stance, torch.zeros_like(psi), swing_height(tau, peak.unsqueeze(-1)))

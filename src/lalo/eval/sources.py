@@ -127,11 +127,12 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
     """The env config of ``source`` (its run config, else the defaults + the exported metadata) for evaluation."""
     from omegaconf import OmegaConf
 
+    from lalo.env.config import upgrade_renamed_keys
     from lalo.env.randomization import NOMINAL_CONFIG_PATH, at_level, load_config
 
     if source.config is not None:
         cfg = source.config
-        env_cfg = OmegaConf.to_container(cfg.env, resolve=True)
+        env_cfg = upgrade_renamed_keys(OmegaConf.to_container(cfg.env, resolve=True))  # runs of earlier key names
         for key in ("reward", "randomization"):
             if key in cfg and cfg[key] is not None:
                 env_cfg[key] = OmegaConf.to_container(cfg[key], resolve=True)
@@ -152,11 +153,11 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
     env_cfg["sim"] = {**(env_cfg.get("sim") or {}), "num_worlds": int(opts.num_envs), "device": device}
     env_cfg["seed"] = int(seed)
     ub = upper_body or opts.upper_body
-    cur = dict(env_cfg.get("curriculum") or {})
+    cur = dict(env_cfg.get("upper_body_curriculum") or {})
     cur["mode"] = _curriculum_mode(ub)
     if ub == "curriculum":
         cur.update(rho_init=float(opts.rho), rho_step=0.0)  # frozen intensity
-    env_cfg["curriculum"] = cur
+    env_cfg["upper_body_curriculum"] = cur
     return env_cfg
 
 

@@ -13,18 +13,21 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from lalo.learning import run_record
+from lalo.learning import schemas
 
 __all__ = ["AUTO_RESUME", "build_train_cfg", "compose_train_config", "env_config", "newest_checkpoint",
            "resolve_checkpoint", "resolve_device", "run_finished"]
 
 
 def compose_train_config(overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
-    """The config ``lalo-train <overrides>`` runs with (Hydra's compose, outside a Hydra app)."""
+    """The config ``lalo-train <overrides>`` runs with (Hydra's compose, outside a Hydra app): typed by
+    :mod:`lalo.learning.schemas`, so a wrong type or an unknown key fails here, naming it."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
     from lalo.paths import conf_dir
 
+    schemas.register_schemas()  # reward terms registered since the import are typed too
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         return compose(config_name="config", overrides=list(overrides))
@@ -33,8 +36,8 @@ def compose_train_config(overrides: list[str] | tuple[str, ...] = ()) -> DictCon
 def env_config(cfg: DictConfig) -> dict[str, Any]:
     """The env section of a lalo-train config as a plain mapping, with its reward and randomization groups."""
     out = OmegaConf.to_container(cfg.env, resolve=True)
-    out["reward"] = OmegaConf.to_container(cfg.reward, resolve=True)
-    out["randomization"] = OmegaConf.to_container(cfg.randomization, resolve=True)
+    for group in ("reward", "randomization"):
+        out[group] = OmegaConf.to_container(cfg[group], resolve=True)
     return out
 
 

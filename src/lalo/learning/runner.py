@@ -24,6 +24,7 @@ What is added to :class:`rsl_rl.runners.OnPolicyRunner` / :class:`rsl_rl.algorit
 from __future__ import annotations
 
 import copy
+import dataclasses
 import json
 import math
 import os
@@ -45,6 +46,8 @@ from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import reduce_gradients_in_buckets, resolve_class, resolve_obs_groups
 from tensordict import TensorDict
 
+from lalo.config_checks import check_number, check_positive_int
+from lalo.learning.agent_config import AlgorithmConfig, NetworkConfig
 from lalo.learning.collapse_guard import (CollapseGuard, CollapseGuardConfig, LossExplosionError, SavedCheckpoint,
                                           TrainingCollapsedError, exploded_losses)
 from lalo.learning.distributed import dist_info_from_env, init_distributed
@@ -123,52 +126,16 @@ def default_train_cfg(
         "check_for_nan": True,
         "collapse_guard": CollapseGuardConfig.from_dict(collapse_guard).to_dict(),  # ours: lalo.learning.collapse_guard
         "obs_groups": {"actor": [POLICY_GROUP, ESTIMATE_GROUP], "critic": [CRITIC_GROUP]},
-        "actor": {
-            "class_name": "MLPModel",
-            "hidden_dims": [512, 256, 256],  # Table IV
-            "activation": "elu",
-            "obs_normalization": True,
-            "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": init_std, "std_type": "scalar"},
-        },
-        "critic": {  # asymmetric critic on the privileged "critic" group
-            "class_name": "MLPModel",
-            "hidden_dims": [512, 256, 256],
-            "activation": "elu",
-            "obs_normalization": True,
-        },
-        "algorithm": {
-            "class_name": "lalo.learning.runner:LaloPPO",
-            "value_loss_coef": 1.0,  # Table IV
-            "num_learning_epochs": 5,
-            "num_mini_batches": num_mini_batches,
-            "clip_param": 0.2,
-            "entropy_coef": 0.003,
-            "gamma": 0.99,
-            "lam": 0.95,
-            "desired_kl": 0.01,
-            "learning_rate": 1.0e-3,
-            "schedule": "adaptive",
-            "max_grad_norm": 1.0,
-            "use_clipped_value_loss": True,
-            "normalize_advantage_per_mini_batch": False,
-            "optimizer": "adam",
-            "graph_update": False,  # ours: static-buffer mini-batch steps, CUDA-graphed (lalo.learning.graphed_update)
-            "estimator_cfg": est_cfg.to_dict(),
-        },
+        "actor": {"class_name": "MLPModel", **dataclasses.asdict(NetworkConfig()),  # Table IV (lalo.learning.agent_config)
+                  "distribution_cfg": {"class_name": "GaussianDistribution", "init_std": init_std, "std_type": "scalar"}},
+        "critic": {"class_name": "MLPModel", **dataclasses.asdict(NetworkConfig())},  # asymmetric, on "critic"
+        "algorithm": {"class_name": "lalo.learning.runner:LaloPPO", **AlgorithmConfig().to_dict(),  # Table IV
+                      "num_mini_batches": num_mini_batches, "estimator_cfg": est_cfg.to_dict()},
     }
 
 
 class TrainConfigError(ValueError):
     """A training setting has a value that cannot train (named by its lalo-train key)."""
-
-
-def _positive_int(value: Any) -> bool:
-    return isinstance(value, int) and not isinstance(value, bool) and value >= 1
-
-
-def _positive_finite(value: Any) -> bool:
-    return (isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
-            and value > 0)
 
 
 def validate_train_cfg(cfg: Mapping[str, Any]) -> None:
@@ -186,14 +153,12 @@ def validate_train_cfg(cfg: Mapping[str, Any]) -> None:
             "agent.num_mini_batches": alg.get("num_mini_batches"),
             "agent.algorithm.num_learning_epochs": alg.get("num_learning_epochs")}
     for key, value in ints.items():
-        if not _positive_int(value):
-            raise TrainConfigError(f"{key} must be an integer >= 1, got {value!r}")
+        check_positive_int(value, key, TrainConfigError)
     std = cfg.get("actor", {}).get("distribution_cfg", {}).get("init_std")
     floats = {"agent.init_std": std, "agent.algorithm.learning_rate": alg.get("learning_rate"),
               "agent.estimator.learning_rate": alg.get("estimator_cfg", {}).get("learning_rate", 1.0)}
     for key, value in floats.items():
-        if not _positive_finite(value):
-            raise TrainConfigError(f"{key} must be a finite number > 0, got {value!r}")
+        check_number(value, key, TrainConfigError, positive=True)
 
 
 def _fused_adam(opt: torch.optim.Optimizer, capturable: bool = False) -> torch.optim.Optimizer:
