@@ -9,20 +9,25 @@ import sys
 import pytest
 import torch
 from hydra import compose, initialize_config_dir
+from hydra.errors import ConfigCompositionException
 
 import lalo
 from lalo.cli.train import CONF_DIR, train
 from lalo.learning.collapse_guard import CollapseGuardConfig, LossExplosionError
 from lalo.learning.runner import LaloRunner, TrainConfigError, default_train_cfg, load_checkpoint
 
-BAD = [  # (override, the key the error must name)
+WRONG_TYPES = [  # (override, the key the error must name): Hydra's schema (lalo.learning.schemas) rejects them
     ("num_envs=2.7", "num_envs"),
     ("num_envs=abc", "num_envs"),
+    ("save_interval=1.5", "save_interval"),
+    ("agent.algorithm.learning_rate=fast", "agent.algorithm.learning_rate"),
+    ("env.commands.zero_threshold=abc", "env.commands.zero_threshold"),
+]
+BAD = [  # (override, the key the error must name): the right type, a value that cannot train
     ("num_envs=0", "num_envs"),
     ("max_iterations=0", "max_iterations"),
     ("max_iterations=-3", "max_iterations"),
     ("save_interval=0", "save_interval"),
-    ("save_interval=1.5", "save_interval"),
     ("agent.init_std=inf", "agent.init_std"),
     ("agent.init_std=nan", "agent.init_std"),
     ("agent.init_std=0", "agent.init_std"),
@@ -31,7 +36,6 @@ BAD = [  # (override, the key the error must name)
     ("agent.algorithm.learning_rate=-1e-3", "agent.algorithm.learning_rate"),
     ("agent.algorithm.learning_rate=0", "agent.algorithm.learning_rate"),
     ("agent.algorithm.learning_rate=inf", "agent.algorithm.learning_rate"),
-    ("agent.algorithm.learning_rate=fast", "agent.algorithm.learning_rate"),
     ("agent.estimator.learning_rate=inf", "learning_rate"),
     ("agent.estimator.learning_rate=-1", "learning_rate"),
     ("agent.num_steps_per_env=0", "agent.num_steps_per_env"),
@@ -53,6 +57,15 @@ def test_a_bad_value_is_named_before_any_simulation(override, key, tmp_path, mon
     with pytest.raises(ValueError, match=key.replace(".", r"\.")):
         train(_cfg(override), str(tmp_path / "run"))
     assert not (tmp_path / "run" / "model_0.pt").exists()
+
+
+@pytest.mark.parametrize("override, key", WRONG_TYPES, ids=[b[0] for b in WRONG_TYPES])
+def test_a_wrong_type_fails_when_hydra_composes_the_config(override, key):
+    with pytest.raises(ConfigCompositionException) as err:
+        _cfg(override)
+    assert f"Error merging override {override}" in str(err.value)
+    cause = err.value.__cause__
+    assert "could not be converted" in str(cause) and cause.full_key == key
 
 
 def test_lalo_train_exits_nonzero_naming_the_key(tmp_path):
