@@ -35,21 +35,22 @@ def test_a_wrong_type_fails_at_composition_naming_the_key(override, key, reason)
     assert override in str(err.value) and cause.full_key == key and reason in str(cause)
 
 
-@pytest.mark.parametrize("override, key", [
-    ("env.commands.foo=1", "foo"),
-    ("env.upper_body_curriculum.rate=1", "rate"),
-    ("reward.terms.foot_slip.force_treshold=2.0", "force_treshold"),
-    ("reward.terms.foot_slipp.weight=1.0", "foot_slipp"),
-    ("randomization.ground_friction.rnage=[0.1,1.0]", "rnage"),
-    ("agent.estimator.num_protos=8", "num_protos"),
-    ("agent.collapse_guard.patiense=3", "patiense"),
+@pytest.mark.parametrize("override, unknown, schema", [
+    ("env.commands.foo=1", "env.commands.foo", "CommandConfig"),
+    ("env.upper_body_curriculum.rate=1", "env.upper_body_curriculum.rate", "UpperBodyCurriculumConfig"),
+    ("reward.terms.foot_slip.force_treshold=2.0", "reward.terms.foot_slip.force_treshold", "FootSlipTerm"),
+    ("reward.terms.foot_slipp.weight=1.0", "reward.terms.foot_slipp", "RewardTerms"),
+    ("randomization.ground_friction.rnage=[0.1,1.0]", "randomization.ground_friction.rnage", "Row"),
+    ("agent.estimator.num_protos=8", "agent.estimator.num_protos", "EstimatorConfig"),
+    ("agent.collapse_guard.patiense=3", "agent.collapse_guard.patiense", "CollapseGuardConfig"),
+    ("num_env=8", "num_env", "TrainConfig"),
 ])
-def test_an_unknown_key_fails_at_composition_naming_it(override, key):
+def test_an_unknown_key_fails_at_composition_naming_it(override, unknown, schema):
     with pytest.raises(ConfigCompositionException) as err:
         compose_train_config([override])
     assert f"Could not override '{override.split('=')[0]}'" in str(err.value)
     cause = err.value.__cause__
-    assert f"Key '{key}' not in '" in str(cause) and cause.full_key == override.split("=")[0]  # the dataclass named
+    assert f"Key '{unknown.split('.')[-1]}' not in '{schema}'" in str(cause) and cause.full_key == unknown
 
 
 def test_the_old_curriculum_key_fails_naming_the_new_one():

@@ -28,6 +28,7 @@ from typing import TYPE_CHECKING, Any
 import hydra
 from omegaconf import DictConfig, OmegaConf
 
+from lalo.config_checks import check_positive_int
 from lalo.learning.launch import (AUTO_RESUME, build_train_cfg, newest_checkpoint,  # noqa: F401 (re-exported)
                                  resolve_checkpoint, resolve_device, run_finished)
 from lalo.learning.launch import env_config as launch_env_config
@@ -52,9 +53,7 @@ def check_launch_values(cfg: DictConfig) -> None:
     """The top-level values lalo-train reads itself (``num_envs``); raises ``TrainConfigError`` naming the key."""
     from lalo.learning.runner import TrainConfigError
 
-    n = cfg.num_envs
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise TrainConfigError(f"num_envs must be an integer >= 1, got {n!r}")
+    check_positive_int(cfg.num_envs, "num_envs", TrainConfigError)
 
 
 def _auto_checkpoint(run_dir: str) -> str | None:
@@ -71,9 +70,7 @@ def _check_profile(cfg: DictConfig) -> int:
     """The validated ``profile_iterations`` (0 = no profiling)."""
     from lalo.learning.profiling import IterationProfiler
 
-    n = cfg.get("profile_iterations") or 0
-    if not isinstance(n, int) or n < 0:
-        raise ValueError(f"profile_iterations must be an integer >= 0, got {n!r}")
+    n = check_positive_int(cfg.get("profile_iterations") or 0, "profile_iterations", minimum=0)
     if n and int(cfg.max_iterations) < IterationProfiler.iterations_needed(n):
         raise ValueError(f"profile_iterations={n} needs max_iterations >= {IterationProfiler.iterations_needed(n)} "
                          f"(one wait and one warm-up iteration first), got max_iterations={cfg.max_iterations}")

@@ -23,6 +23,8 @@ from collections import deque
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from lalo.config_checks import check_in, check_number, check_positive_int, did_you_mean
+
 __all__ = ["CollapseGuard", "CollapseGuardConfig", "LossExplosionError", "TrainingCollapsedError", "exploded_losses"]
 
 
@@ -75,29 +77,27 @@ class CollapseGuardConfig:
         cfg = cls()
         known = {f.name: f for f in dataclasses.fields(cls)}
         for key, val in (d or {}).items():
+            where = f"agent.collapse_guard.{key}"
             if key not in known:
-                raise ValueError(f"agent.collapse_guard: unknown key {key!r}; known: {sorted(known)}")
+                raise ValueError(f"agent.collapse_guard: unknown key {key!r}{did_you_mean(key, known)}; "
+                                 f"known: {sorted(known)}")
             if known[key].type == "bool":
                 if not isinstance(val, bool):
-                    raise ValueError(f"agent.collapse_guard.{key} must be true or false, got {val!r}")
+                    raise ValueError(f"{where} must be true or false, got {val!r}")
             elif known[key].type == "int":
                 if isinstance(val, bool) or not isinstance(val, int):
-                    raise ValueError(f"agent.collapse_guard.{key} must be an integer, got {val!r}")
-            elif isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
-                raise ValueError(f"agent.collapse_guard.{key} must be a finite number, got {val!r}")
+                    raise ValueError(f"{where} must be an integer, got {val!r}")
+            else:
+                check_number(val, where)
             setattr(cfg, key, val)
         for key in ("drop_ratio", "arm_fraction", "healthy_ratio", "lr_factor"):
-            v = getattr(cfg, key)
-            if not 0.0 < v <= 1.0:
-                raise ValueError(f"agent.collapse_guard.{key} must be in (0, 1], got {v}")
+            check_in(getattr(cfg, key), f"agent.collapse_guard.{key}", 0.0, 1.0, open_low=True)
         if cfg.drop_ratio > cfg.healthy_ratio:
             raise ValueError(f"agent.collapse_guard: drop_ratio ({cfg.drop_ratio}) above healthy_ratio "
                              f"({cfg.healthy_ratio}) would call a healthy run collapsed")
-        if cfg.max_loss <= 0:
-            raise ValueError(f"agent.collapse_guard.max_loss must be > 0, got {cfg.max_loss}")
+        check_number(cfg.max_loss, "agent.collapse_guard.max_loss", positive=True)
         for key, lo in (("patience", 1), ("window", 2), ("warmup", 0), ("max_rollbacks", 0)):
-            if getattr(cfg, key) < lo:
-                raise ValueError(f"agent.collapse_guard.{key} must be >= {lo}, got {getattr(cfg, key)}")
+            check_positive_int(getattr(cfg, key), f"agent.collapse_guard.{key}", minimum=lo)
         return cfg
 
     def to_dict(self) -> dict[str, Any]:

@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from rsl_rl.modules import MLP, EmpiricalNormalization
 from rsl_rl.utils import resolve_nn_activation
 
+from lalo.config_checks import check_number, check_positive_int, did_you_mean
 from lalo.frames import EST_TARGET_LAYOUT
 
 __all__ = [
@@ -120,7 +121,8 @@ class EstimatorConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(cfg) - known)
         if unknown:
-            raise ValueError(f"Unknown EstimatorConfig field(s) {unknown}; valid fields: {sorted(known)}")
+            raise ValueError(f"Unknown EstimatorConfig field(s) {unknown}{did_you_mean(unknown[0], known)}; "
+                             f"valid fields: {sorted(known)}")
         return cls(**dict(cfg))
 
     def to_dict(self) -> dict[str, Any]:
@@ -132,19 +134,11 @@ class EstimatorConfig:
 
 
 def _check_int(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"EstimatorConfig.{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
+    return check_positive_int(value, f"EstimatorConfig.{name}", minimum=minimum)
 
 
 def _check_float(name: str, value: Any, positive: bool) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"EstimatorConfig.{name} must be a finite number, got {value!r}")
-    if positive and value <= 0:
-        raise ValueError(f"EstimatorConfig.{name} must be > 0, got {value!r}")
-    if not positive and value < 0:
-        raise ValueError(f"EstimatorConfig.{name} must be >= 0, got {value!r}")
-    return float(value)
+    return check_number(value, f"EstimatorConfig.{name}", positive=positive, nonnegative=not positive)
 
 
 def _check_dims(name: str, value: Any) -> tuple[int, ...]:

@@ -3,6 +3,7 @@ sweep use them too): the device, the checkpoint of a run directory, whether a ru
 ``train_cfg`` from the Hydra config."""
 from __future__ import annotations
 
+import dataclasses
 import glob
 import json
 import os
@@ -14,6 +15,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from lalo.learning import run_record
 from lalo.learning import schemas
+from lalo.learning.agent_config import AgentConfig
 
 __all__ = ["AUTO_RESUME", "build_train_cfg", "compose_train_config", "env_config", "newest_checkpoint",
            "resolve_checkpoint", "resolve_device", "run_finished"]
@@ -108,8 +110,7 @@ def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
     from lalo.learning.runner import default_train_cfg, validate_train_cfg
 
     agent = OmegaConf.to_container(cfg.agent, resolve=True)
-    known = {"num_steps_per_env", "num_mini_batches", "init_std", "algorithm", "actor", "critic", "estimator",
-             "collapse_guard"}
+    known = {f.name for f in dataclasses.fields(AgentConfig)}  # a key forced in with + (the schema has the rest)
     unknown = set(agent) - known
     if unknown:
         raise ValueError(f"unknown agent config key(s) {sorted(unknown)}; known: {sorted(known)}")
