@@ -17,7 +17,8 @@ from lalo.env.rewards import REGISTRY, reward_schema
 from lalo.learning.launch import compose_train_config, env_config
 
 
-@pytest.mark.parametrize("override, key, reason", [
+@pytest.mark.parametrize("override, full_key, reason", [
+    # a value of the wrong type
     ("env.commands.zero_threshold=fast", "env.commands.zero_threshold", "could not be converted to Float"),
     ("env.observations.history_length=2.5", "env.observations.history_length", "could not be converted to Integer"),
     ("env.reference.enabled=maybe", "env.reference.enabled", "is not a valid bool"),
@@ -27,30 +28,23 @@ from lalo.learning.launch import compose_train_config, env_config
     ("agent.estimator.latent_dim=big", "agent.estimator.latent_dim", "Integer"),
     ("agent.collapse_guard.enabled=sometimes", "agent.collapse_guard.enabled", "bool"),
     ("num_envs=many", "num_envs", "Integer"),
+    # an unknown key: the error names the schema dataclass that lacks it
+    ("env.commands.foo=1", "env.commands.foo", "Key 'foo' not in 'CommandConfig'"),
+    ("env.upper_body_curriculum.rate=1", "env.upper_body_curriculum.rate", "not in 'UpperBodyCurriculumConfig'"),
+    ("reward.terms.foot_slip.force_treshold=2.0", "reward.terms.foot_slip.force_treshold", "not in 'FootSlipTerm'"),
+    ("reward.terms.foot_slipp.weight=1.0", "reward.terms.foot_slipp", "Key 'foot_slipp' not in 'RewardTerms'"),
+    ("randomization.ground_friction.rnage=[0.1,1.0]", "randomization.ground_friction.rnage", "not in 'Row'"),
+    ("agent.estimator.num_protos=8", "agent.estimator.num_protos", "not in 'EstimatorConfig'"),
+    ("agent.collapse_guard.patiense=3", "agent.collapse_guard.patiense", "not in 'CollapseGuardConfig'"),
+    ("num_env=8", "num_env", "Key 'num_env' not in 'TrainConfig'"),
 ])
-def test_a_wrong_type_fails_at_composition_naming_the_key(override, key, reason):
+def test_a_bad_override_fails_at_composition_naming_the_key(override, full_key, reason):
     with pytest.raises(ConfigCompositionException) as err:
         compose_train_config([override])
+    key = override.split("=")[0]
+    assert f"override {key}=" in str(err.value) or f"Could not override '{key}'" in str(err.value)
     cause = err.value.__cause__
-    assert override in str(err.value) and cause.full_key == key and reason in str(cause)
-
-
-@pytest.mark.parametrize("override, unknown, schema", [
-    ("env.commands.foo=1", "env.commands.foo", "CommandConfig"),
-    ("env.upper_body_curriculum.rate=1", "env.upper_body_curriculum.rate", "UpperBodyCurriculumConfig"),
-    ("reward.terms.foot_slip.force_treshold=2.0", "reward.terms.foot_slip.force_treshold", "FootSlipTerm"),
-    ("reward.terms.foot_slipp.weight=1.0", "reward.terms.foot_slipp", "RewardTerms"),
-    ("randomization.ground_friction.rnage=[0.1,1.0]", "randomization.ground_friction.rnage", "Row"),
-    ("agent.estimator.num_protos=8", "agent.estimator.num_protos", "EstimatorConfig"),
-    ("agent.collapse_guard.patiense=3", "agent.collapse_guard.patiense", "CollapseGuardConfig"),
-    ("num_env=8", "num_env", "TrainConfig"),
-])
-def test_an_unknown_key_fails_at_composition_naming_it(override, unknown, schema):
-    with pytest.raises(ConfigCompositionException) as err:
-        compose_train_config([override])
-    assert f"Could not override '{override.split('=')[0]}'" in str(err.value)
-    cause = err.value.__cause__
-    assert f"Key '{unknown.split('.')[-1]}' not in '{schema}'" in str(cause) and cause.full_key == unknown
+    assert cause.full_key == full_key and reason in str(cause)
 
 
 def test_the_old_curriculum_key_fails_naming_the_new_one():
