@@ -22,6 +22,8 @@ import warp as wp
 wp.config.quiet = True  # before mujoco_warp initialises Warp
 import mujoco_warp as mjw  # noqa: E402
 
+from lalo.config_checks import check_positive_int  # noqa: E402
+
 log = logging.getLogger(__name__)
 
 def _fatal_overflow_mask() -> int:
@@ -62,12 +64,8 @@ class SimConfig:
     batched_fields: tuple[str, ...] = DEFAULT_BATCHED_FIELDS
 
     def validate(self) -> None:
-        if self.num_worlds < 1:
-            raise ValueError(f"sim.num_worlds must be >= 1, got {self.num_worlds}")
-        if self.decimation < 1:
-            raise ValueError(f"sim.decimation must be >= 1, got {self.decimation}")
-        if self.nconmax < 1 or self.njmax < 1:
-            raise ValueError(f"sim.nconmax/njmax must be >= 1, got {self.nconmax}/{self.njmax}")
+        for name in ("num_worlds", "decimation", "nconmax", "njmax"):
+            check_positive_int(getattr(self, name), f"sim.{name}")
 
 
 class Simulator:

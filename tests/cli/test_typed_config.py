@@ -126,3 +126,21 @@ def test_domain_checks_pass_good_values_and_raise_the_callers_error():
         check_in(0.0, "x", 0.0, 1.0, open_low=True)
     with pytest.raises(EnvConfigError, match="upper_body_curriculum.rho_init"):
         env_config_from_dict({"upper_body_curriculum": {"rho_init": 2.0}})
+
+
+def test_lalo_eval_reads_the_config_of_a_run_saved_before_the_rename():
+    from omegaconf import OmegaConf
+
+    from lalo.eval.options import EvalOptions
+    from lalo.eval.sources import Source, env_config as eval_env_config
+
+    saved = OmegaConf.to_container(compose_train_config(["env.upper_body_curriculum.rho_init=0.3"]), resolve=True)
+    saved["env"]["curriculum"] = saved["env"].pop("upper_body_curriculum")  # as lalo-train wrote it before
+    del saved["env"]["sim"]["num_worlds"], saved["env"]["sim"]["device"]
+    source = Source(path="old", kind="checkpoint", policy_path="old/model_1.pt", run_dir="old",
+                    config=OmegaConf.create(saved))
+    env = eval_env_config(source, EvalOptions(num_envs=2, device="cpu", upper_body="curriculum", rho=0.7), 0, "cpu")
+    assert "curriculum" not in env and env["upper_body_curriculum"]["rho_init"] == 0.7  # frozen at --rho
+    cfg = env_config_from_dict(env)
+    assert cfg.upper_body_curriculum.mode == "curriculum" and cfg.upper_body_curriculum.rho_step == 0.0
+    assert cfg.sim.num_worlds == 2 and cfg.reward["terms"]["foot_slip"]["weight"] == -0.25
