@@ -3,6 +3,7 @@ sweep use them too): the device, the checkpoint of a run directory, whether a ru
 ``train_cfg`` from the Hydra config."""
 from __future__ import annotations
 
+import dataclasses
 import glob
 import json
 import os
@@ -13,18 +14,22 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from lalo.learning import run_record
+from lalo.learning import schemas
+from lalo.learning.agent_config import AgentConfig
 
 __all__ = ["AUTO_RESUME", "build_train_cfg", "compose_train_config", "env_config", "newest_checkpoint",
            "resolve_checkpoint", "resolve_device", "run_finished"]
 
 
 def compose_train_config(overrides: list[str] | tuple[str, ...] = ()) -> DictConfig:
-    """The config ``lalo-train <overrides>`` runs with (Hydra's compose, outside a Hydra app)."""
+    """The config ``lalo-train <overrides>`` runs with (Hydra's compose, outside a Hydra app): typed by
+    :mod:`lalo.learning.schemas`, so a wrong type or an unknown key fails here, naming it."""
     from hydra import compose, initialize_config_dir
     from hydra.core.global_hydra import GlobalHydra
 
     from lalo.paths import conf_dir
 
+    schemas.register_schemas()  # reward terms registered since the import are typed too
     GlobalHydra.instance().clear()
     with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
         return compose(config_name="config", overrides=list(overrides))
@@ -33,8 +38,8 @@ def compose_train_config(overrides: list[str] | tuple[str, ...] = ()) -> DictCon
 def env_config(cfg: DictConfig) -> dict[str, Any]:
     """The env section of a lalo-train config as a plain mapping, with its reward and randomization groups."""
     out = OmegaConf.to_container(cfg.env, resolve=True)
-    out["reward"] = OmegaConf.to_container(cfg.reward, resolve=True)
-    out["randomization"] = OmegaConf.to_container(cfg.randomization, resolve=True)
+    for group in ("reward", "randomization"):
+        out[group] = OmegaConf.to_container(cfg[group], resolve=True)
     return out
 
 
@@ -105,8 +110,7 @@ def build_train_cfg(cfg: DictConfig) -> dict[str, Any]:
     from lalo.learning.runner import default_train_cfg, validate_train_cfg
 
     agent = OmegaConf.to_container(cfg.agent, resolve=True)
-    known = {"num_steps_per_env", "num_mini_batches", "init_std", "algorithm", "actor", "critic", "estimator",
-             "collapse_guard"}
+    known = {f.name for f in dataclasses.fields(AgentConfig)}  # a key forced in with + (the schema has the rest)
     unknown = set(agent) - known
     if unknown:
         raise ValueError(f"unknown agent config key(s) {sorted(unknown)}; known: {sorted(known)}")
