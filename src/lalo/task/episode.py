@@ -42,7 +42,7 @@ from lalo.task.perception import BoxPoseEstimator, CameraObservation, box_pose_e
 from lalo.task.phases import NAV_PHASES, BoxTaskMachine, MachineConfig, Phase, TaskGoal, TaskObservation
 from lalo.task.scene import TaskLayout, TrialConfig, build_task_model
 
-__all__ = ["EpisodeResult", "TASK_HEAD_CAMERA", "TaskEpisode", "head_camera_observation"]
+__all__ = ["EpisodeResult", "TASK_HEAD_CAMERA", "TaskEpisode", "head_camera_observation", "initial_data"]
 
 # The task's head camera: a D435-like depth stream (87 x 58 deg) mounted in portrait and pitched 45 deg down,
 # so that it sees the pallet's top box from the start (2 m, ~15 deg below the horizontal) and the next box
@@ -79,6 +79,26 @@ def head_camera_observation(model: mujoco.MjModel, data: mujoco.MjData, box_ids:
         Tb[:3, 3] = data.xpos[b]
         truth.append(Tb)
     return CameraObservation(time=time, T_world_camera=T, intrinsics=K, ground_truth=truth)
+
+
+def initial_data(model: mujoco.MjModel, spec: Any, walk_height: float, q_upper: np.ndarray,
+                 foot_sites: list[int]) -> mujoco.MjData:
+    """The episode's first state: the robot standing at ``walk_height`` (legs from the policy's offset table),
+    the arms at ``q_upper`` (the phase machine's ready pose), the soles 3 mm above the floor, ``ctrl`` = that
+    pose; everything else at ``qpos0``. ``spec``: :class:`lalo.eval.sim2sim.DeploymentSpec`."""
+    d = mujoco.MjData(model)
+    qadr = np.array([model.joint(n).qposadr[0] for n in spec.joint_names])
+    act_ids = np.array([model.actuator(n).id for n in spec.joint_names])
+    q = spec.default_pos.copy()
+    q[spec.leg_ids] = spec.table_offset(walk_height)
+    q[spec.other_ids] = q_upper  # the arms start where the phase machine holds them
+    d.qpos[:] = model.qpos0
+    d.qpos[qadr] = q
+    mujoco.mj_kinematics(model, d)
+    d.qpos[2] += 0.003 - min(d.site_xpos[i][2] for i in foot_sites)
+    d.ctrl[act_ids] = q
+    mujoco.mj_forward(model, d)
+    return d
 
 
 @dataclasses.dataclass
@@ -197,19 +217,7 @@ class TaskEpisode:
 
     # -- plant helpers ---------------------------------------------------------------------------
     def _initial_data(self) -> mujoco.MjData:
-        m, spec = self.model, self.spec
-        d = mujoco.MjData(m)
-        z0 = self.machine.cfg.walk_height
-        q = spec.default_pos.copy()
-        q[spec.leg_ids] = spec.table_offset(z0)
-        q[spec.other_ids] = self.planner.ready  # the arms start where the phase machine holds them
-        d.qpos[:] = m.qpos0
-        d.qpos[self.qadr] = q
-        mujoco.mj_kinematics(m, d)
-        d.qpos[2] += 0.003 - min(d.site_xpos[i][2] for i in self.foot_sites)
-        d.ctrl[self.act_ids] = q
-        mujoco.mj_forward(m, d)
-        return d
+        return initial_data(self.model, self.spec, self.machine.cfg.walk_height, self.planner.ready, self.foot_sites)
 
     def _base_height(self, d: mujoco.MjData) -> float:
         return float(d.qpos[2] - min(d.site_xpos[i][2] for i in self.foot_sites))

@@ -249,7 +249,9 @@ class BatchedGroundTruthBoxEstimator:
         else:
             self._age[env_ids] = 0
 
-    def update(self, pos, quat):
+    def update(self, pos, quat, translation_std=None, rotation_std_deg=None):
+        """``translation_std`` / ``rotation_std_deg`` ([B] tensors, optional): per-world noise instead of the
+        config's (randomized trials draw the noise per trial)."""
         import torch
 
         B, N = self.shape
@@ -266,9 +268,14 @@ class BatchedGroundTruthBoxEstimator:
         out_pos = self._pos[r].clone()
         out_quat = self._quat[r].clone()
         dev = pos.device
-        if self.cfg.translation_std > 0:
+        if translation_std is not None:
+            out_pos += torch.randn(B, N, 3, generator=self._gen, device=dev) * translation_std.to(out_pos)[:, None, None]
+        elif self.cfg.translation_std > 0:
             out_pos += torch.randn(B, N, 3, generator=self._gen, device=dev) * self.cfg.translation_std
-        if self.cfg.rotation_std_deg > 0:
+        if rotation_std_deg is not None:
+            std = torch.deg2rad(rotation_std_deg.to(out_quat))[:, None, None]
+            out_quat = _quat_mul(out_quat, _quat_from_rotvec(torch.randn(B, N, 3, generator=self._gen, device=dev) * std))
+        elif self.cfg.rotation_std_deg > 0:
             rv = torch.randn(B, N, 3, generator=self._gen, device=dev) * math.radians(self.cfg.rotation_std_deg)
             out_quat = _quat_mul(out_quat, _quat_from_rotvec(rv))
         drop = torch.rand(B, generator=self._gen, device=dev) < self.cfg.dropout
