@@ -73,6 +73,7 @@ class BatchedTaskMachine:
             raise ValueError(f"cycles must be 1..{len(goal.place_targets)} (one place target each), got {goal.cycles}")
         self.goal, self.planner, self.cfg = goal, planner, cfg or MachineConfig()
         self.device = dev = torch.device(device)
+        self._cpu = dev.type == "cpu"
         f64 = dict(dtype=torch.float64, device=dev)
         self.mass = torch.as_tensor(np.asarray(nominal_mass, dtype=np.float64), **f64)
         N = self.num_worlds = len(self.mass)
@@ -152,8 +153,14 @@ class BatchedTaskMachine:
         return self.places[self.place_index]
 
     # -- bookkeeping -------------------------------------------------------------------------------
+    def _none(self, mask: torch.Tensor) -> bool:
+        """True if no world is in ``mask`` -- asked only on the CPU, where it costs no sync (a shortcut)."""
+        return self._cpu and not bool(mask.any())
+
     def _go(self, t: float, mask: torch.Tensor, phase: Phase, why: str, val: torch.Tensor | None = None) -> None:
         """Masked transition; ``why`` is formatted per world with ``{v}`` = ``val`` at the end of the step."""
+        if self._none(mask):
+            return
         self._pending.append((mask.clone(), self.phase.clone(), P[phase], why, None if val is None else val.clone()))
         self.phase = torch.where(mask, P[phase], self.phase)
         self.phase_start = torch.where(mask, t, self.phase_start)
@@ -225,7 +232,7 @@ class BatchedTaskMachine:
         c = torch.cos(_wrap(yaw - self.goal.source_yaw))
         c = torch.where(a[:, 2].abs() > 0.5, -math.inf, c)
         k = torch.argmax(c, dim=1)
-        heading = torch.where(torch.isfinite(c.max(1).values), yaw.gather(1, k[:, None])[:, 0],
+        heading = torch.where(torch.isfinite(c).any(1), yaw.gather(1, k[:, None])[:, 0],
                               torch.full_like(yaw[:, 0], self.goal.source_yaw))
         u = torch.stack([torch.cos(heading), torch.sin(heading)], -1)
         return self.tracked[:, :2, 3] - self.cfg.standoff * u, heading
@@ -240,6 +247,8 @@ class BatchedTaskMachine:
 
     def _start_nav(self, t: float, mask: torch.Tensor, base_xy: torch.Tensor, base_yaw: torch.Tensor) -> None:
         c = self.cfg
+        if self._none(mask):
+            return
         self.reapproaches = torch.where(mask, 0, self.reapproaches)
         xy, yaw = self._pick_pose()
         self.nav_xy = torch.where(mask[:, None], xy, self.nav_xy)
@@ -247,7 +256,8 @@ class BatchedTaskMachine:
         along, cross, _ = self._line_coords(base_xy)
         head_err = _wrap(self.nav_yaw - base_yaw).abs()
         at = (along.abs() < c.at_goal_tolerance) & (cross.abs() < c.at_goal_tolerance)
-        self._go(t, mask & at & (head_err < c.at_goal_heading_tolerance), Phase.NAV_STOP, "already at the pick pose")
+        self._go(t, mask & at & (head_err < c.at_goal_heading_tolerance), Phase.NAV_STOP,
+                 "already at the pick pose ({v[0]:+.2f} m, {v[1]:+.2f} m)", torch.stack([along, cross], -1))
         self._go(t, mask & at & (head_err >= c.at_goal_heading_tolerance), Phase.NAV_ALIGN,
                  "at the pick pose, heading {v:.0f} deg off", torch.rad2deg(head_err))
         line = (along > 0.0) & (cross.abs() < c.line_tolerance) & (head_err < 3 * c.heading_tolerance)
@@ -390,7 +400,8 @@ class BatchedTaskMachine:
                    f"no box detected at the source for {c.perception_timeout:.0f} s")
         # navigation
         m = torch.isin(ph, _NAV.to(self.device))
-        cmd = torch.where(m[:, None], self._nav_step(t, m, base_xy, base_yaw, det_T, det_ok), cmd)
+        if not self._none(m):
+            cmd = torch.where(m[:, None], self._nav_step(t, m, base_xy, base_yaw, det_T, det_ok), cmd)
         # SQUAT: plan the pick from a fresh frame once the height is reached (event)
         m = ph == P[Phase.SQUAT]
         self._track(t, m, det_T, det_ok)
@@ -586,8 +597,9 @@ class BatchedTaskMachine:
         self.seg_comp_m[i] = torch.as_tensor(comp[1], **f64)
         self.t_end[i] = self.arms[i].t_end
 
-    def arm_targets(self, t: float) -> torch.Tensor:
-        """[N, 15] ``JointTrajectory.sample(t)`` of every world, gravity-compensated for its payload."""
+    def arm_targets(self, t: float, compensated: bool = True) -> torch.Tensor:
+        """[N, 15] ``JointTrajectory.sample(t)`` of every world, gravity-compensated for its payload
+        (``UpperBodyIK.gravity_compensated_targets``) unless ``compensated`` is False."""
         N = self.num_worlds
         started = self.seg_t0 <= t                                              # a prefix of the K slots
         idx = started.sum(1) - 1
@@ -597,6 +609,8 @@ class BatchedTaskMachine:
         u = torch.where(idx >= 0, _minimum_jerk((t - t0) / T), torch.zeros_like(t0))
         qa, qb = self.seg_qa[ar, k], self.seg_qb[ar, k]
         q = qa + (qb - qa) * u[:, None]
+        if not compensated:
+            return q
         x = u * (COMP_NODES - 1)
         j = x.floor().long().clamp(0, COMP_NODES - 2)
         w = (x - j)[:, None]

@@ -1,0 +1,163 @@
+"""BatchedTaskMachine (torch, N worlds) against BoxTaskMachine (one world, Python) on a kinematic stand-in of the
+robot: the same observations give the same transitions at the same times, through whole cycles."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from lalo.robot import load_robot
+from lalo.task.batched_machine import PHASES, BatchedTaskMachine
+from lalo.task.manipulation import ArmPlanner
+from lalo.task.perception import BoxDetection
+from lalo.task.phases import BoxTaskMachine, MachineConfig, Phase, TaskGoal, TaskObservation
+from lalo.task.scene import TrialConfig, build_task_model
+
+DT = 0.01
+
+
+@pytest.fixture(scope="module")
+def planner():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)  # tiny tensors on a shared CPU: one thread is much faster
+    yield ArmPlanner()
+    torch.set_num_threads(threads)
+
+
+class Plant:
+    """Unicycle base (a backward command stands; the policy turns at about half the commanded rate), pelvis
+    height following z* at 0.5 m/s, arms tracking exactly; boxes static until held, a released box on its slot."""
+
+    def __init__(self, boxes: list[np.ndarray], q0: np.ndarray):
+        self.x = self.y = self.yaw = 0.0
+        self.h = 0.85
+        self.q = q0.copy()
+        self.boxes = [b.copy() for b in boxes]
+        self.held: int | None = None
+
+    def T_pelvis(self) -> np.ndarray:
+        T = np.eye(4)
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+        T[:3, 3] = [self.x, self.y, self.h]
+        return T
+
+    def apply(self, cmd: np.ndarray, q: np.ndarray) -> None:
+        vx, _, wz, z = cmd
+        vx = max(vx, 0.0)
+        self.x += vx * math.cos(self.yaw) * DT
+        self.y += vx * math.sin(self.yaw) * DT
+        self.yaw += 0.5 * wz * DT
+        self.h += float(np.clip(z - self.h, -0.005, 0.005))
+        self.q = np.asarray(q, dtype=np.float64).copy()
+
+    def nearest(self, p: np.ndarray) -> int:
+        return int(np.argmin([np.linalg.norm(b[:3, 3] - p) for b in self.boxes]))
+
+
+def _layout(trial):
+    model, L = build_task_model(load_robot(), trial)
+    boxes = []
+    for name in L.box_names:
+        T = np.eye(4)
+        b = model.body(name)
+        w, x, y, z = b.quat
+        T[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                     [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                     [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]]
+        T[:3, 3] = b.pos
+        boxes.append(T)
+    return L, boxes
+
+
+def test_batched_machine_matches_the_python_machine_through_two_cycles(planner):
+    trials = [TrialConfig(scenario="pallet", box_mass=5.0),
+              TrialConfig(scenario="pallet", box_mass=4.0, box_offset=(0.04, -0.05), box_yaw_deg=8.0)]
+    layouts = [_layout(t) for t in trials]
+    L = layouts[0][0]
+    goal = TaskGoal(source_center=L.source_center, source_yaw=L.source_yaw, place_targets=L.place_targets,
+                    place_yaw=L.place_yaw, cycles=2, pick_rule="highest", carry="waist")
+    singles = [BoxTaskMachine(TaskGoal(**{**goal.__dict__, "source_center": lay.source_center}), planner,
+                              MachineConfig(nominal_mass=t.box_mass)) for t, (lay, _) in zip(trials, layouts)]
+    batched = BatchedTaskMachine(goal, planner, [t.box_mass for t in trials], MachineConfig(),
+                                 source_centers=torch.tensor(np.stack([lay.source_center for lay, _ in layouts])))
+    plants_s = [Plant(b, planner.ready) for _, b in layouts]
+    plants_b = [Plant(b, planner.ready) for _, b in layouts]
+    N, B = len(trials), len(layouts[0][1])
+    t, k = 0.0, 0
+    comp_checked = 0
+    while t < 90.0 and not (all(m.finished for m in singles) and bool(batched.finished.all())):
+        frame = k % 10 == 0
+        # the Python machines
+        for i, (m, p) in enumerate(zip(singles, plants_s)):
+            if m.finished:
+                continue
+            dets = [BoxDetection(T, 1.0) for T in p.boxes] if (frame and m.needs_box_pose) else None
+            tracked = None if m.tracked is None else p.nearest(m.tracked[:3, 3])
+            contact = (m.phase == Phase.GRASP, m.phase == Phase.GRASP) if tracked is not None else (False, False)
+            act = m.step(TaskObservation(t, np.array([p.x, p.y]), p.yaw, p.h, p.T_pelvis(), p.q, dets, contact,
+                                         p.held is not None))
+            if act.attach and p.held is None and all(contact):
+                p.held = tracked
+            if act.release and p.held is not None:
+                p.boxes[p.held] = m.place_target.copy()
+                p.held = None
+            p.apply(act.command, act.q_upper)
+        # the batched machine
+        need = batched.needs_box_pose
+        det_T = torch.tensor(np.stack([np.stack(p.boxes) for p in plants_b]))
+        has_frame = need & frame
+        det_ok = has_frame[:, None].expand(N, B).clone()
+        tracked = [p.nearest(batched.tracked[i, :3, 3].numpy()) if batched.has_tracked[i] else None
+                   for i, p in enumerate(plants_b)]
+        grasp = batched.phase_is(Phase.GRASP)
+        contact = torch.stack([grasp & torch.tensor([tr is not None for tr in tracked])] * 2, 1)
+        holding = torch.tensor([p.held is not None for p in plants_b])
+        q_now = torch.tensor(np.stack([p.q for p in plants_b]))
+        T_wp = torch.tensor(np.stack([p.T_pelvis() for p in plants_b]))
+        active = ~batched.finished
+        cmd, q_comp = batched.step(t, T_wp[:, :2, 3].clone(), torch.tensor([p.yaw for p in plants_b]),
+                                   torch.tensor([p.h for p in plants_b]), T_wp, q_now, det_T, det_ok, has_frame,
+                                   contact, holding, active)
+        q_plain = batched.arm_targets(t, compensated=False)
+        if k % 250 == 0:  # the tabulated gravity compensation is the IK's, between the waypoints too
+            for i in range(N):
+                want = planner.ik.gravity_compensated_targets(q_plain[i].numpy(), float(batched.payload[i]))
+                assert np.abs(q_comp[i].numpy() - want).max() < 2e-3
+                comp_checked += 1
+        for i, p in enumerate(plants_b):
+            if not bool(active[i]):
+                continue
+            if bool(batched.attach[i]) and p.held is None and bool(contact[i].all()):
+                p.held = tracked[i]
+            if bool(batched.release[i]) and p.held is not None:
+                p.boxes[p.held] = batched.place_target[i].numpy().copy()
+                p.held = None
+            p.apply(cmd[i].numpy(), q_plain[i].numpy())
+        t += DT
+        k += 1
+    assert comp_checked > 10
+    # world 0 runs both cycles; world 1 (box 4-5 cm off, turned 8 deg) fails its place in both machines alike
+    assert singles[0].phase == Phase.DONE, (singles[0].reason, singles[0].history[-3:])
+    for i, m in enumerate(singles):
+        assert PHASES[int(batched.phase[i])] == m.phase, (i, batched.history[i][-3:], m.history[-3:])
+        assert batched.reason[i] == m.reason
+        seq_s = [(a, b) for _, a, b, _ in m.history]
+        seq_b = [(a, b) for _, a, b, _ in batched.history[i]]
+        assert seq_b == seq_s
+        times_s = np.array([x[0] for x in m.history])
+        times_b = np.array([x[0] for x in batched.history[i]])
+        assert np.abs(times_b - times_s).max() < 0.025
+        assert [x[3] for x in batched.history[i]] == [x[3] for x in m.history]
+        assert np.allclose(batched.cycle_times[i], m.cycle_times, atol=0.025)
+        assert abs(plants_b[i].x - plants_s[i].x) < 1e-6 and abs(plants_b[i].yaw - plants_s[i].yaw) < 1e-6
+    phases = [b for _, _, b, _ in batched.history[0]]
+    for p in ("squat", "reach", "grasp", "lift", "swing", "place_squat", "lower", "release", "retract", "done"):
+        assert p in phases
+    assert phases.count("release") == 2 and len(batched.cycle_times[0]) == 2
+
+
+def test_batched_machine_refuses_carry_walk(planner):
+    goal = TaskGoal(np.zeros(3), 0.0, [np.eye(4)], 0.0, cycles=1, carry="walk")
+    with pytest.raises(ValueError, match="carry='waist'"):
+        BatchedTaskMachine(goal, planner, [5.0])
