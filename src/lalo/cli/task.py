@@ -3,7 +3,8 @@
     lalo-task pallet                      # scenario (b): depalletize 2 boxes of 5 kg, video + metrics line
     lalo-task pallet --carry walk         # ... carrying them 3 m (fails with the shipped policy, see docs/task.md)
     lalo-task rack --boxes 2              # scenario (a): rack -> low platform (squat to place)
-    lalo-task trials pallet -n 100        # randomized trials one after the other (CPU), JSON report
+    lalo-task trials pallet -n 100        # randomized trials one after the other (CPU), JSON + Markdown report
+    lalo-task trials pallet -n 100 --batched --device cuda:0   # the same trials at once in MuJoCo Warp worlds
 
 Perception (``--perception``): the box poses reach the phase machine only through a ``BoxPoseEstimator``.
 ``depth`` (default): the head depth camera is rendered (EGL/OSMesa) while the machine looks for the box and
@@ -93,21 +94,72 @@ def _episode(args: argparse.Namespace) -> int:
 
 
 def _trials(args: argparse.Namespace) -> int:
-    from lalo.policies import resolve_policy_arg
-    from lalo.task.trials import run_trials, sample_trials, write_report
+    import time
 
+    from lalo.policies import resolve_policy_arg
+    from lalo.task.trials import run_trials, sample_trials, write_markdown, write_report
+
+    if args.n < 1:
+        raise SystemExit(f"lalo-task: -n must be >= 1, got {args.n}")
     trials = sample_trials(args.scenario, args.n, seed=args.seed, mass=(args.mass_min, args.mass_max),
                            num_boxes=args.boxes, carry=args.carry)
     policy = resolve_policy_arg(args.policy)
+    t0 = time.time()
+    if args.batched:
+        results, how = _batched_trials(args, policy, trials)
+    else:
+        if args.device != "cpu":
+            raise SystemExit("lalo-task: --device applies to --batched only (the MuJoCo C runner is CPU)")
 
-    def progress(i, r):
-        print(f"[{i + 1}/{len(trials)}] mass {r.trial.box_mass:.1f} kg: {r.metrics_line()}", flush=True)
+        def progress(i, r):
+            print(f"[{i + 1}/{len(trials)}] mass {r.trial.box_mass:.1f} kg: {r.metrics_line()}", flush=True)
 
-    results = run_trials(policy, trials, lambda tr: make_estimator(tr, args.perception, args.latency, args.dropout),
-                         max_time=args.max_time, progress=progress, **_episode_kwargs(args))
-    summary = write_report(results, Path(args.out) / f"trials_{args.scenario}.json")
+        results = run_trials(policy, trials, lambda tr: make_estimator(tr, args.perception, args.latency,
+                                                                       args.dropout),
+                             max_time=args.max_time, progress=progress, **_episode_kwargs(args))
+        how = f"MuJoCo C, one trial after the other, perception {args.perception}"
+    wall = time.time() - t0
+    out = Path(args.out)
+    summary = write_report(results, out / f"trials_{args.scenario}.json")
+    notes = [f"`lalo-task {' '.join(args.argv)}`: {len(trials)} trials of scenario {args.scenario} "
+             f"(seed {args.seed}, box mass U[{args.mass_min:g}, {args.mass_max:g}] kg, {args.boxes} box(es), carry "
+             f"{args.carry}, {args.max_time:g} s per episode at most), policy {policy.name}.",
+             f"{how}; wall time {wall:.0f} s ({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC)."]
+    write_markdown(summary, out / f"trials_{args.scenario}.md", notes=notes)
     print(json.dumps(summary, indent=1))
+    print(f"report: {out / f'trials_{args.scenario}.json'} and .md (wall time {wall:.0f} s)")
     return 0
+
+
+def _batched_trials(args: argparse.Namespace, policy, trials):
+    """The trials in batches of ``--batch-size`` MuJoCo Warp worlds (:class:`lalo.task.batched.BatchedTrials`)."""
+    from lalo.task.batched import BatchedTrials
+
+    if args.perception == "depth":
+        raise SystemExit("lalo-task: --batched runs the ground-truth estimator (--perception truth, the trial's "
+                         "noise); the depth camera is rendered in the MuJoCo C runner only")
+    if args.carry != "waist":
+        raise SystemExit("lalo-task: --batched runs carry 'waist' only")
+    hz = PERCEPTION_HZ["truth"] if args.perception_hz is None else args.perception_hz
+    if not hz > 0:
+        raise SystemExit(f"lalo-task: --perception-hz must be > 0, got {hz}")
+    size = args.batch_size or len(trials)
+    if size < 1:
+        raise SystemExit(f"lalo-task: --batch-size must be >= 1, got {size}")
+    results = []
+    for start in range(0, len(trials), size):
+        part = trials[start:start + size]
+        runner = BatchedTrials(policy, part, device=args.device, perception_period=1.0 / hz,
+                               perception_latency=args.latency, dropout=args.dropout)
+        print(f"batch {start // size + 1}: trials {start + 1}-{start + len(part)} in {len(part)} MuJoCo Warp worlds "
+              f"on {args.device}", flush=True)
+        res = runner.run(max_time=args.max_time, progress=lambda t, n: print(f"  t = {t:6.1f} s, {n} ended",
+                                                                             flush=True) if int(t) % 10 == 0 else None)
+        for i, r in enumerate(res):
+            print(f"[{start + i + 1}/{len(trials)}] mass {r.trial.box_mass:.1f} kg: {r.metrics_line()}", flush=True)
+        results += res
+    return results, (f"MuJoCo Warp on {args.device}, batches of {size} worlds, ground-truth perception "
+                     f"(the trial's noise, latency {args.latency:g} s, dropout {args.dropout:g}, {hz:g} Hz)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -134,10 +186,14 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--boxes", type=int, default=2)
     t.add_argument("--mass-min", type=float, default=2.0)
     t.add_argument("--mass-max", type=float, default=10.0)
+    t.add_argument("--batched", action="store_true",
+                   help="run the trials at once in MuJoCo Warp worlds (ground-truth perception, carry waist)")
+    t.add_argument("--device", default="cpu", help="--batched: Warp/torch device, e.g. cuda:0 (default cpu)")
+    t.add_argument("--batch-size", type=int, default=None, help="--batched: worlds per batch (default: all trials)")
     for q in [*sub.choices.values()]:
-        q.add_argument("--perception", choices=("depth", "truth"), default="depth",
-                       help="depth: the rendered head depth camera and DepthBoxEstimator (default); truth: the true "
-                            "poses with noise (GroundTruthBoxEstimator)")
+        q.add_argument("--perception", choices=("depth", "truth"), default=None,
+                       help="depth: the rendered head depth camera and DepthBoxEstimator (default; --batched: truth); "
+                            "truth: the true poses with noise (GroundTruthBoxEstimator)")
         q.add_argument("--perception-hz", type=float, default=None,
                        help="camera frames per second while looking for the box (default 4 depth, 10 truth)")
         q.add_argument("--latency", type=float, default=0.0, help="--perception truth: estimate latency, s")
@@ -150,6 +206,9 @@ def main(argv: list[str] | None = None) -> int:
                        help="waist: place behind the pick pose by turning the waist (default); walk: carry the box to "
                             "a station 3 m away (fails with the shipped policy: it does not stop with a box)")
     args = p.parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)
+    if args.perception is None:
+        args.perception = "truth" if getattr(args, "batched", False) else "depth"
     return args.func(args)
 
 

@@ -8,7 +8,8 @@ the MuJoCo C runner's. It is the deployment loop of :class:`lalo.task.episode.Ta
   source, so every world's furniture can be lowered onto its own height); per world, from that trial's own
   compiled scene: the box poses (initial ``qpos``), box mass and inertia (``body_mass``, ``body_inertia``,
   then ``set_const``), box friction (``geom_friction``), and the rack shelf or pallet stack height (the
-  furniture body's ``body_pos``; it collides only with boxes and paddles). Physics is stepped as the C loop
+  furniture's static geoms lowered in ``geom_xpos``, which MuJoCo Warp computes once for static geoms; the
+  furniture collides only with boxes and paddles). Physics is stepped as the C loop
   does it: ``step2`` with this physics step's PD targets, then ``step1``, and the sensors sampled there, so the
   action and observation latencies are resolved at physics-step resolution by the same
   :class:`lalo.eval.sim2sim.TargetDelay` / :class:`~lalo.eval.sim2sim.SampleDelay`.
@@ -58,8 +59,8 @@ from lalo.task.scene import TrialConfig, build_task_model
 
 __all__ = ["BatchedTrials"]
 
-# model fields written per world (lalo.sim's defaults + the furniture height and the weld relpose)
-BATCHED_FIELDS = ("body_pos", "eq_data")
+# model fields written per world (lalo.sim's defaults + the weld relpose)
+BATCHED_FIELDS = ("eq_data",)
 
 
 def _quat_conj(q: torch.Tensor) -> torch.Tensor:
@@ -206,15 +207,20 @@ class BatchedTrials:
         self.box_bodies = [model.body(b).id for b in L.box_names]
         box_geoms = [model.geom(b).id for b in L.box_names]
         fb = model.body(furniture).id
-        fields = {f: sim.model_field(f) for f in ("body_mass", "body_inertia", "geom_friction", "body_pos")}
+        fields = {f: sim.model_field(f) for f in ("body_mass", "body_inertia", "geom_friction")}
         for w, (m_i, _) in enumerate(scenes):
             for b in self.box_bodies:
                 fields["body_mass"][w, b] = float(m_i.body_mass[b])
                 fields["body_inertia"][w, b] = torch.as_tensor(m_i.body_inertia[b], dtype=torch.float32)
             for g in box_geoms:
                 fields["geom_friction"][w, g] = torch.as_tensor(m_i.geom_friction[g], dtype=torch.float32)
-            fields["body_pos"][w, fb, 2] = float(m_i.body_pos[fb, 2] + heights[w] - heights[ref])
         sim.set_const()
+        # the furniture is static: MuJoCo Warp places static geoms once (make_data), so lower them per world there
+        import warp as wp
+
+        self._furniture_geoms = torch.as_tensor(np.flatnonzero(model.geom_bodyid == fb), device=dev)
+        dz = torch.as_tensor(heights - heights[ref], dtype=torch.float32, device=dev)
+        self._furniture_z = wp.to_torch(sim.d.geom_xpos)[:, self._furniture_geoms, 2] + dz[:, None]
         # first states: each trial's own scene (boxes) with the robot standing (the C episode's initial_data)
         self.foot_sites = [model.site(s).id for s in self.robot.foot_sites]
         qpos, ctrl = [], []
@@ -337,6 +343,7 @@ class BatchedTrials:
         rot_std = torch.tensor([t.perception_yaw_std_deg for t in trials], device=dev)
         # reset the worlds to their first states
         with wp.ScopedDevice(sim.wp_device):
+            wp.to_torch(sim.d.geom_xpos)[:, self._furniture_geoms, 2] = self._furniture_z
             sim.qpos.copy_(self._qpos0)
             sim.qvel.zero_()
             sim.qacc_warmstart.zero_()

@@ -1,8 +1,8 @@
 """Many randomized trials of a scenario on the CPU (MuJoCo C, one episode after the other) and their report.
 
-The batched MuJoCo Warp runner is a later step; it takes the same :class:`lalo.task.scene.TrialConfig`
-list and returns the same :class:`lalo.task.episode.EpisodeResult` per trial, so :func:`summarize`
-serves both.
+The batched MuJoCo Warp runner (:class:`lalo.task.batched.BatchedTrials`) takes the same
+:class:`lalo.task.scene.TrialConfig` list and returns the same :class:`lalo.task.episode.EpisodeResult` per
+trial, so :func:`summarize` and :func:`write_report` serve both.
 """
 from __future__ import annotations
 
@@ -19,7 +19,9 @@ from lalo.task.episode import EpisodeResult, TaskEpisode
 from lalo.task.perception import BoxPoseEstimator
 from lalo.task.scene import TrialConfig
 
-__all__ = ["run_trials", "sample_trials", "summarize"]
+__all__ = ["run_trials", "sample_trials", "summarize", "write_markdown", "write_report"]
+
+MASS_BINS = ((2.0, 4.0), (4.0, 6.0), (6.0, 8.0), (8.0, 10.0))   # kg, success rate by box mass
 
 
 def sample_trials(scenario: str, n: int, seed: int = 0, mass: tuple[float, float] = (2.0, 10.0),
@@ -75,8 +77,48 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
             "estimate_rot_error_deg": _mean([e for r in rs for e in r.estimate_rot_error_deg]),
             "height_error_m": {k: float(np.mean(v)) for k, v in heights.items()},
             "failures": dict(sorted(reasons.items(), key=lambda kv: -kv[1])),
+            "success_by_mass": _by_mass(rs),
         }
     return out
+
+
+def _by_mass(rs: Sequence[EpisodeResult]) -> dict[str, dict[str, float]]:
+    """Success rate per box-mass bin (``MASS_BINS``; a bin's upper edge belongs to it), bins with trials only."""
+    out = {}
+    for lo, hi in MASS_BINS:
+        b = [r for r in rs if lo <= r.trial.box_mass <= hi and not (hi < 10.0 and r.trial.box_mass == hi)]
+        if b:
+            out[f"{lo:g}-{hi:g} kg"] = {"trials": len(b), "success_rate": float(np.mean([r.success for r in b]))}
+    return out
+
+
+def write_markdown(summary: dict[str, Any], path: str | os.PathLike, title: str = "Box-handling trials",
+                   notes: Sequence[str] = ()) -> None:
+    """The summary as a Markdown report (one table of metrics, the success by mass and the failures per scenario)."""
+    def cm(v):
+        return "-" if v is None else f"{100 * v:.1f}"
+
+    lines = [f"# {title}", ""] + [f"{n}  " for n in notes] + ([""] if notes else [])
+    lines += ["| scenario | trials | success | cycles done | cycle time (s) | drops | falls | placement error (cm) | "
+              "pose error at pick (cm / deg) | estimate error (cm / deg) | height error walk / pick / place (cm) |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for sc, s in summary.items():
+        h = s["height_error_m"]
+        ct = "-" if s["cycle_time_s"] is None else f"{s['cycle_time_s']:.1f}"
+        pyaw = "-" if s["pose_yaw_error_deg"] is None else f"{s['pose_yaw_error_deg']:.1f}"
+        erot = "-" if s["estimate_rot_error_deg"] is None else f"{s['estimate_rot_error_deg']:.1f}"
+        lines.append(f"| {sc} | {s['trials']} | {100 * s['success_rate']:.0f} % | {s['cycles_done']:.2f} | {ct} | "
+                     f"{s['drops']} | {s['falls']} | {cm(s['placement_error_m'])} | {cm(s['pose_error_m'])} / {pyaw} | "
+                     f"{cm(s['estimate_error_m'])} / {erot} | "
+                     + " / ".join(cm(h.get(g)) for g in ("walk", "pick", "place")) + " |")
+    for sc, s in summary.items():
+        lines += ["", f"## {sc}: success by box mass", "", "| mass | trials | success |", "|---|---|---|"]
+        lines += [f"| {k} | {v['trials']} | {100 * v['success_rate']:.0f} % |" for k, v in s["success_by_mass"].items()]
+        lines += ["", f"## {sc}: failures", "", "| reason | trials |", "|---|---|"]
+        lines += [f"| {k} | {v} |" for k, v in s["failures"].items()] or ["| (none) | 0 |"]
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
 def write_report(results: Sequence[EpisodeResult], path: str | os.PathLike) -> dict[str, Any]:
