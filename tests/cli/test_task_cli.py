@@ -69,3 +69,23 @@ def test_bad_perception_options_are_refused(tmp_path, capsys):
         main(["pallet", "--perception-hz", "0", "--no-video", "--out", str(tmp_path)])
     with pytest.raises(ValueError, match="--perception must be"):
         make_estimator(TrialConfig(), "lidar")
+
+
+def test_lalo_task_trials_batched_writes_json_and_markdown(tmp_path, capsys):
+    assert main(["trials", "pallet", "-n", "2", "--batched", "--max-time", "0.2", "--boxes", "1",
+                 "--out", str(tmp_path)]) == 0
+    rep = json.loads((tmp_path / "trials_pallet.json").read_text())
+    assert rep["summary"]["pallet"]["trials"] == 2 and len(rep["trials"]) == 2
+    assert all(t["frames"] == 2 and t["duration"] == pytest.approx(0.2) for t in rep["trials"])
+    md = (tmp_path / "trials_pallet.md").read_text()
+    assert "| pallet | 2 | 0 % |" in md and "MuJoCo Warp on cpu" in md and "success by box mass" in md
+    assert "[2/2] mass" in capsys.readouterr().out
+
+
+def test_batched_trials_refuse_the_depth_camera_and_walk_carry(tmp_path):
+    with pytest.raises(SystemExit, match="depth camera is rendered in the MuJoCo C runner only"):
+        main(["trials", "pallet", "-n", "1", "--batched", "--perception", "depth", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="carry 'waist' only"):
+        main(["trials", "pallet", "-n", "1", "--batched", "--carry", "walk", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="--device applies to --batched only"):
+        main(["trials", "pallet", "-n", "1", "--device", "cuda:0", "--out", str(tmp_path)])

@@ -36,3 +36,23 @@ def test_summary_counts_success_failures_and_means(tmp_path):
     assert s["estimate_error_m"] == pytest.approx(0.005) and s["estimate_rot_error_deg"] == pytest.approx(0.5)
     out = write_report(rs, tmp_path / "r.json")
     assert (tmp_path / "r.json").is_file() and out == summarize(rs)
+
+
+def test_success_by_mass_and_markdown_report(tmp_path):
+    import dataclasses
+
+    from lalo.task.trials import write_markdown
+
+    def with_mass(r, m):
+        return dataclasses.replace(r, trial=dataclasses.replace(r.trial, box_mass=m))
+
+    rs = [with_mass(_result(True), 2.5), with_mass(_result(False, reason="pick refused: wrist"), 9.0),
+          with_mass(_result(True), 10.0), with_mass(_result(True), 4.0)]
+    s = summarize(rs)["pallet"]
+    assert s["success_by_mass"] == {"2-4 kg": {"trials": 1, "success_rate": 1.0},       # [2, 4): 4 kg is in 4-6
+                                    "4-6 kg": {"trials": 1, "success_rate": 1.0},
+                                    "8-10 kg": {"trials": 2, "success_rate": 0.5}}      # [8, 10]
+    write_markdown(summarize(rs), tmp_path / "r.md", notes=["4 trials"])
+    md = (tmp_path / "r.md").read_text()
+    assert "| pallet | 4 | 75 % | 1.00 | 30.0 | 0 | 0 | 5.0 | 1.0 / 1.0 | 0.5 / 0.5 | 0.2 / 0.4 / - |" in md
+    assert "| 8-10 kg | 2 | 50 % |" in md and "| pick refused | 1 |" in md and md.startswith("# Box-handling trials")

@@ -83,10 +83,11 @@ def summarize(results: Sequence[EpisodeResult]) -> dict[str, Any]:
 
 
 def _by_mass(rs: Sequence[EpisodeResult]) -> dict[str, dict[str, float]]:
-    """Success rate per box-mass bin (``MASS_BINS``; a bin's upper edge belongs to it), bins with trials only."""
+    """Success rate per box-mass bin (``MASS_BINS``: [lo, hi), the last one [lo, hi]), bins with trials only."""
     out = {}
+    last = MASS_BINS[-1]
     for lo, hi in MASS_BINS:
-        b = [r for r in rs if lo <= r.trial.box_mass <= hi and not (hi < 10.0 and r.trial.box_mass == hi)]
+        b = [r for r in rs if lo <= r.trial.box_mass < hi or ((lo, hi) == last and r.trial.box_mass == hi)]
         if b:
             out[f"{lo:g}-{hi:g} kg"] = {"trials": len(b), "success_rate": float(np.mean([r.success for r in b]))}
     return out
