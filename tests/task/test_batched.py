@@ -43,6 +43,7 @@ def test_batched_world_follows_the_mujoco_c_loop(runs):
     assert np.abs(q_w[ep.qadr] - q_c[ep.qadr]).max() < 0.02                      # joints
     assert r.frames == c.frames and r.duration == pytest.approx(c.duration)
     assert r.height_error["walk"] == pytest.approx(c.height_error["walk"], abs=1e-3)
+    assert len(r.estimate_error) == len(c.estimate_error) > 0
     assert np.mean(r.estimate_error) < 1e-5 and np.mean(c.estimate_error) < 1e-5
 
 

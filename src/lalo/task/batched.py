@@ -27,7 +27,13 @@ the MuJoCo C runner's. It is the deployment loop of :class:`lalo.task.episode.Ta
 
 Differences to the C runner: the estimator takes a frame of every world at each perception tick (the C one
 only while its machine looks for a box), so a latency counts in perception periods; the noise is drawn by
-torch, not numpy; Warp integrates in float32.
+torch, not numpy; Warp integrates in float32; ``pose_error`` has one entry per grasp (the C loop appends the
+same error twice, on the step that welds and on the next).
+
+Per control step there is no Python loop over worlds. Python runs per world only at events: the arm planning
+of the machine, a grasp closing or opening (its pose error, the placed box), a transition's log line. The
+host is synced a few times per control step (the sensor samples and PD targets of the numpy observation
+code, and ``any()`` before the event handlers); physics is stepped eagerly (no CUDA graph).
 
 Example::
 
@@ -382,6 +388,8 @@ class BatchedTrials:
         final_box = torch.zeros(N, B, 7, **f64)
         seeking = torch.ones(N, dtype=torch.bool, device=dev)
         worlds = [_World() for _ in range(N)]
+        est_buf = torch.zeros(N, T // every + 2, 2, **f64)    # every estimate taken: (translation m, rotation deg)
+        est_n = torch.zeros(N, dtype=torch.long, device=dev)
         size = np.asarray(trials[0].box_size, dtype=np.float64)
         ar = torch.arange(N, device=dev)
         act_t = torch.as_tensor(self.act_ids, device=dev)
@@ -427,7 +435,7 @@ class BatchedTrials:
                                           held >= 0, active)
                 # metrics of the estimates the machine took from this frame (against the nearest true box)
                 took = mach.took_estimate & active
-                if k % every == 0 and bool(took.any()):
+                if k % every == 0:
                     tr = mach.tracked
                     d_all = torch.linalg.norm(tr[:, None, :3, 3] - box_p, dim=-1)
                     nb = torch.argmin(d_all, dim=1)
@@ -435,9 +443,9 @@ class BatchedTrials:
                     # which detection was taken: the one equal to the tracked pose
                     which = torch.argmin(torch.linalg.norm(det_T[..., :3, 3] - tr[:, None, :3, 3], dim=-1), dim=1)
                     er = _rotation_error_deg(tr[:, :3, :3], _quat_matrix(box_q[ar, nb]), g_idx[ar, which], size)
-                    for i in took.nonzero().flatten().cpu().tolist():
-                        worlds[i].est_err.append(float(et[i]))
-                        worlds[i].est_rot_err.append(float(er[i]))
+                    slot = est_n.clamp(max=est_buf.shape[1] - 1)          # the world's next entry
+                    est_buf[ar, slot] = torch.where(took[:, None], torch.stack([et, er], -1), est_buf[ar, slot])
+                    est_n += took.long()
                 # grasp: close on the tracked box when both paddles touch it
                 attach = mach.attach & active & (tracked_box >= 0) & (held < 0) & contact.all(1)
                 if bool(attach.any()):
@@ -536,6 +544,9 @@ class BatchedTrials:
         snap = torch.cat([sim.xpos[:, self.box_bodies], sim.xquat[:, self.box_bodies]], -1).double()
         final_box = torch.where(open_[:, None, None], snap, final_box)
         end_time = torch.where(open_, (k_last + 1) * spec.policy_dt, end_time)
+        est_np = est_buf.cpu().numpy()
+        for i, n in enumerate(est_n.cpu().tolist()):
+            worlds[i].est_err, worlds[i].est_rot_err = est_np[i, :n, 0].tolist(), est_np[i, :n, 1].tolist()
         return self._results(mach, worlds, final_box.cpu().numpy(), end_time.cpu().numpy(), fell.cpu().numpy(),
                              drops.cpu().numpy(), frames.cpu().numpy(), (h_sum / h_cnt.clamp(min=1)).cpu().numpy(),
                              h_cnt.cpu().numpy(), groups, max_time)
