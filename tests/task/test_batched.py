@@ -103,3 +103,15 @@ def test_bad_batches_are_refused():
         BatchedTrials(lalo.default_policy(), [TrialConfig(scenario="pallet"), TrialConfig(scenario="rack")])
     with pytest.raises(ValueError, match="carry='waist'"):
         BatchedTrials(lalo.default_policy(), [TrialConfig(carry="walk")])
+
+
+def test_rack_worlds_get_their_shelf_heights():
+    trials = [TrialConfig(scenario="rack", rack_height=0.72, seed=1), TrialConfig(scenario="rack", rack_height=0.88,
+                                                                                   seed=2, box_offset=(0.0, 0.04))]
+    bt = BatchedTrials(lalo.default_policy(), trials)
+    res = bt.run(max_time=0.3)
+    pos = bt.sim.xpos[:, bt.box_bodies].double().numpy()
+    for w, t in enumerate(trials):
+        assert pos[w, :, 2] == pytest.approx(t.rack_height + 0.15, abs=5e-3), w   # every box on its own shelf
+        assert pos[w, :, 1].mean() == pytest.approx(t.box_offset[1], abs=5e-3)
+    assert all(r.transitions and r.transitions[0][1] == "seek" for r in res)
