@@ -40,9 +40,10 @@ def main() -> None:
     if len(c.transitions) != len(w.transitions):
         print(f"  transition counts differ: C {len(c.transitions)}, Warp {len(w.transitions)}")
     qw = bt.sim.qpos[0].double().cpu().numpy()
+    boxes = bt.sim.xpos[0, bt.box_bodies].double().cpu().numpy()
     print(f"pelvis difference {1000 * np.abs(qw[:3] - ep._data.qpos[:3]).max():.2f} mm, joints "
           f"{np.abs(qw[ep.qadr] - ep._data.qpos[ep.qadr]).max():.4f} rad, boxes "
-          f"{1000 * np.abs(bt.sim.xpos[0, bt.box_bodies].double().cpu().numpy() - ep._data.xpos[ep.box_ids]).max():.2f} mm")
+          f"{1000 * np.abs(boxes - ep._data.xpos[ep.box_ids]).max():.2f} mm")
 
 
 if __name__ == "__main__":

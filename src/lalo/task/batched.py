@@ -51,7 +51,6 @@ import time as _time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import torch
 

@@ -269,12 +269,14 @@ class BatchedGroundTruthBoxEstimator:
         out_quat = self._quat[r].clone()
         dev = pos.device
         if translation_std is not None:
-            out_pos += torch.randn(B, N, 3, generator=self._gen, device=dev) * translation_std.to(out_pos)[:, None, None]
+            std = translation_std.to(out_pos)[:, None, None]
+            out_pos += torch.randn(B, N, 3, generator=self._gen, device=dev) * std
         elif self.cfg.translation_std > 0:
             out_pos += torch.randn(B, N, 3, generator=self._gen, device=dev) * self.cfg.translation_std
         if rotation_std_deg is not None:
             std = torch.deg2rad(rotation_std_deg.to(out_quat))[:, None, None]
-            out_quat = _quat_mul(out_quat, _quat_from_rotvec(torch.randn(B, N, 3, generator=self._gen, device=dev) * std))
+            rv = torch.randn(B, N, 3, generator=self._gen, device=dev) * std
+            out_quat = _quat_mul(out_quat, _quat_from_rotvec(rv))
         elif self.cfg.rotation_std_deg > 0:
             rv = torch.randn(B, N, 3, generator=self._gen, device=dev) * math.radians(self.cfg.rotation_std_deg)
             out_quat = _quat_mul(out_quat, _quat_from_rotvec(rv))
