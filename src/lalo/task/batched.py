@@ -329,6 +329,7 @@ class BatchedTrials:
         import mujoco_warp as mjw
 
         from lalo.eval.sim2sim import ObservationBuilder, SampleDelay, TargetDelay
+        from lalo.sim import FATAL_OVERFLOW
 
         spec, sim, N, L = self.spec, self.sim, self.num_worlds, self.layout
         dev = sim.device
@@ -508,6 +509,11 @@ class BatchedTrials:
                 if bool(f.any()):
                     mach.fail(t, f, "robot fell")
                 fell |= f
+                bad = ((sim.overflow & FATAL_OVERFLOW) != 0) & active & ~f   # dropped contacts: physics is wrong
+                if bool(bad.any()):
+                    mach.fail(t, bad, f"physics overflow: Warp dropped contacts or constraint rows (nconmax "
+                                      f"{sim.cfg.nconmax}, njmax {sim.cfg.njmax} per world are too small)")
+                f = f | bad
                 if bool((held >= 0).any()):
                     cts = self._contacts()
                     hb = held.clamp(min=0)
