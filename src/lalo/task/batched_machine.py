@@ -10,10 +10,10 @@ the squat, the lift and carry segments on a closed grasp, a place planned before
 squat, the retract after the release: about five per cycle, i.e. one every ~6 s of a world's time). These
 solve the pinocchio IK of :class:`lalo.task.manipulation.ArmPlanner` exactly as the C path does (a damped
 least-squares iteration per paddle pitch, no batched form) and append the waypoints to that world's
-:class:`lalo.task.manipulation.JointTrajectory`; the segments are mirrored into tensors and sampled in torch at
-the policy rate. The gravity compensation of the arm targets (``UpperBodyIK.gravity_compensated_targets``) is
-tabulated along each new segment at those events and interpolated in torch (exact at the waypoints, within
-~1e-4 rad between them).
+:class:`lalo.task.manipulation.JointTrajectory`; the segments are mirrored into tensors
+(:mod:`lalo.task.batched_arms`) and sampled in torch at the policy rate. The gravity compensation of the arm
+targets (``UpperBodyIK.gravity_compensated_targets``) is tabulated along each new segment at those events and
+interpolated in torch (exact at the waypoints, within ~1e-4 rad between them).
 
 Transitions are logged like the C machine's (time, from, to, why @ pose); the texts of the reasons that
 summaries count (``pick refused``, ``no grasp``, ``timeout``, ...) are the same.
@@ -27,7 +27,8 @@ import numpy as np
 import torch
 
 from lalo.task.ik import UnreachableError
-from lalo.task.manipulation import ArmPlanner, JointTrajectory, PickPlan, PlacePlan, box_axes
+from lalo.task.batched_arms import BatchedArmTrajectories
+from lalo.task.manipulation import ArmPlanner, PickPlan, PlacePlan, box_axes
 from lalo.task.phases import NAV_PHASES, MachineConfig, Phase, TaskGoal
 
 __all__ = ["BatchedTaskMachine", "PHASES"]
@@ -37,17 +38,10 @@ P = {ph: i for i, ph in enumerate(PHASES)}
 _NAV = torch.tensor([P[p] for p in NAV_PHASES])
 _DROP_CHECK = torch.tensor([P[p] for p in (Phase.LIFT, Phase.SWING) + NAV_PHASES + (Phase.PLACE_SQUAT, Phase.LOWER)])
 _NEEDS_POSE = torch.tensor([P[p] for p in (Phase.SEEK, Phase.SQUAT) + NAV_PHASES])
-SEGMENTS = 4        # arm segments mirrored per world (an event appends at most 3; older ones have ended)
-COMP_NODES = 9      # gravity-compensation table nodes along a segment
 
 
 def _wrap(a: torch.Tensor) -> torch.Tensor:
     return torch.remainder(a + math.pi, 2.0 * math.pi) - math.pi
-
-
-def _minimum_jerk(s: torch.Tensor) -> torch.Tensor:
-    s = s.clamp(0.0, 1.0)
-    return s ** 3 * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
 class BatchedTaskMachine:
@@ -112,20 +106,7 @@ class BatchedTaskMachine:
         self.placed: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(N)]
         self.picks: list[PickPlan | None] = [None] * N
         self.place_plans: list[PlacePlan | None] = [None] * N
-        vmax = planner.robot.velocity_limit[planner.ik.upper_ids].copy()
-        vmax[0] = self.cfg.waist_speed / self.cfg.arm_speed_fraction  # the waist swings the box: slow
-        self.arms = [JointTrajectory(planner.ready, vmax, speed_fraction=self.cfg.arm_speed_fraction) for _ in range(N)]
-        K, nq = SEGMENTS, len(planner.ready)
-        ready = torch.as_tensor(planner.ready, **f64)
-        self.seg_t0 = torch.full((N, K), math.inf, **f64)
-        self.seg_T = torch.ones(N, K, **f64)
-        self.seg_qa = ready.repeat(N, K, 1)
-        self.seg_qb = ready.repeat(N, K, 1)
-        comp0 = self._comp_table(planner.ready, planner.ready)                          # [2, nodes, nq] (payload 0)
-        self.seg_comp = torch.as_tensor(comp0[0], **f64).repeat(N, K, 1, 1)             # payload 0
-        self.seg_comp_m = torch.stack([torch.as_tensor(self._comp_table(planner.ready, planner.ready, m)[1], **f64)
-                                       for m in self.mass_np]).unsqueeze(1).repeat(1, K, 1, 1)  # payload = mass
-        self.t_end = z(N)
+        self.arms = BatchedArmTrajectories(planner, self.mass_np, self.cfg, dev)
         self._pending: list[tuple[torch.Tensor, torch.Tensor, int, str, torch.Tensor | None]] = []
 
     # -- views -----------------------------------------------------------------------------------
@@ -406,7 +387,7 @@ class BatchedTaskMachine:
         m = ph == P[Phase.SQUAT]
         self._track(t, m, det_T, det_ok)
         plan = self._settled(t, m, (base_height - self.z_target).abs() < c.height_tolerance) & has_frame
-        done = self.t_end <= t
+        done = self.arms.t_end <= t
         # REACH
         self._go(t, (ph == P[Phase.REACH]) & done, Phase.GRASP, "paddles pressed on the box faces")
         # GRASP
@@ -489,19 +470,19 @@ class BatchedTaskMachine:
                 self.arms[i].go_to(t, pick.approach)
             self.arms[i].go_to(t, pick.pregrasp)
             self.arms[i].go_to(t, pick.grasp)
-            self._mirror(i)
+            self.arms.mirror(i)
             self._go_one(t, i, Phase.REACH, f"pick planned at paddle pitch {pick.pitch_deg:.0f} deg")
         for i in held.nonzero().flatten().cpu().tolist():
             self.arms[i].go_to(t, self.picks[i].lift)
             self.arms[i].go_to(t, self.picks[i].carry)
-            self._mirror(i)
+            self.arms.mirror(i)
             self._go_one(t, i, Phase.LIFT, "both paddles in contact: box held")
         for i in swing.nonzero().flatten().cpu().tolist():
             plan_ = self._plan_place(t, i, Twp[i], qn[i], h[i], predict_squat=True)
             if plan_ is None:
                 continue
             self.arms[i].go_to(t, plan_.preplace)
-            self._mirror(i)
+            self.arms.mirror(i)
             self._go_one(t, i, Phase.SWING, f"turn the box over the place target with the waist "
                                             f"({plan_.preplace[0]:+.2f} rad)")
         for i in place.nonzero().flatten().cpu().tolist():
@@ -511,7 +492,7 @@ class BatchedTaskMachine:
             self.place_plans[i] = plan_
             self.arms[i].go_to(t, plan_.preplace)
             self.arms[i].go_to(t, plan_.place)
-            self._mirror(i)
+            self.arms.mirror(i)
             self._go_one(t, i, Phase.LOWER, "place planned")
         for i in released.nonzero().flatten().cpu().tolist():
             s = int(self.slot[i])
@@ -522,7 +503,7 @@ class BatchedTaskMachine:
             self.arms[i].go_to(t, pp.release)
             self.arms[i].go_to(t, pp.clear)
             self.arms[i].go_to(t, self.planner.ready)
-            self._mirror(i)
+            self.arms.mirror(i)
             self.picks[i] = None
             self.has_pick[i] = False
             self._go_one(t, i, Phase.RETRACT, "released")
@@ -562,61 +543,10 @@ class BatchedTaskMachine:
     def _fail_one(self, t: float, i: int, why: str) -> None:
         self._go_one(t, i, Phase.FAILED, why)
 
-    # -- the arm trajectories in tensors -------------------------------------------------------------
-    def _comp_table(self, qa: np.ndarray, qb: np.ndarray, mass: float = 0.0) -> np.ndarray:
-        """Gravity-compensation offsets ``tau_static / kp`` [2, nodes, 15] along qa -> qb (payload 0, ``mass``)."""
-        ik = self.planner.ik
-        u = np.linspace(0.0, 1.0, COMP_NODES)
-        out = np.zeros((2, COMP_NODES, len(qa)))
-        for j, s in enumerate(u):
-            q = qa + (qb - qa) * s
-            out[0, j] = ik.gravity_compensated_targets(q, 0.0) - q
-            out[1, j] = ik.gravity_compensated_targets(q, mass) - q if mass > 0 else out[0, j]
-        return out
-
-    def _mirror(self, i: int) -> None:
-        """Copy world ``i``'s last :data:`SEGMENTS` trajectory segments (and their compensation tables) to tensors."""
-        segs = self.arms[i].segments[-SEGMENTS:]
-        K = SEGMENTS
-        t0 = np.full(K, math.inf)
-        T = np.ones(K)
-        qa = np.repeat(self.arms[i].q_end[None], K, 0)
-        qb = qa.copy()
-        comp = np.zeros((2, K, COMP_NODES, qa.shape[1]))
-        for k, (s0, d, a, b) in enumerate(segs):
-            t0[k], T[k], qa[k], qb[k] = s0, d, a, b
-            comp[:, k] = self._comp_table(a, b, float(self.mass_np[i]))
-        for k in range(len(segs), K):
-            comp[:, k] = comp[:, len(segs) - 1]
-        f64 = dict(dtype=torch.float64, device=self.device)
-        self.seg_t0[i] = torch.as_tensor(t0, **f64)
-        self.seg_T[i] = torch.as_tensor(T, **f64)
-        self.seg_qa[i] = torch.as_tensor(qa, **f64)
-        self.seg_qb[i] = torch.as_tensor(qb, **f64)
-        self.seg_comp[i] = torch.as_tensor(comp[0], **f64)
-        self.seg_comp_m[i] = torch.as_tensor(comp[1], **f64)
-        self.t_end[i] = self.arms[i].t_end
 
     def arm_targets(self, t: float, compensated: bool = True) -> torch.Tensor:
-        """[N, 15] ``JointTrajectory.sample(t)`` of every world, gravity-compensated for its payload
-        (``UpperBodyIK.gravity_compensated_targets``) unless ``compensated`` is False."""
-        N = self.num_worlds
-        started = self.seg_t0 <= t                                              # a prefix of the K slots
-        idx = started.sum(1) - 1
-        k = idx.clamp(min=0)
-        ar = torch.arange(N, device=self.device)
-        t0, T = self.seg_t0[ar, k], self.seg_T[ar, k]
-        u = torch.where(idx >= 0, _minimum_jerk((t - t0) / T), torch.zeros_like(t0))
-        qa, qb = self.seg_qa[ar, k], self.seg_qb[ar, k]
-        q = qa + (qb - qa) * u[:, None]
-        if not compensated:
-            return q
-        x = u * (COMP_NODES - 1)
-        j = x.floor().long().clamp(0, COMP_NODES - 2)
-        w = (x - j)[:, None]
-        table = torch.where((self.payload > 0)[:, None, None], self.seg_comp_m[ar, k], self.seg_comp[ar, k])
-        comp = table[ar, j] * (1 - w) + table[ar, j + 1] * w
-        return q + comp
+        """[N, 15] every world's arm targets at ``t`` (:meth:`BatchedArmTrajectories.targets`)."""
+        return self.arms.targets(t, self.payload, compensated)
 
 
 class _Labels:
