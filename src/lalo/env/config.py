@@ -83,6 +83,59 @@ class TerminationConfig:
     max_base_height: float = 3.0         # m, pelvis z above the world origin (the floor)
 
 
+TASK_CARRIES = ("waist", "walk")
+"""Carry kinds of ``curriculum.task_motion.carries``: the box task's ``TrialConfig.carry`` (lalo.task.scene)."""
+
+
+@dataclasses.dataclass
+class TaskMotionConfig:
+    """Task motions in the upper-body curriculum (ours, issue #18 item 5; :mod:`lalo.env.task_motions`): with
+    ``probability`` per curriculum interval a world not in a motion plays one of the box task's pick-carry-place
+    motions (its IK waypoints and trajectories, lalo.task) instead of random targets; the motion also commands the
+    stops and squats (z_b*) and, in worlds with a ``randomization.carried_box``, puts the box on the hands while
+    it holds it. Only in ``mode: curriculum``; ``probability: 0`` = off (the paper)."""
+
+    probability: float = 0.0             # chance per curriculum interval (interval_s) that a free world starts one
+    min_rho: float = 0.0                 # motions start only once the curriculum's rho has reached this
+    carries: tuple[str, ...] = TASK_CARRIES  # "waist": swing the box onto a side table; "walk": carry it walking
+    pick_heights: tuple[float, ...] = (0.55, 0.65, 0.85, 0.95, 1.05)  # m, box centres: pallet layers, rack shelves
+    place_heights: tuple[float, ...] = (0.93, 0.80, 0.68)             # m, box centres on the place tables
+    pick_offset: tuple[float, float, float] = (0.03, 0.05, 8.0)       # m, m, deg: stop errors at the pick (+, 0, -)
+    side_offset: float = 0.56            # m, the waist carry's side tables beside the pelvis (lalo.task.scene)
+    nominal_mass: float = 5.0            # kg the arm IK checks the joint torques for (the phase machine's)
+    speed_scale: float = 1.0             # x the phase machine's arm and waist speeds (1 = the task's own)
+    approach_s: float = 2.0              # s of sampled commands (walking to the box) before the pick
+    carry_s: float = 6.0                 # s of sampled commands with the box held (carry="walk")
+    blend_s: float = 1.0                 # s (at least) from the current targets into the motion
+    load_ramp_s: float = 0.3             # s the box load takes to come onto / off the hands (lift / place)
+    gravity_compensation: bool = True    # arm targets + static torque / kp, as the task's episode sends them
+
+    def validate(self) -> None:
+        where = "curriculum.task_motion"
+        for name in ("probability", "min_rho"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+                raise EnvConfigError(f"{where}.{name} must lie in [0, 1], got {v!r}")
+        bad = [c for c in self.carries if c not in TASK_CARRIES]
+        if bad or not self.carries:
+            raise EnvConfigError(f"{where}.carries must be a non-empty subset of {list(TASK_CARRIES)}, got "
+                                 f"{list(self.carries)}")
+        for name in ("pick_heights", "place_heights"):
+            v = getattr(self, name)
+            if not v or any(not (isinstance(h, (int, float)) and 0.2 <= h <= 1.5) for h in v):
+                raise EnvConfigError(f"{where}.{name} must be box-centre heights in [0.2, 1.5] m, got {list(v)}")
+        if len(self.pick_offset) != 3 or any(not math.isfinite(float(x)) for x in self.pick_offset):
+            raise EnvConfigError(f"{where}.pick_offset must be [dx m, dy m, yaw deg], got {list(self.pick_offset)}")
+        for name in ("side_offset", "nominal_mass", "speed_scale", "approach_s", "blend_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise EnvConfigError(f"{where}.{name} must be > 0, got {v!r}")
+        for name in ("carry_s", "load_ramp_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise EnvConfigError(f"{where}.{name} must be >= 0, got {v!r}")
+
+
 @dataclasses.dataclass
 class CurriculumConfig:
     """Upper-body curriculum (§III-C-2, HOMIE): random upper-body targets, intensity rho."""
@@ -93,6 +146,7 @@ class CurriculumConfig:
     rho_step: float = 0.05
     success_ratio: float = 0.8           # rho rises when lin-vel tracking > ratio * its maximum
     update_interval_steps: int = 24      # rho is re-evaluated once per this many policy steps (one PPO rollout)
+    task_motion: TaskMotionConfig = dataclasses.field(default_factory=TaskMotionConfig)  # the box task's motions
 
 
 @dataclasses.dataclass
@@ -161,6 +215,7 @@ class EnvConfig:
             raise EnvConfigError(f"curriculum.mode must be curriculum|external|default, got {self.curriculum.mode!r}")
         if not 0.0 <= self.curriculum.rho_init <= 1.0:
             raise EnvConfigError(f"curriculum.rho_init must lie in [0, 1], got {self.curriculum.rho_init}")
+        self.curriculum.task_motion.validate()
         if self.reference.cycle_time <= 0 or self.reference.clearance < 0:
             raise EnvConfigError("reference.cycle_time must be > 0 and reference.clearance >= 0")
 

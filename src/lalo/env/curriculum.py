@@ -2,12 +2,15 @@
 targets, linearly interpolated over an interval, with an intensity rho in [0, 1] that rises as
 locomotion becomes stable. In ``external`` mode the targets come from
 :meth:`UpperBodyTargets.set_targets` (the manipulation controller's interface) and in
-``default`` mode the upper body holds the default pose (deployment without a task)."""
+``default`` mode the upper body holds the default pose (deployment without a task). With task motions
+(:mod:`lalo.env.task_motions`, ``task_motion.probability > 0``) some worlds play the box task's motions instead of
+random targets."""
 from __future__ import annotations
 
 import torch
 
 from lalo.env.config import CurriculumConfig
+from lalo.env.task_motions import TaskMotions
 
 
 def tracking_success_ratio(mean_episode_sum: torch.Tensor, max_episode_steps: int, step_max: float) -> torch.Tensor:
@@ -35,6 +38,11 @@ class UpperBodyTargets:
         self.external = default.expand(shape).clone()
         self.steps_per_interval = max(1, round(cfg.interval_s / dt))
         self.phase = torch.zeros(num_envs, dtype=torch.long, device=self.device)
+        self.motions: TaskMotions | None = None
+
+    def use_task_motions(self, motions: TaskMotions | None) -> None:
+        """Play the box task's motions in the curriculum mode (:mod:`lalo.env.task_motions`); None: random only."""
+        self.motions = motions
 
     def _sample_goal(self) -> torch.Tensor:
         """HOMIE's sampler: x ~ truncated exponential with rate 20(1-0.99 rho) on [0,1];
@@ -52,6 +60,8 @@ class UpperBodyTargets:
         for buf in (self.start, self.goal, self.targets):
             buf.copy_(torch.where(m, self.default.expand_as(buf), buf))
         self.phase.copy_(torch.where(mask, 0, self.phase))
+        if self.motions is not None:
+            self.motions.reset(mask)
 
     def step(self) -> torch.Tensor:
         """Advance one policy step and return the upper-body targets [N, n_upper]."""
@@ -67,7 +77,17 @@ class UpperBodyTargets:
         alpha = (self.phase.float() / self.steps_per_interval).unsqueeze(1)
         self.targets.copy_(self.start + alpha * (self.goal - self.start))
         self.phase.remainder_(self.steps_per_interval)
+        if self.motions is not None:  # worlds in a task motion follow it; the random targets resume from its end
+            active, q = self.motions.targets()
+            self.targets.copy_(torch.where(active.unsqueeze(1), q, self.targets))
+            self.phase.copy_(torch.where(active, 0, self.phase))
         return self.targets
+
+    def advance_task_motions(self) -> None:
+        """After a step's resets (curriculum mode with task motions): start, move on and end the worlds' task motions,
+        which also set the coming step's command and box load (:meth:`TaskMotions.advance`)."""
+        if self.motions is not None and self.cfg.mode == "curriculum":
+            self.motions.advance(self.phase == 0, self.rho, self.targets)
 
     def set_targets(self, q: torch.Tensor, envs: torch.Tensor | None = None) -> None:
         """External target interface (``mode=external``): upper-body joint targets [N, n_upper]."""

@@ -31,6 +31,7 @@ from lalo.env.randomization import load_config as load_randomization_config
 from lalo.env.reference import GaitReference, GaitReferenceConfig
 from lalo.env.reward_state import RewardState
 from lalo.env.step_graph import StepGraphs
+from lalo.env.task_motions import TaskMotions
 from lalo.env.rewards import REFERENCE_TERMS, RewardManager
 from lalo.env.rewards import load_config as load_reward_config
 from lalo.frames import frame_layouts
@@ -90,6 +91,9 @@ class LaloEnv(VecEnv):
                                            self.joint_upper[self.upper_ids], n, self.dt, self.gen)
         rand_cfg = cfg.randomization if cfg.randomization is not None else load_randomization_config()
         self.randomizer = Randomizer(RandomizationConfig.from_dict(rand_cfg), sim, robot, generator=self.gen)
+        self.task_motions = TaskMotions.create(cfg, robot, self.commands, self.randomizer, self.dt, self.gen,
+                                               (self.offsets.z_min, self.offsets.z_max))  # None unless configured
+        self.upper_body.use_task_motions(self.task_motions)
         reward_cfg = cfg.reward if cfg.reward is not None else load_reward_config()
         self.rewards = RewardManager.from_config(reward_cfg, dt=self.dt)
         _check_variant(cfg, self.rewards)
@@ -293,6 +297,7 @@ class LaloEnv(VecEnv):
         log_ = self._episode_log(dones, state, with_log)
         # reset finished worlds, advance commands / randomization
         self._reset(dones, resample=dones | self.commands.tick())  # one command draw for resets and due timers
+        self.upper_body.advance_task_motions()  # task motions: the coming step's command and box load
         self.randomizer.step(self.episode_length_buf)
         privileged = self._privileged_frame(fresh_reset=dones)
         successor = torch.where(bad.unsqueeze(1), privileged, successor)  # the reset pose, not the garbage
@@ -512,6 +517,8 @@ class LaloEnv(VecEnv):
         out.update(self._direction_ratios(state))
         for k, v in self.randomizer.log_stats().items():
             out[k if "/" in k else f"Randomization/{k}"] = v
+        if self.task_motions is not None:
+            out.update(self.task_motions.log_stats())
         return out
 
     def _direction_ratios(self, state: RewardState) -> dict[str, torch.Tensor]:

@@ -405,6 +405,15 @@ def at_level(d: Mapping[str, Any] | None, level: float) -> dict[str, Any]:
     return {**d, "curriculum": {**d["curriculum"], "enabled": True, "level_init": float(level), "level_step": 0.0}}
 
 
+def _ancestors(parent: np.ndarray, body: int) -> list[int]:
+    """Bodies above ``body`` in the kinematic tree, up to the world body 0."""
+    out = []
+    while body != 0:
+        body = int(parent[body])
+        out.append(body)
+    return out
+
+
 def _plain(d: Any) -> Any:
     try:  # OmegaConf DictConfig / ListConfig from Hydra
         from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -659,6 +668,13 @@ class Randomizer:
         self.base_mass_offset, self.hand_mass_offset, self.base_com_offset = z(n), z(n, 2), z(n, 3)
         self.box_mass = z(n)
         """[N] kg of the carried box (:class:`CarriedBox`), half on each hand; 0 = no box."""
+        self.box_load = o(n)
+        """[N] share of ``box_mass`` on the hands now (1 = always; the task motions move it: :meth:`write_box_load`)."""
+        # [2, nbody]: 1 where a body's subtree holds the hand (the hand and its ancestors), for body_subtreemass
+        self._hand_subtrees = torch.tensor([[float(b == h or b in _ancestors(mjm.body_parentid, h))
+                                             for b in range(mjm.nbody)] for h in self._hands], device=dev)
+        sub = sim.model_field("body_subtreemass")
+        self._subtreemass = sub if sub.shape[0] == n and sub.dim() == 2 else None
         self.link_mass_scale = o(n, len(self._links))
         self.joint_friction = self._nom["dof_frictionloss"][self._dofs].expand(n, nj).clone()
         self.joint_armature = self._nom["dof_armature"][self._dofs].expand(n, nj).clone()
@@ -746,7 +762,8 @@ class Randomizer:
             scale[:, self._links_t] = self.link_mass_scale
             scale[:, self._base] = (self._m_base + self.base_mass_offset) / self._m_base
             m_hand = nom["body_mass"][self._hands_t]
-            scale[:, self._hands_t] = (m_hand + self.hand_mass_offset + 0.5 * self.box_mass[:, None]) / m_hand
+            box = 0.5 * (self.box_mass * self.box_load)[:, None]
+            scale[:, self._hands_t] = (m_hand + self.hand_mass_offset + box) / m_hand
             ipos = nom["body_ipos"].expand(n, -1, -1).clone()
             ipos[:, self._base] += self.base_com_offset
             F["body_mass"].copy_(nom["body_mass"] * scale)
@@ -892,6 +909,24 @@ class Randomizer:
                         why, float(state["level"]))
             self.level.fill_(float(state["level"]))
 
+    def write_box_load(self, load: Tensor) -> None:
+        """Put the share ``load`` [N] (0..1) of each world's carried box on its hands now (``box_load``): the paddles'
+        mass and inertia (scaled with the mass, as the mass rows do) and ``body_subtreemass``, in place, once per
+        policy step by :mod:`lalo.env.task_motions`. No host sync and no ``set_const`` (CUDA-graph safe): the
+        physics reads mass and inertia at every step; ``body_invweight0`` keeps its startup value (unloaded), which
+        only scales the contacts' softness (docs/randomization.md). No-op without per-world masses."""
+        self.box_load.copy_(load)
+        mass, inertia = self._fields["body_mass"], self._fields["body_inertia"]
+        if mass is None or inertia is None:
+            return
+        m_hand = self._nom["body_mass"][self._hands_t]
+        m = m_hand + self.hand_mass_offset + 0.5 * (self.box_mass * self.box_load)[:, None]
+        if self._subtreemass is not None:  # the hands' change, added to the subtrees holding them (exact sums)
+            dm = m - mass[:, self._hands_t]
+            self._subtreemass.add_((dm.unsqueeze(2) * self._hand_subtrees).sum(1))
+        mass[:, self._hands_t] = m
+        inertia[:, self._hands_t] = self._nom["body_inertia"][self._hands_t] * (m / m_hand)[..., None]
+
     _PARAM_GROUPS = {
         "ground_friction": ("contact", "ground_friction"), "restitution": ("contact", "restitution"),
         "base_mass_offset": ("inertia", "base_mass_offset"), "hand_mass_offset": ("inertia", "hand_mass_offset"),
@@ -967,7 +1002,7 @@ class Randomizer:
         act = self.push_active[:, None].to(torch.float32)
         return torch.cat([
             self.ground_friction[:, None], self.restitution[:, None], self.base_mass_offset[:, None],
-            self.base_com_offset, self.hand_mass_offset + 0.5 * self.box_mass[:, None],  # extra mass on each hand
+            self.base_com_offset, self.hand_mass_offset + 0.5 * (self.box_mass * self.box_load)[:, None],  # kg per hand
             self.kp_factor.index_select(1, L), self.kd_factor.index_select(1, L), self.torque_factor.index_select(1, L),
             (self.action_delay.to(torch.float32) * self.physics_dt)[:, None],
             (self.obs_delay.to(torch.float32) * self.physics_dt)[:, None],
@@ -1021,6 +1056,7 @@ class Randomizer:
             "randomization/base_mass_offset_kg": self.base_mass_offset.mean(),
             "randomization/hand_mass_offset_kg": self.hand_mass_offset.mean(),
             "randomization/box_mass_kg": self.box_mass.mean(),
+            "randomization/box_held_kg": (self.box_mass * self.box_load).mean(),
             "randomization/kp_factor": self.kp_factor.mean(),
             "randomization/kd_factor": self.kd_factor.mean(),
             "randomization/torque_factor": self.torque_factor.mean(),
