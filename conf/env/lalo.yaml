@@ -45,6 +45,21 @@ curriculum:
   rho_step: 0.05
   success_ratio: 0.8
   update_interval_steps: 24
+  task_motion:           # the box task's motions in the curriculum (ours, issue #18; lalo.env.task_motions)
+    probability: 0.0     # per interval_s, chance a free world starts one; 0 = off (the paper; recipe=omni turns it on)
+    min_rho: 0.0         # they start once rho has reached this
+    carries: [waist, walk]                    # waist: swing the box onto a side table; walk: walk with it
+    pick_heights: [0.55, 0.65, 0.85, 0.95, 1.05]  # m, box centres (pallet layers, rack shelves)
+    place_heights: [0.93, 0.80, 0.68]         # m, box centres on the place tables
+    pick_offset: [0.03, 0.05, 8.0]            # m, m, deg: where the robot stopped off the pick pose (+, 0, -)
+    side_offset: 0.56    # m, the waist carry's side tables beside the pelvis
+    nominal_mass: 5.0    # kg the arm IK checks the torques for (the phase machine's)
+    speed_scale: 1.0     # x the phase machine's arm and waist speeds
+    approach_s: 2.0      # s of sampled commands (the walk to the box) before the pick
+    carry_s: 6.0         # s of sampled commands with the box held (carry walk)
+    blend_s: 1.0         # s (at least) from the current targets into the motion
+    load_ramp_s: 0.3     # s the box takes to come onto / off the hands
+    gravity_compensation: true  # targets + static arm torque / kp, as lalo.task.episode sends them
 reference:
   enabled: true          # set by conf/variant
   cycle_time: 0.64

@@ -75,6 +75,8 @@ class MotionClip:
     waypoints: dict[str, np.ndarray]  # waypoint name -> the planner's joint vector [15]
     pick_box: np.ndarray   # 4x4 box pose at the pick (pelvis frame at the squat)
     place_box: np.ndarray  # 4x4 target pose of the place (pelvis frame at the place squat)
+    pick_height: float     # m, box centre above the floor at the pick
+    place_height: float    # m, ... and at the place
 
     @property
     def length(self) -> int:
@@ -226,7 +228,8 @@ def _clip(name: str, planner, mc, cfg: TaskMotionConfig, dt: float, height_rate:
     load = np.minimum(_mj(up), _mj(down))
     gravity, gravity_kg = _gravity_leads(planner.ik, q)
     return MotionClip(name, q, gravity, gravity_kg, load, (lift_start, place_end), np.asarray(tl.z),
-                      np.asarray(tl.override, dtype=bool), (0, entry), dict(tl.marks), dict(tl.waypoints), T_box, T_place)
+                      np.asarray(tl.override, dtype=bool), (0, entry), dict(tl.marks), dict(tl.waypoints), T_box, T_place,
+                      pick_h, place_h)
 
 
 def _sample(traj, t: np.ndarray) -> np.ndarray:
@@ -297,7 +300,8 @@ def build_motion_table(robot: "Robot", cfg: TaskMotionConfig, dt: float, height_
                        device: torch.device | str = "cpu") -> MotionTable:
     """The task motions of ``cfg`` for ``robot`` at the policy step ``dt`` (host planning, cached per process).
     Raises :class:`EnvConfigError` if the IK refuses every one."""
-    key = tuple((f.name, getattr(cfg, f.name)) for f in dataclasses.fields(cfg))
+    key = tuple((f.name, tuple(v) if isinstance(v, list) else v) for f in dataclasses.fields(cfg)
+                for v in [getattr(cfg, f.name)])
     clips, refused = _build_cached(str(robot.root), key, float(dt), height_rate)
     if refused:
         log.warning("curriculum.task_motion: the arm IK refuses %d of %d motions, left out: %s", len(refused),

@@ -156,6 +156,8 @@ def env_config(source: Source, opts: EvalOptions, seed: int, device: str, upper_
     cur["mode"] = _curriculum_mode(ub)
     if ub == "curriculum":
         cur.update(rho_init=float(opts.rho), rho_step=0.0)  # frozen intensity
+    # the box task's motions are training-time, like the carried box (at_full_table): the protocol's random targets
+    cur["task_motion"] = {**(cur.get("task_motion") or {}), "probability": 0.0}
     env_cfg["curriculum"] = cur
     return env_cfg
 
