@@ -182,7 +182,7 @@ def test_the_motion_commands_the_stops_and_squats(played):
     """While a motion overrides the command: zero velocity in the squat mode, z_b* slewing to the motion's height;
     the free stretches (the walks to the box and with it) keep the sampler's commands."""
     env, r = played
-    t, tm = env.task_motions.table, env.task_motions
+    t = env.task_motions.table
     over = r["over"]
     i = r["clip"] * t.steps + r["step"].clamp(max=t.steps - 1)
     assert bool(over.any()) and bool((r["next"] & ~over).any())

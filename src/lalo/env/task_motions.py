@@ -174,7 +174,7 @@ def _clip(name: str, planner, mc, cfg: TaskMotionConfig, dt: float, height_rate:
     """One pick-carry-place motion of the phase machine (lalo.task.phases), planned in the pelvis frame."""
     from lalo.task.manipulation import JointTrajectory
 
-    squat = lambda h: float(np.clip(h - mc.box_above_pelvis, mc.min_height, mc.max_height))  # noqa: E731  _squat_height
+    squat = lambda h: float(np.clip(h - mc.box_above_pelvis, mc.min_height, mc.max_height))  # noqa: E731  the machine's
     z_walk, settle = mc.walk_height, mc.settle_time
     E = _pose(offset[0], offset[1], 0.0, math.radians(offset[2]))  # where the robot stopped, off the nominal pose
     z_pick, z_place = squat(pick_h), squat(place_h)
@@ -225,11 +225,11 @@ def _clip(name: str, planner, mc, cfg: TaskMotionConfig, dt: float, height_rate:
     ks = np.arange(L)
     up = np.clip((ks - lift_start + 1) / r, 0.0, 1.0) if r else (ks >= lift_start).astype(float)
     down = np.clip((place_end - ks) / r, 0.0, 1.0) if r else (ks < place_end).astype(float)
-    load = np.minimum(_mj(up), _mj(down))
+    load = np.minimum(JointTrajectory.minimum_jerk(up), JointTrajectory.minimum_jerk(down))
     gravity, gravity_kg = _gravity_leads(planner.ik, q)
     return MotionClip(name, q, gravity, gravity_kg, load, (lift_start, place_end), np.asarray(tl.z),
-                      np.asarray(tl.override, dtype=bool), (0, entry), dict(tl.marks), dict(tl.waypoints), T_box, T_place,
-                      pick_h, place_h)
+                      np.asarray(tl.override, dtype=bool), (0, entry), dict(tl.marks), dict(tl.waypoints), T_box,
+                      T_place, pick_h, place_h)
 
 
 def _sample(traj, t: np.ndarray) -> np.ndarray:
@@ -241,16 +241,11 @@ def _sample(traj, t: np.ndarray) -> np.ndarray:
     return q
 
 
-def _mj(s: np.ndarray) -> np.ndarray:
-    s = np.clip(s, 0.0, 1.0)
-    return s ** 3 * (10.0 - 15.0 * s + 6.0 * s * s)
-
-
 def _gravity_leads(ik, q: np.ndarray, stride: int = 5) -> tuple[np.ndarray, np.ndarray]:
     """Per step: ``UpperBodyIK.static_torque(q) / kp`` and its part per kg of box, the lead
     ``gravity_compensated_targets`` gives the targets (lalo.task.episode sends those; linear in the payload).
-    Evaluated every ``stride`` steps (and at the last), linear in between: the targets move at most
-    ~0.02 rad per step, so the lead is exact at the waypoints and holds and within ~1e-4 rad elsewhere."""
+    Evaluated every ``stride`` steps (and at the last), linear in between (5x faster to build): within 3e-4 rad
+    (+5e-5 rad per kg of box) of the exact lead at every step (measured on 6 motions, 2026-12-18)."""
     ks = np.unique(np.r_[np.arange(0, len(q), stride), len(q) - 1])
     g0 = np.stack([ik.static_torque(q[k], 0.0) / ik.kp for k in ks])
     g1 = np.stack([ik.static_torque(q[k], 1.0) / ik.kp for k in ks]) - g0
@@ -277,7 +272,8 @@ def _catalogue(cfg: TaskMotionConfig) -> list[tuple[str, str, float, float, floa
 
 
 @functools.lru_cache(maxsize=4)
-def _build_cached(robot_root: str, key: tuple, dt: float, height_rate: float | None) -> tuple[list[MotionClip], list[str]]:
+def _build_cached(robot_root: str, key: tuple, dt: float,
+                  height_rate: float | None) -> tuple[list[MotionClip], list[str]]:
     from lalo.robot import load_robot
     from lalo.task.ik import UnreachableError
     from lalo.task.manipulation import ArmPlanner
