@@ -5,7 +5,7 @@ defaults:
   - reward: lalo         # Table II
   - randomization: lalo  # Table III
   - agent: ppo           # Table IV (PPO + history estimator)
-  - recipe: omni         # omni (ours: every direction, stepping in place) | paper (the 2026-12-14 policy's)
+  - recipe: omni_task    # omni_task (omni + the box task) | omni (every direction, stepping in place) | paper
   - _self_
   - variant: lalo        # ablation arm of §IV-B: lalo | fixed_offset_ref | fixed_offset_no_ref
   - experiment: null     # optional bundles of overrides (conf/experiment/*.yaml)

@@ -46,7 +46,7 @@ curriculum:
   success_ratio: 0.8
   update_interval_steps: 24
   task_motion:           # the box task's motions in the curriculum (ours, issue #18; lalo.env.task_motions)
-    probability: 0.0     # per interval_s, chance a free world starts one; 0 = off (the paper; recipe=omni turns it on)
+    probability: 0.0     # per interval_s, chance a free world starts one; 0 = off (the paper; recipe=omni_task: on)
     min_rho: 0.0         # they start once rho has reached this
     carries: [waist, walk]                    # waist: swing the box onto a side table; walk: walk with it
     pick_heights: [0.55, 0.65, 0.85, 0.95, 1.05]  # m, box centres (pallet layers, rack shelves)

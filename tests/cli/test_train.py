@@ -36,7 +36,7 @@ def test_table_iv_in_agent_config():
 
 
 def test_recipes_differ_only_in_commands_tracking_and_exploration():
-    omni, paper = _cfg(), _cfg("recipe=paper")
+    omni, paper = _cfg("recipe=omni"), _cfg("recipe=paper")  # the default, omni_task, is omni + the box task
     assert omni.recipe.name == "omni" and paper.recipe.name == "paper"
     assert omni.env.commands.step_in_place and not paper.env.commands.get("step_in_place", False)
     assert omni.reward.terms.vel_tracking_hard.enabled and not paper.reward.terms.vel_tracking_hard.enabled

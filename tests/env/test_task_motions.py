@@ -223,18 +223,28 @@ def test_the_env_steps_with_task_motions_under_the_graph_contract():
 
 
 # ------------------------------------------------------------------------------------------ configuration ----
-def test_the_default_recipe_trains_with_the_task_and_the_paper_recipe_does_not():
+def test_the_default_recipe_trains_with_the_task_and_omni_and_paper_do_not():
     from lalo.learning.launch import compose_train_config, env_config
 
-    omni = env_config(compose_train_config([]))
-    tm = omni["curriculum"]["task_motion"]
+    default = compose_train_config([])
+    assert default.recipe.name == "omni_task"
+    task = env_config(default)
+    tm = task["curriculum"]["task_motion"]
     assert tm["probability"] > 0 and set(tm["carries"]) == {"waist", "walk"}
-    box = omni["randomization"]["carried_box"]
+    box = task["randomization"]["carried_box"]
     assert box["enabled"] and box["mass"][1] >= 10.0  # the 10 kg
-    env_config_from_dict({k: v for k, v in omni.items()})  # a valid env config
-    paper = env_config(compose_train_config(["recipe=paper"]))
-    assert paper["curriculum"]["task_motion"]["probability"] == 0.0
-    assert not paper["randomization"]["carried_box"]["enabled"]
+    env_config_from_dict(task)  # a valid env config
+    omni_cfg = compose_train_config(["recipe=omni"])
+    omni = env_config(omni_cfg)
+    # omni_task is omni + the task: only the task motions and the carried box differ
+    assert default.agent == omni_cfg.agent
+    assert {k: v for k, v in task.items() if k not in ("curriculum", "randomization")} == \
+        {k: v for k, v in omni.items() if k not in ("curriculum", "randomization")}
+    for key, part in (("curriculum", "task_motion"), ("randomization", "carried_box")):
+        assert {k: v for k, v in task[key].items() if k != part} == {k: v for k, v in omni[key].items() if k != part}
+    for other in (omni, env_config(compose_train_config(["recipe=paper"]))):
+        assert other["curriculum"]["task_motion"]["probability"] == 0.0
+        assert not other["randomization"]["carried_box"]["enabled"]
 
 
 def test_task_motions_are_off_outside_the_curriculum_mode():

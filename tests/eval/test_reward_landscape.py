@@ -13,7 +13,7 @@ DURATION, WARMUP = 1.28, 0.5  # two gait cycles after the start from the stand p
 
 @pytest.fixture(scope="module")
 def omni():
-    return reward_landscape([], duration=DURATION, warmup=WARMUP)  # the default recipe (conf/recipe/omni.yaml)
+    return reward_landscape([], duration=DURATION, warmup=WARMUP)  # the default recipe (omni_task: omni's reward)
 
 
 @pytest.fixture(scope="module")
