@@ -914,7 +914,7 @@ class Randomizer:
         mass and inertia (scaled with the mass, as the mass rows do) and ``body_subtreemass``, in place, once per
         policy step by :mod:`lalo.env.task_motions`. No host sync and no ``set_const`` (CUDA-graph safe): the
         physics reads mass and inertia at every step; ``body_invweight0`` keeps its startup value (unloaded), which
-        only scales the contacts' softness (docs/randomization.md). No-op without per-world masses."""
+        only scales the contacts' softness (docs/task.md). No-op without per-world masses."""
         self.box_load.copy_(load)
         mass, inertia = self._fields["body_mass"], self._fields["body_inertia"]
         if mass is None or inertia is None:
