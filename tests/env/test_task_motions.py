@@ -20,7 +20,8 @@ from lalo.env.task_motions import TaskMotions, _sample, build_motion_table
 from lalo.robot import load_robot
 
 # a small catalogue: a pallet box and a rack box, both carries (waist to the left / right table, walk)
-MOTIONS = {"probability": 1.0, "pick_heights": [0.65, 0.95], "place_heights": [0.93, 0.80]}
+# blend_s 0.2 s: short blends, so the joint-speed bound of the blend decides their length
+MOTIONS = {"probability": 1.0, "pick_heights": [0.65, 0.95], "place_heights": [0.93, 0.80], "blend_s": 0.2}
 DT, HEIGHT_RATE = 0.01, 0.5
 
 
