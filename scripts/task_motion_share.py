@@ -24,7 +24,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--worlds", type=int, default=32)
     p.add_argument("--steps", type=int, default=4000)
     p.add_argument("--rho", type=float, default=1.0)
-    p.add_argument("overrides", nargs="*", help="lalo-train overrides, e.g. env.curriculum.task_motion.probability=0.1")
+    p.add_argument("overrides", nargs="*",
+                   help="lalo-train overrides, e.g. env.upper_body_curriculum.task_motion.probability=0.1")
     a = p.parse_args(argv)
     logging.disable(logging.WARNING)
     torch.set_num_threads(1)
@@ -35,7 +36,7 @@ def main(argv: list[str] | None = None) -> None:
     built = time.perf_counter() - t0
     tm = env.task_motions
     if tm is None:
-        raise SystemExit("this config has no task motions (env.curriculum.task_motion.probability = 0)")
+        raise SystemExit("this config has no task motions (env.upper_body_curriculum.task_motion.probability = 0)")
     ub, box = env.upper_body, env.randomizer.box_mass > 0
     ub.rho.fill_(a.rho)
     ep = torch.randint(0, env.max_episode_length, (env.num_envs,), generator=torch.Generator().manual_seed(0))

@@ -26,13 +26,13 @@ def run(task: bool, a: argparse.Namespace) -> str:
     cfg = env_config(compose_train_config([f"recipe={a.recipe}"]))
     cfg["sim"] = {**cfg["sim"], "num_worlds": a.worlds, "device": "cpu"}
     cfg["seed"] = a.seed
-    cfg["curriculum"] = {**cfg["curriculum"], "rho_init": 1.0, "rho_step": 0.0}
+    cur = cfg["upper_body_curriculum"] = {**cfg["upper_body_curriculum"], "rho_init": 1.0, "rho_step": 0.0}
     rand = at_full_table(cfg["randomization"])
     if task:
-        cfg["curriculum"]["task_motion"] = {**cfg["curriculum"].get("task_motion", {}), "probability": a.probability}
+        cur["task_motion"] = {**cur.get("task_motion", {}), "probability": a.probability}
         rand["carried_box"] = {"enabled": True, "fraction": 1.0, "mass": list(a.mass)}
     else:
-        cfg["curriculum"]["task_motion"] = {**cfg["curriculum"].get("task_motion", {}), "probability": 0.0}
+        cur["task_motion"] = {**cur.get("task_motion", {}), "probability": 0.0}
     cfg["randomization"] = rand
     env = lalo.make_env(cfg)
     policy = load_exported_policy(a.policy, device="cpu")

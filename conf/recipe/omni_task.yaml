@@ -10,7 +10,7 @@ defaults:
 recipe:
   name: omni_task
 env:
-  curriculum:
+  upper_body_curriculum:
     task_motion:
       probability: 0.05  # per 1 s interval: 35 % of the world-time in a motion, 23 % holding the box
       min_rho: 0.3       # once the random upper-body targets have grown

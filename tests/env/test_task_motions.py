@@ -39,7 +39,7 @@ def _box_env(**kw):
     rand = load_config()
     rand["carried_box"] = {"enabled": True, "fraction": 0.5, "mass": [2.0, 10.0]}
     return lalo.make_env(sim={"num_worlds": 6, "device": "cpu"}, seed=2, randomization=rand,
-                         curriculum={"task_motion": MOTIONS}, **kw)
+                         upper_body_curriculum={"task_motion": MOTIONS}, **kw)
 
 
 # ---------------------------------------------------------------------------------------------- the table ----
@@ -230,7 +230,7 @@ def test_the_default_recipe_trains_with_the_task_and_omni_and_paper_do_not():
     default = compose_train_config([])
     assert default.recipe.name == "omni_task"
     task = env_config(default)
-    tm = task["curriculum"]["task_motion"]
+    tm = task["upper_body_curriculum"]["task_motion"]
     assert tm["probability"] > 0 and set(tm["carries"]) == {"waist", "walk"}
     box = task["randomization"]["carried_box"]
     assert box["enabled"] and box["mass"][1] >= 10.0  # the 10 kg
@@ -239,18 +239,18 @@ def test_the_default_recipe_trains_with_the_task_and_omni_and_paper_do_not():
     omni = env_config(omni_cfg)
     # omni_task is omni + the task: only the task motions and the carried box differ
     assert default.agent == omni_cfg.agent
-    assert {k: v for k, v in task.items() if k not in ("curriculum", "randomization")} == \
-        {k: v for k, v in omni.items() if k not in ("curriculum", "randomization")}
-    for key, part in (("curriculum", "task_motion"), ("randomization", "carried_box")):
+    assert {k: v for k, v in task.items() if k not in ("upper_body_curriculum", "randomization")} == \
+        {k: v for k, v in omni.items() if k not in ("upper_body_curriculum", "randomization")}
+    for key, part in (("upper_body_curriculum", "task_motion"), ("randomization", "carried_box")):
         assert {k: v for k, v in task[key].items() if k != part} == {k: v for k, v in omni[key].items() if k != part}
     for other in (omni, env_config(compose_train_config(["recipe=paper"]))):
-        assert other["curriculum"]["task_motion"]["probability"] == 0.0
+        assert other["upper_body_curriculum"]["task_motion"]["probability"] == 0.0
         assert not other["randomization"]["carried_box"]["enabled"]
 
 
 def test_task_motions_are_off_outside_the_curriculum_mode():
     for mode, p in (("external", 1.0), ("default", 1.0), ("curriculum", 0.0)):
-        cfg = env_config_from_dict(curriculum={"mode": mode, "task_motion": {"probability": p}})
+        cfg = env_config_from_dict(upper_body_curriculum={"mode": mode, "task_motion": {"probability": p}})
         assert TaskMotions.create(cfg, None, None, None, DT, None, (0.6, 0.93)) is None
 
 
@@ -262,7 +262,7 @@ def test_task_motions_are_off_outside_the_curriculum_mode():
                                         ({"probabilty": 0.1}, "did you mean")])
 def test_bad_task_motion_config_is_named(bad, match):
     with pytest.raises(EnvConfigError, match=match):
-        env_config_from_dict(curriculum={"task_motion": bad})
+        env_config_from_dict(upper_body_curriculum={"task_motion": bad})
 
 
 def test_motions_the_arms_cannot_do_are_refused_by_name(robot):

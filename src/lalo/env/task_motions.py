@@ -1,4 +1,5 @@
-"""The box task's motions in the upper-body curriculum (ours, issue #18 item 5; ``curriculum.task_motion``).
+"""The box task's motions in the upper-body curriculum (ours, issue #18 item 5; ``env.upper_body_curriculum.
+task_motion``).
 
 HOMIE's curriculum (:mod:`lalo.env.curriculum`, paper §III-C-2) moves the upper body to random targets. The box
 task (:mod:`lalo.task`, §IV-D) moves it differently: a squat with the arms reaching for a box, a 2-10 kg load
@@ -21,7 +22,7 @@ a squat to put it down and the load leaving. The shipped policy never met these 
   At an interval boundary of the curriculum a free world starts a clip with ``probability`` (once rho >=
   ``min_rho``), at its start or right after its lift (entries), blending from its current targets. In worlds
   with a carried box (``randomization.carried_box``) the box is on the hands only while the clip holds it
-  (:meth:`lalo.env.randomization.Randomizer.write_box_load`, the paddles' mass per step), so the policy feels
+  (:meth:`lalo.env.randomizer.Randomizer.write_box_load`, the paddles' mass per step), so the policy feels
   the load arrive at the lift and leave at the place as in the task.
 """
 from __future__ import annotations
@@ -39,7 +40,7 @@ from lalo.env.config import EnvConfig, EnvConfigError, TaskMotionConfig
 
 if TYPE_CHECKING:
     from lalo.env.commands import CommandSampler
-    from lalo.env.randomization import Randomizer
+    from lalo.env.randomizer import Randomizer
     from lalo.robot import Robot
 
 log = logging.getLogger(__name__)
@@ -300,11 +301,11 @@ def build_motion_table(robot: "Robot", cfg: TaskMotionConfig, dt: float, height_
                 for v in [getattr(cfg, f.name)])
     clips, refused = _build_cached(str(robot.root), key, float(dt), height_rate)
     if refused:
-        log.warning("curriculum.task_motion: the arm IK refuses %d of %d motions, left out: %s", len(refused),
-                    len(refused) + len(clips), " | ".join(refused))
+        log.warning("upper_body_curriculum.task_motion: the arm IK refuses %d of %d motions, left out: %s",
+                    len(refused), len(refused) + len(clips), " | ".join(refused))
     if not clips:
-        raise EnvConfigError("curriculum.task_motion: the arm IK refuses every motion (pick_heights, place_heights, "
-                             "pick_offset, side_offset, nominal_mass): " + " | ".join(refused))
+        raise EnvConfigError("upper_body_curriculum.task_motion: the arm IK refuses every motion (pick_heights, "
+                             "place_heights, pick_offset, side_offset, nominal_mass): " + " | ".join(refused))
     return MotionTable.from_clips(clips, refused, device)
 
 
@@ -344,16 +345,17 @@ class TaskMotions:
     def create(cls, cfg: EnvConfig, robot: "Robot", commands: "CommandSampler", randomizer: "Randomizer", dt: float,
                generator: torch.Generator, height_range: tuple[float, float]) -> "TaskMotions | None":
         """The env's task motions, or None when off (``probability`` 0 or ``mode`` not ``curriculum``)."""
-        tm = cfg.curriculum.task_motion
-        if cfg.curriculum.mode != "curriculum" or tm.probability <= 0:
+        tm = cfg.upper_body_curriculum.task_motion
+        if cfg.upper_body_curriculum.mode != "curriculum" or tm.probability <= 0:
             return None
         dev = commands.device
         table = build_motion_table(robot, tm, dt, cfg.commands.height_rate, dev)
         lo, hi = height_range
         zs = table.z[table.override]
         if bool((zs < lo - 1e-6).any() or (zs > hi + 1e-6).any()):  # construction time
-            raise EnvConfigError(f"curriculum.task_motion: a motion commands z_b* in [{float(zs.min()):.3f}, "
-                                 f"{float(zs.max()):.3f}] m, outside the feasible range [{lo:.3f}, {hi:.3f}] m")
+            raise EnvConfigError(f"upper_body_curriculum.task_motion: a motion commands z_b* in "
+                                 f"[{float(zs.min()):.3f}, {float(zs.max()):.3f}] m, outside the feasible range "
+                                 f"[{lo:.3f}, {hi:.3f}] m")
         ids = robot.ids("upper_body")
         f32 = dict(dtype=torch.float32, device=dev)
         rng = torch.as_tensor(robot.joint_range[ids], **f32)
@@ -421,8 +423,10 @@ class TaskMotions:
             self.randomizer.write_box_load(self.load)
 
     def log_stats(self) -> dict[str, torch.Tensor]:
-        """``Curriculum/task_motion_fraction`` (worlds in a clip) and ``Curriculum/box_held_fraction`` (worlds with a
-        box that hold it now). No host sync."""
-        has_box = self.randomizer.box_mass > 0
+        """``Curriculum/task_motion_fraction`` (worlds in a clip), ``Curriculum/box_held_fraction`` (worlds with a
+        box that hold it now) and ``randomization/box_held_kg`` (the mean box mass on the hands). No host sync."""
+        rz = self.randomizer
+        has_box = rz.box_mass > 0
         held = (has_box & (self.load > 0)).float().sum() / has_box.float().sum().clamp(min=1.0)
-        return {"Curriculum/task_motion_fraction": self.active.float().mean(), "Curriculum/box_held_fraction": held}
+        return {"Curriculum/task_motion_fraction": self.active.float().mean(), "Curriculum/box_held_fraction": held,
+                "randomization/box_held_kg": (rz.box_mass * rz.box_load).mean()}

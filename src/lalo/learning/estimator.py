@@ -29,6 +29,7 @@ import torch.nn.functional as F
 from rsl_rl.modules import MLP, EmpiricalNormalization
 from rsl_rl.utils import resolve_nn_activation
 
+from lalo.config_checks import check_number, check_positive_int, did_you_mean
 from lalo.frames import EST_TARGET_LAYOUT
 
 __all__ = [
@@ -120,7 +121,8 @@ class EstimatorConfig:
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(cfg) - known)
         if unknown:
-            raise ValueError(f"Unknown EstimatorConfig field(s) {unknown}; valid fields: {sorted(known)}")
+            raise ValueError(f"Unknown EstimatorConfig field(s) {unknown}{did_you_mean(unknown[0], known)}; "
+                             f"valid fields: {sorted(known)}")
         return cls(**dict(cfg))
 
     def to_dict(self) -> dict[str, Any]:
@@ -132,19 +134,11 @@ class EstimatorConfig:
 
 
 def _check_int(name: str, value: Any, minimum: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
-        raise ValueError(f"EstimatorConfig.{name} must be an integer >= {minimum}, got {value!r}")
-    return int(value)
+    return check_positive_int(value, f"EstimatorConfig.{name}", minimum=minimum)
 
 
 def _check_float(name: str, value: Any, positive: bool) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise ValueError(f"EstimatorConfig.{name} must be a finite number, got {value!r}")
-    if positive and value <= 0:
-        raise ValueError(f"EstimatorConfig.{name} must be > 0, got {value!r}")
-    if not positive and value < 0:
-        raise ValueError(f"EstimatorConfig.{name} must be >= 0, got {value!r}")
-    return float(value)
+    return check_number(value, f"EstimatorConfig.{name}", positive=positive, nonnegative=not positive)
 
 
 def _check_dims(name: str, value: Any) -> tuple[int, ...]:
@@ -209,26 +203,28 @@ def swapped_prediction_loss(
     return -0.5 * terms.mean()
 
 
-class HistorySourceEncoder(nn.Module):
+class _NormalizedMLP(nn.Module):
+    """Empirical input normalisation (optional) and an MLP: the body of both encoders."""
+
+    def __init__(self, input_dim: int, output_dim: int, hidden_dims: Sequence[int], activation: str,
+                 obs_normalization: bool) -> None:
+        super().__init__()
+        self.input_dim = input_dim
+        self.obs_normalization = obs_normalization
+        self.normalizer = EmpiricalNormalization(input_dim) if obs_normalization else nn.Identity()
+        self.mlp = MLP(input_dim, output_dim, list(hidden_dims), activation)
+
+
+class HistorySourceEncoder(_NormalizedMLP):
     """Source encoder: flattened history [B, H·F] → (v̂ [B, 3], ẑ [B, 1], z [B, D] with ‖z‖ = 1).
 
     This is the part of the estimator that is deployed with the policy (TorchScript-compatible).
     """
 
-    def __init__(
-        self,
-        input_dim: int,
-        latent_dim: int,
-        hidden_dims: Sequence[int] = (256, 256),
-        activation: str = "elu",
-        obs_normalization: bool = True,
-    ) -> None:
-        super().__init__()
-        self.input_dim = input_dim
+    def __init__(self, input_dim: int, latent_dim: int, hidden_dims: Sequence[int] = (256, 256),
+                 activation: str = "elu", obs_normalization: bool = True) -> None:
+        super().__init__(input_dim, VEL_DIM + HEIGHT_DIM + latent_dim, hidden_dims, activation, obs_normalization)
         self.latent_dim = latent_dim
-        self.obs_normalization = obs_normalization
-        self.normalizer = EmpiricalNormalization(input_dim) if obs_normalization else nn.Identity()
-        self.mlp = MLP(input_dim, VEL_DIM + HEIGHT_DIM + latent_dim, list(hidden_dims), activation)
 
     def forward(self, history: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         out = self.mlp(self.normalizer(history))
@@ -239,21 +235,12 @@ class HistorySourceEncoder(nn.Module):
         return vel, height, latent
 
 
-class SuccessorTargetEncoder(nn.Module):
+class SuccessorTargetEncoder(_NormalizedMLP):
     """Target encoder: privileged successor observation [B, S] → unit-norm embedding [B, D] (training only)."""
 
-    def __init__(
-        self,
-        input_dim: int,
-        latent_dim: int,
-        hidden_dims: Sequence[int] = (256, 256),
-        activation: str = "elu",
-        obs_normalization: bool = True,
-    ) -> None:
-        super().__init__()
-        self.input_dim = input_dim
-        self.normalizer = EmpiricalNormalization(input_dim) if obs_normalization else nn.Identity()
-        self.mlp = MLP(input_dim, latent_dim, list(hidden_dims), activation)
+    def __init__(self, input_dim: int, latent_dim: int, hidden_dims: Sequence[int] = (256, 256),
+                 activation: str = "elu", obs_normalization: bool = True) -> None:
+        super().__init__(input_dim, latent_dim, hidden_dims, activation, obs_normalization)
 
     def forward(self, successor: torch.Tensor) -> torch.Tensor:
         return F.normalize(self.mlp(self.normalizer(successor)), p=2.0, dim=-1)
