@@ -11,7 +11,7 @@ squat, the retract after the release: about five per cycle, i.e. one every ~6 s 
 solve the pinocchio IK of :class:`lalo.task.manipulation.ArmPlanner` exactly as the C path does (a damped
 least-squares iteration per paddle pitch, no batched form) and append the waypoints to that world's
 :class:`lalo.task.manipulation.JointTrajectory`; the segments are mirrored into tensors and sampled in torch at
-the policy rate. The gravity compensation of the arm targets (``UpperBodyIK.gravity_compensated_targets``) is
+the policy rate (:class:`lalo.task.batched_arms.ArmSegments`). The gravity compensation of the arm targets (``UpperBodyIK.gravity_compensated_targets``) is
 tabulated along each new segment at those events and interpolated in torch (exact at the waypoints, within
 ~1e-4 rad between them).
 
@@ -26,6 +26,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from lalo.task.batched_arms import ArmSegments
 from lalo.task.ik import UnreachableError
 from lalo.task.manipulation import ArmPlanner, JointTrajectory, PickPlan, PlacePlan, box_axes
 from lalo.task.phases import NAV_PHASES, MachineConfig, Phase, TaskGoal
@@ -37,17 +38,10 @@ P = {ph: i for i, ph in enumerate(PHASES)}
 _NAV = torch.tensor([P[p] for p in NAV_PHASES])
 _DROP_CHECK = torch.tensor([P[p] for p in (Phase.LIFT, Phase.SWING) + NAV_PHASES + (Phase.PLACE_SQUAT, Phase.LOWER)])
 _NEEDS_POSE = torch.tensor([P[p] for p in (Phase.SEEK, Phase.SQUAT) + NAV_PHASES])
-SEGMENTS = 4        # arm segments mirrored per world (an event appends at most 3; older ones have ended)
-COMP_NODES = 9      # gravity-compensation table nodes along a segment
 
 
 def _wrap(a: torch.Tensor) -> torch.Tensor:
     return torch.remainder(a + math.pi, 2.0 * math.pi) - math.pi
-
-
-def _minimum_jerk(s: torch.Tensor) -> torch.Tensor:
-    s = s.clamp(0.0, 1.0)
-    return s ** 3 * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
 class BatchedTaskMachine:
@@ -115,16 +109,7 @@ class BatchedTaskMachine:
         vmax = planner.robot.velocity_limit[planner.ik.upper_ids].copy()
         vmax[0] = self.cfg.waist_speed / self.cfg.arm_speed_fraction  # the waist swings the box: slow
         self.arms = [JointTrajectory(planner.ready, vmax, speed_fraction=self.cfg.arm_speed_fraction) for _ in range(N)]
-        K, nq = SEGMENTS, len(planner.ready)
-        ready = torch.as_tensor(planner.ready, **f64)
-        self.seg_t0 = torch.full((N, K), math.inf, **f64)
-        self.seg_T = torch.ones(N, K, **f64)
-        self.seg_qa = ready.repeat(N, K, 1)
-        self.seg_qb = ready.repeat(N, K, 1)
-        comp0 = self._comp_table(planner.ready, planner.ready)                          # [2, nodes, nq] (payload 0)
-        self.seg_comp = torch.as_tensor(comp0[0], **f64).repeat(N, K, 1, 1)             # payload 0
-        self.seg_comp_m = torch.stack([torch.as_tensor(self._comp_table(planner.ready, planner.ready, m)[1], **f64)
-                                       for m in self.mass_np]).unsqueeze(1).repeat(1, K, 1, 1)  # payload = mass
+        self.segments = ArmSegments(planner.ik, planner.ready, self.mass_np, dev)  # the arms in tensors
         self.t_end = z(N)
         self._pending: list[tuple[torch.Tensor, torch.Tensor, int, str, torch.Tensor | None]] = []
 
@@ -563,60 +548,15 @@ class BatchedTaskMachine:
         self._go_one(t, i, Phase.FAILED, why)
 
     # -- the arm trajectories in tensors -------------------------------------------------------------
-    def _comp_table(self, qa: np.ndarray, qb: np.ndarray, mass: float = 0.0) -> np.ndarray:
-        """Gravity-compensation offsets ``tau_static / kp`` [2, nodes, 15] along qa -> qb (payload 0, ``mass``)."""
-        ik = self.planner.ik
-        u = np.linspace(0.0, 1.0, COMP_NODES)
-        out = np.zeros((2, COMP_NODES, len(qa)))
-        for j, s in enumerate(u):
-            q = qa + (qb - qa) * s
-            out[0, j] = ik.gravity_compensated_targets(q, 0.0) - q
-            out[1, j] = ik.gravity_compensated_targets(q, mass) - q if mass > 0 else out[0, j]
-        return out
-
     def _mirror(self, i: int) -> None:
-        """Copy world ``i``'s last :data:`SEGMENTS` trajectory segments (and their compensation tables) to tensors."""
-        segs = self.arms[i].segments[-SEGMENTS:]
-        K = SEGMENTS
-        t0 = np.full(K, math.inf)
-        T = np.ones(K)
-        qa = np.repeat(self.arms[i].q_end[None], K, 0)
-        qb = qa.copy()
-        comp = np.zeros((2, K, COMP_NODES, qa.shape[1]))
-        for k, (s0, d, a, b) in enumerate(segs):
-            t0[k], T[k], qa[k], qb[k] = s0, d, a, b
-            comp[:, k] = self._comp_table(a, b, float(self.mass_np[i]))
-        for k in range(len(segs), K):
-            comp[:, k] = comp[:, len(segs) - 1]
-        f64 = dict(dtype=torch.float64, device=self.device)
-        self.seg_t0[i] = torch.as_tensor(t0, **f64)
-        self.seg_T[i] = torch.as_tensor(T, **f64)
-        self.seg_qa[i] = torch.as_tensor(qa, **f64)
-        self.seg_qb[i] = torch.as_tensor(qb, **f64)
-        self.seg_comp[i] = torch.as_tensor(comp[0], **f64)
-        self.seg_comp_m[i] = torch.as_tensor(comp[1], **f64)
+        """Copy world ``i``'s trajectory (its last segments and their compensation tables) to the tensors."""
+        self.segments.mirror(i, self.arms[i], float(self.mass_np[i]))
         self.t_end[i] = self.arms[i].t_end
 
     def arm_targets(self, t: float, compensated: bool = True) -> torch.Tensor:
         """[N, 15] ``JointTrajectory.sample(t)`` of every world, gravity-compensated for its payload
         (``UpperBodyIK.gravity_compensated_targets``) unless ``compensated`` is False."""
-        N = self.num_worlds
-        started = self.seg_t0 <= t                                              # a prefix of the K slots
-        idx = started.sum(1) - 1
-        k = idx.clamp(min=0)
-        ar = torch.arange(N, device=self.device)
-        t0, T = self.seg_t0[ar, k], self.seg_T[ar, k]
-        u = torch.where(idx >= 0, _minimum_jerk((t - t0) / T), torch.zeros_like(t0))
-        qa, qb = self.seg_qa[ar, k], self.seg_qb[ar, k]
-        q = qa + (qb - qa) * u[:, None]
-        if not compensated:
-            return q
-        x = u * (COMP_NODES - 1)
-        j = x.floor().long().clamp(0, COMP_NODES - 2)
-        w = (x - j)[:, None]
-        table = torch.where((self.payload > 0)[:, None, None], self.seg_comp_m[ar, k], self.seg_comp[ar, k])
-        comp = table[ar, j] * (1 - w) + table[ar, j + 1] * w
-        return q + comp
+        return self.segments.targets(t, self.payload, compensated)
 
 
 class _Labels:
