@@ -11,9 +11,9 @@ squat, the retract after the release: about five per cycle, i.e. one every ~6 s 
 solve the pinocchio IK of :class:`lalo.task.manipulation.ArmPlanner` exactly as the C path does (a damped
 least-squares iteration per paddle pitch, no batched form) and append the waypoints to that world's
 :class:`lalo.task.manipulation.JointTrajectory`; the segments are mirrored into tensors and sampled in torch at
-the policy rate (:class:`lalo.task.batched_arms.ArmSegments`). The gravity compensation of the arm targets (``UpperBodyIK.gravity_compensated_targets``) is
-tabulated along each new segment at those events and interpolated in torch (exact at the waypoints, within
-~1e-4 rad between them).
+the policy rate (:class:`lalo.task.batched_arms.ArmSegments`). The gravity compensation of the arm targets
+(``UpperBodyIK.gravity_compensated_targets``) is tabulated along each new segment at those events and
+interpolated in torch (exact at the waypoints, within ~1e-4 rad between them).
 
 Transitions are logged like the C machine's (time, from, to, why @ pose); the texts of the reasons that
 summaries count (``pick refused``, ``no grasp``, ``timeout``, ...) are the same.
