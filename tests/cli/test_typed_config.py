@@ -22,6 +22,8 @@ from lalo.learning.launch import compose_train_config, env_config
     ("env.commands.zero_threshold=fast", "env.commands.zero_threshold", "could not be converted to Float"),
     ("env.observations.history_length=2.5", "env.observations.history_length", "could not be converted to Integer"),
     ("env.reference.enabled=maybe", "env.reference.enabled", "is not a valid bool"),
+    ("env.upper_body_curriculum.task_motion.probability=often", "env.upper_body_curriculum.task_motion.probability",
+     "could not be converted to Float"),
     ("reward.terms.foot_slip.weight=heavy", "reward.terms.foot_slip.weight", "could not be converted to Float"),
     ("reward.terms.stand_still.height_tolerance=loose", "reward.terms.stand_still.height_tolerance", "Float"),
     ("randomization.ground_friction.range=[0.1,high]", "randomization.ground_friction.range[1]", "Float"),
@@ -31,6 +33,8 @@ from lalo.learning.launch import compose_train_config, env_config
     # an unknown key: the error names the schema dataclass that lacks it
     ("env.commands.foo=1", "env.commands.foo", "Key 'foo' not in 'CommandConfig'"),
     ("env.upper_body_curriculum.rate=1", "env.upper_body_curriculum.rate", "not in 'UpperBodyCurriculumConfig'"),
+    ("env.upper_body_curriculum.task_motion.probabilty=0.1", "env.upper_body_curriculum.task_motion.probabilty",
+     "not in 'TaskMotionConfig'"),
     ("reward.terms.foot_slip.force_treshold=2.0", "reward.terms.foot_slip.force_treshold", "not in 'FootSlipTerm'"),
     ("reward.terms.foot_slipp.weight=1.0", "reward.terms.foot_slipp", "Key 'foot_slipp' not in 'RewardTerms'"),
     ("randomization.ground_friction.rnage=[0.1,1.0]", "randomization.ground_friction.rnage", "not in 'Row'"),

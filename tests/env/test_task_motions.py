@@ -248,6 +248,22 @@ def test_the_default_recipe_trains_with_the_task_and_omni_and_paper_do_not():
         assert not other["randomization"]["carried_box"]["enabled"]
 
 
+def test_task_motion_overrides_are_typed_at_composition_and_checked_by_name():
+    from hydra.errors import ConfigCompositionException
+
+    from lalo.learning.launch import compose_train_config, env_config
+
+    cfg = compose_train_config(["env.upper_body_curriculum.task_motion.probability=0.1",
+                                "env.upper_body_curriculum.task_motion.carries=[walk]"])
+    tm = env_config_from_dict(env_config(cfg)).upper_body_curriculum.task_motion
+    assert tm.probability == 0.1 and tm.carries == ("walk",) and tm.min_rho == 0.3  # the recipe's min_rho stays
+    with pytest.raises(ConfigCompositionException, match=r"env\.curriculum\.task_motion\.probability"):
+        compose_train_config(["env.curriculum.task_motion.probability=0.1"])  # the key before the rename
+    out_of_range = env_config(compose_train_config(["env.upper_body_curriculum.task_motion.probability=2.0"]))
+    with pytest.raises(EnvConfigError, match=r"upper_body_curriculum\.task_motion\.probability must lie in"):
+        env_config_from_dict(out_of_range)
+
+
 def test_task_motions_are_off_outside_the_curriculum_mode():
     for mode, p in (("external", 1.0), ("default", 1.0), ("curriculum", 0.0)):
         cfg = env_config_from_dict(upper_body_curriculum={"mode": mode, "task_motion": {"probability": p}})
