@@ -91,6 +91,58 @@ class TerminationConfig:
     max_base_height: float = 3.0         # m, pelvis z above the world origin (the floor)
 
 
+TASK_CARRIES = ("waist", "walk")
+"""Carry kinds of ``upper_body_curriculum.task_motion.carries``: the box task's ``TrialConfig.carry``
+(lalo.task.scene)."""
+
+
+@dataclasses.dataclass
+class TaskMotionConfig:
+    """Task motions in the upper-body curriculum (ours, issue #18 item 5; :mod:`lalo.env.task_motions`): with
+    ``probability`` per curriculum interval a world not in a motion plays one of the box task's pick-carry-place
+    motions (its IK waypoints and trajectories, lalo.task) instead of random targets; the motion also commands the
+    stops and squats (z_b*) and, in worlds with a ``randomization.carried_box``, puts the box on the hands while
+    it holds it. Only in ``mode: curriculum``; ``probability: 0`` = off (the paper)."""
+
+    probability: float = 0.0             # chance per curriculum interval (interval_s) that a free world starts one
+    min_rho: float = 0.0                 # motions start only once the curriculum's rho has reached this
+    carries: tuple[str, ...] = TASK_CARRIES  # "waist": swing the box onto a side table; "walk": carry it walking
+    pick_heights: tuple[float, ...] = (0.55, 0.65, 0.85, 0.95, 1.05)  # m, box centres: pallet layers, rack shelves
+    place_heights: tuple[float, ...] = (0.93, 0.80, 0.68)             # m, box centres on the place tables
+    pick_offset: tuple[float, float, float] = (0.03, 0.05, 8.0)       # m, m, deg: stop errors at the pick (+, 0, -)
+    side_offset: float = 0.56            # m, the waist carry's side tables beside the pelvis (lalo.task.scene)
+    nominal_mass: float = 5.0            # kg the arm IK checks the joint torques for (the phase machine's)
+    speed_scale: float = 1.0             # x the phase machine's arm and waist speeds (1 = the task's own)
+    approach_s: float = 2.0              # s of sampled commands (walking to the box) before the pick
+    carry_s: float = 6.0                 # s of sampled commands with the box held (carry="walk")
+    blend_s: float = 1.0                 # s (at least) from the current targets into the motion
+    load_ramp_s: float = 0.3             # s the box load takes to come onto / off the hands (lift / place)
+    gravity_compensation: bool = True    # arm targets + static torque / kp, as the task's episode sends them
+
+    def validate(self, where: str = "upper_body_curriculum.task_motion") -> None:
+        """Domain checks (the types are the schema's), each error naming its key under ``where``."""
+        E = EnvConfigError
+        for name in ("probability", "min_rho"):
+            check_in(getattr(self, name), f"{where}.{name}", 0.0, 1.0, E)
+        if not self.carries:
+            raise E(f"{where}.carries must name at least one of {list(TASK_CARRIES)}")
+        for i, carry in enumerate(self.carries):
+            check_choice(carry, f"{where}.carries[{i}]", TASK_CARRIES, E)
+        for name in ("pick_heights", "place_heights"):
+            if not getattr(self, name):
+                raise E(f"{where}.{name} must hold at least one box-centre height (m)")
+            for i, h in enumerate(getattr(self, name)):
+                check_in(h, f"{where}.{name}[{i}] (a box-centre height, m)", 0.2, 1.5, E)
+        if len(self.pick_offset) != 3:
+            raise E(f"{where}.pick_offset must be [dx m, dy m, yaw deg], got {list(self.pick_offset)}")
+        for i, v in enumerate(self.pick_offset):
+            check_number(v, f"{where}.pick_offset[{i}]", E)
+        for name in ("side_offset", "nominal_mass", "speed_scale", "approach_s", "blend_s"):
+            check_number(getattr(self, name), f"{where}.{name}", E, positive=True)
+        for name in ("carry_s", "load_ramp_s"):
+            check_number(getattr(self, name), f"{where}.{name}", E, nonnegative=True)
+
+
 @dataclasses.dataclass
 class UpperBodyCurriculumConfig:
     """Upper-body curriculum (§III-C-2, HOMIE): random upper-body targets, intensity rho (``env.upper_body_curriculum``;
@@ -102,6 +154,7 @@ class UpperBodyCurriculumConfig:
     rho_step: float = 0.05
     success_ratio: float = 0.8           # rho rises when lin-vel tracking > ratio * its maximum
     update_interval_steps: int = 24      # rho is re-evaluated once per this many policy steps (one PPO rollout)
+    task_motion: TaskMotionConfig = dataclasses.field(default_factory=TaskMotionConfig)  # the box task's motions
 
 
 @dataclasses.dataclass
@@ -170,6 +223,7 @@ class EnvConfig(EnvSettings):
         check_choice(u.mode, "upper_body_curriculum.mode", UPPER_BODY_MODES, E)
         check_in(u.rho_init, "upper_body_curriculum.rho_init", 0.0, 1.0, E)
         check_positive_int(u.update_interval_steps, "upper_body_curriculum.update_interval_steps", E)
+        u.task_motion.validate()
         check_number(self.reference.cycle_time, "reference.cycle_time", E, positive=True)
         check_number(self.reference.clearance, "reference.clearance", E, nonnegative=True)
 

@@ -1,6 +1,7 @@
 """The episode statistics a LaloEnv logs in ``extras["log"]`` (rsl-rl's logger writes them to TensorBoard): per-term
 reward means of finished episodes, terminations, numerical-failure counters, tracking metrics, speed ratios by
-command direction, and the randomization's log keys. Tensors only (no host syncs): part of the step graphs."""
+command direction, the randomization's log keys and, when on, the task motions'. Tensors only (no host syncs): part
+of the step graphs."""
 from __future__ import annotations
 
 import torch
@@ -53,6 +54,8 @@ class EpisodeLog:
         out.update(self._direction_ratios(state))
         for k, v in self.randomizer.log_stats().items():
             out[k if "/" in k else f"Randomization/{k}"] = v
+        if self.task_motions is not None:
+            out.update(self.task_motions.log_stats())
         return out
 
     def _direction_ratios(self, state: RewardState) -> dict[str, torch.Tensor]:

@@ -181,9 +181,14 @@ class BaseMassOffset(TableRow):
         w["body_mass_scale"][:, rz._base] = (rz._m_base + rz.base_mass_offset) / rz._m_base
 
 
+def _box_on_hand(rz: Randomizer) -> Tensor:
+    """[N, 1] kg of the carried box on each hand now: half its share ``box_load`` of ``box_mass``."""
+    return 0.5 * (rz.box_mass * rz.box_load)[:, None]
+
+
 class HandMassOffset(TableRow):
     """Each paddle (hand) mass + its own sample (kg); the carried box (:class:`CarriedBoxRow`) hangs half on each
-    hand on top, and the critic's hand columns hold the total extra mass on each hand."""
+    hand on top (its share on the hands now), and the critic's hand columns hold the total extra mass on each hand."""
 
     name, title = "hand_mass_offset", "Hand Mass Offset"
     config = Row(range=(-0.1, 0.3), unit="kg", operator="additive", sampled="startup")
@@ -191,7 +196,7 @@ class HandMassOffset(TableRow):
     state = {"hand_mass_offset": State((2,))}
     writes = ("body_mass",)
     privileged = (Columns(("hand_mass_offset_left", "hand_mass_offset_right"),
-                          lambda rz: rz.hand_mass_offset + 0.5 * rz.box_mass[:, None], at=6),)
+                          lambda rz: rz.hand_mass_offset + _box_on_hand(rz), at=6),)
     factors = (Factor("hand_mass_offset", "kg", ("hand_mass_offset_left", "hand_mass_offset_right"), "sum"),)
     log = {"hand_mass_offset_kg": _mean("hand_mass_offset")}
 
@@ -205,7 +210,7 @@ class HandMassOffset(TableRow):
 
     def write(self, w, rz):
         m_hand = rz._nom["body_mass"][rz._hands_t]
-        w["body_mass_scale"][:, rz._hands_t] = (m_hand + rz.hand_mass_offset + 0.5 * rz.box_mass[:, None]) / m_hand
+        w["body_mass_scale"][:, rz._hands_t] = (m_hand + rz.hand_mass_offset + _box_on_hand(rz)) / m_hand
 
 
 class BaseComOffset(TableRow):
@@ -421,13 +426,33 @@ class CarriedBox:
 
 
 class CarriedBoxRow(TableRow):
-    """The carried box as a row: ``box_mass [N]`` kg (0 = no box), written with the hand masses (the Hand Mass
-    Offset row's write and critic columns add box / 2 to each hand)."""
+    """The carried box as a row: ``box_mass [N]`` kg (0 = no box) and ``box_load [N]``, the share of it on the hands
+    now (1 = always, the default; the task motions of the upper-body curriculum move it: :meth:`hold`), written
+    with the hand masses (the Hand Mass Offset row's write and critic columns add box_load x box / 2 to each hand)."""
 
     name, title, config = "carried_box", "Carried Box (ours)", CarriedBox()
-    state = {"box_mass": State()}
+    state = {"box_mass": State(), "box_load": State(init=1.0, settable=False)}
     writes = ("body_mass",)
     log = {"box_mass_kg": _mean("box_mass")}
+
+    @staticmethod
+    def hold(rz: Randomizer, load: Tensor) -> None:
+        """Put the share ``load`` [N] (0..1) of each world's box on its hands now: ``box_load``, and in place the
+        hands' ``body_mass`` and ``body_inertia`` as the ``body_mass`` target writes them (from the nominal hand,
+        inertia scaled with the mass) and ``body_subtreemass`` (the hands' change added to the subtrees holding
+        them). Per policy step (:mod:`lalo.env.task_motions`): no host sync, no ``set_const``, fixed addresses
+        (CUDA-graph safe); ``body_invweight0`` keeps its startup value, which only scales the contacts' softness
+        (docs/task.md). Without per-world masses only ``box_load`` changes."""
+        rz.box_load.copy_(load)
+        mass, inertia = rz._fields["body_mass"], rz._fields["body_inertia"]
+        if mass is None or inertia is None:
+            return
+        m_hand = rz._nom["body_mass"][rz._hands_t]
+        m = m_hand + rz.hand_mass_offset + _box_on_hand(rz)
+        if rz._subtreemass is not None:
+            rz._subtreemass.add_(((m - mass[:, rz._hands_t]).unsqueeze(2) * rz._hand_subtrees).sum(1))
+        mass[:, rz._hands_t] = m
+        inertia[:, rz._hands_t] = rz._nom["body_inertia"][rz._hands_t] * (m / m_hand)[..., None]
 
     def sampled(self, row: Any) -> str:
         return "startup"

@@ -28,7 +28,7 @@ import torch
 from torch import Tensor
 
 from lalo.env.randomization_rows import TARGETS, Columns, Draw, TableRow, Target, suggest
-from lalo.env.randomization_table import LEGS, PUSH_ACTIVE
+from lalo.env.randomization_table import LEGS, PUSH_ACTIVE, CarriedBoxRow
 
 log = logging.getLogger("lalo.env.randomization")
 
@@ -51,7 +51,8 @@ class Randomizer:
     (effective e), ``contact_damping_ratio [N]``, ``base_mass_offset [N]`` kg, ``hand_mass_offset [N, 2]`` kg,
     ``base_com_offset [N, 3]`` m, ``link_mass_scale [N, L]``, ``joint_friction / joint_armature [N, 27]``,
     ``kp_factor / kd_factor / torque_factor [N, 27]``, ``joint_pos_offset [N, 27]`` rad (the env adds it to the
-    PD target), ``action_delay / obs_delay [N]`` long (physics steps), ``box_mass [N]`` kg, ``push_lin_vel
+    PD target), ``action_delay / obs_delay [N]`` long (physics steps), ``box_mass [N]`` kg and ``box_load [N]`` (its
+    share on the hands now: :meth:`write_box_load`), ``push_lin_vel
     [N, 2]``, ``push_ang_vel [N, 3]`` (last push); and the push timer's ``push_active [N]`` bool,
     ``time_since_push [N]`` s (since the last push or the episode start), ``level [N]`` (curriculum ℓ).
     """
@@ -153,6 +154,9 @@ class Randomizer:
         lt = lambda a: torch.as_tensor(np.asarray(a, dtype=np.int64), device=dev)  # noqa: E731
         self._cg, self._dofs, self._acts = lt(self._contact_geoms_np), lt(self._dofs_np), lt(self._acts_np)
         self._links_t, self._hands_t = lt(self._links), lt(self._hands)
+        chains = [_chain(mjm.body_parentid, h) for h in self._hands]  # each hand and the bodies above it
+        self._hand_subtrees = torch.tensor([[float(b in c) for b in range(mjm.nbody)] for c in chains], device=dev)
+        """[2, nbody]: 1 where a body's subtree holds the hand (``body_subtreemass``; ``CarriedBoxRow.hold``)."""
         self._leg_ids = lt(np.arange(LEGS))
         f32 = lambda a: torch.as_tensor(np.asarray(a, dtype=np.float32), device=dev)  # noqa: E731
         self._nom = {f: f32(getattr(mjm, f)) for t in self.targets.values() for f in t.fields}
@@ -192,6 +196,8 @@ class Randomizer:
         for f in ("body_subtreemass", "body_invweight0", "dof_invweight0"):
             if const and sim.model_field(f).shape[0] != n:
                 raise ValueError(f"randomization: set_const output {f!r} must be batched (SimConfig.batched_fields)")
+        sub = sim.model_field("body_subtreemass")
+        self._subtreemass = sub if sub.dim() == 2 and sub.shape[0] == n else None
 
     def _make_state(self) -> None:
         n, dims = self.num_worlds, {"joints": self.num_joints, "links": len(self._links)}
@@ -353,6 +359,12 @@ class Randomizer:
                         why, float(state["level"]))
             self.level.fill_(float(state["level"]))
 
+    def write_box_load(self, load: Tensor) -> None:
+        """Put the share ``load`` [N] (0..1) of each world's carried box on its hands now (``box_load``; in place,
+        per policy step, no host sync): :meth:`CarriedBoxRow.hold <lalo.env.randomization_table.CarriedBoxRow.hold>`,
+        called by :mod:`lalo.env.task_motions`; docs/task.md."""
+        CarriedBoxRow.hold(self, load)
+
     def set_param(self, name: str, value: Tensor | float | Sequence[float]) -> None:
         """Override per-world values (effective units, broadcast to the attribute's shape) and
         write them to the model, e.g. ``set_param("ground_friction", [0.1, 3.0, ...])`` for an
@@ -455,6 +467,15 @@ class Randomizer:
             "Curriculum/randomization_full_fraction": (self.level >= 1.0).to(torch.float32).mean(),
         })
         return out
+
+
+def _chain(parent: np.ndarray, body: int) -> set[int]:
+    """``body`` and the bodies above it in the kinematic tree, up to the world body 0."""
+    out = {body}
+    while body != 0:
+        body = int(parent[body])
+        out.add(body)
+    return out
 
 
 def _norm(c: Columns, row: TableRow | None) -> tuple[float, float]:

@@ -10,9 +10,9 @@ the squat, the lift and carry segments on a closed grasp, a place planned before
 squat, the retract after the release: about five per cycle, i.e. one every ~6 s of a world's time). These
 solve the pinocchio IK of :class:`lalo.task.manipulation.ArmPlanner` exactly as the C path does (a damped
 least-squares iteration per paddle pitch, no batched form) and append the waypoints to that world's
-:class:`lalo.task.manipulation.JointTrajectory`; the segments are mirrored into tensors
-(:mod:`lalo.task.batched_arms`) and sampled in torch at the policy rate. The gravity compensation of the arm
-targets (``UpperBodyIK.gravity_compensated_targets``) is tabulated along each new segment at those events and
+:class:`lalo.task.manipulation.JointTrajectory`; the segments are mirrored into tensors and sampled in torch at
+the policy rate (:class:`lalo.task.batched_arms.ArmSegments`). The gravity compensation of the arm targets
+(``UpperBodyIK.gravity_compensated_targets``) is tabulated along each new segment at those events and
 interpolated in torch (exact at the waypoints, within ~1e-4 rad between them).
 
 Transitions are logged like the C machine's (time, from, to, why @ pose); the texts of the reasons that
@@ -26,9 +26,9 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
+from lalo.task.batched_arms import ArmSegments
 from lalo.task.ik import UnreachableError
-from lalo.task.batched_arms import BatchedArmTrajectories
-from lalo.task.manipulation import ArmPlanner, PickPlan, PlacePlan, box_axes
+from lalo.task.manipulation import ArmPlanner, JointTrajectory, PickPlan, PlacePlan, box_axes
 from lalo.task.phases import NAV_PHASES, MachineConfig, Phase, TaskGoal
 
 __all__ = ["BatchedTaskMachine", "PHASES"]
@@ -106,7 +106,11 @@ class BatchedTaskMachine:
         self.placed: list[list[tuple[int, np.ndarray]]] = [[] for _ in range(N)]
         self.picks: list[PickPlan | None] = [None] * N
         self.place_plans: list[PlacePlan | None] = [None] * N
-        self.arms = BatchedArmTrajectories(planner, self.mass_np, self.cfg, dev)
+        vmax = planner.robot.velocity_limit[planner.ik.upper_ids].copy()
+        vmax[0] = self.cfg.waist_speed / self.cfg.arm_speed_fraction  # the waist swings the box: slow
+        self.arms = [JointTrajectory(planner.ready, vmax, speed_fraction=self.cfg.arm_speed_fraction) for _ in range(N)]
+        self.segments = ArmSegments(planner.ik, planner.ready, self.mass_np, dev)  # the arms in tensors
+        self.t_end = z(N)
         self._pending: list[tuple[torch.Tensor, torch.Tensor, int, str, torch.Tensor | None]] = []
 
     # -- views -----------------------------------------------------------------------------------
@@ -387,7 +391,7 @@ class BatchedTaskMachine:
         m = ph == P[Phase.SQUAT]
         self._track(t, m, det_T, det_ok)
         plan = self._settled(t, m, (base_height - self.z_target).abs() < c.height_tolerance) & has_frame
-        done = self.arms.t_end <= t
+        done = self.t_end <= t
         # REACH
         self._go(t, (ph == P[Phase.REACH]) & done, Phase.GRASP, "paddles pressed on the box faces")
         # GRASP
@@ -470,19 +474,19 @@ class BatchedTaskMachine:
                 self.arms[i].go_to(t, pick.approach)
             self.arms[i].go_to(t, pick.pregrasp)
             self.arms[i].go_to(t, pick.grasp)
-            self.arms.mirror(i)
+            self._mirror(i)
             self._go_one(t, i, Phase.REACH, f"pick planned at paddle pitch {pick.pitch_deg:.0f} deg")
         for i in held.nonzero().flatten().cpu().tolist():
             self.arms[i].go_to(t, self.picks[i].lift)
             self.arms[i].go_to(t, self.picks[i].carry)
-            self.arms.mirror(i)
+            self._mirror(i)
             self._go_one(t, i, Phase.LIFT, "both paddles in contact: box held")
         for i in swing.nonzero().flatten().cpu().tolist():
             plan_ = self._plan_place(t, i, Twp[i], qn[i], h[i], predict_squat=True)
             if plan_ is None:
                 continue
             self.arms[i].go_to(t, plan_.preplace)
-            self.arms.mirror(i)
+            self._mirror(i)
             self._go_one(t, i, Phase.SWING, f"turn the box over the place target with the waist "
                                             f"({plan_.preplace[0]:+.2f} rad)")
         for i in place.nonzero().flatten().cpu().tolist():
@@ -492,7 +496,7 @@ class BatchedTaskMachine:
             self.place_plans[i] = plan_
             self.arms[i].go_to(t, plan_.preplace)
             self.arms[i].go_to(t, plan_.place)
-            self.arms.mirror(i)
+            self._mirror(i)
             self._go_one(t, i, Phase.LOWER, "place planned")
         for i in released.nonzero().flatten().cpu().tolist():
             s = int(self.slot[i])
@@ -503,7 +507,7 @@ class BatchedTaskMachine:
             self.arms[i].go_to(t, pp.release)
             self.arms[i].go_to(t, pp.clear)
             self.arms[i].go_to(t, self.planner.ready)
-            self.arms.mirror(i)
+            self._mirror(i)
             self.picks[i] = None
             self.has_pick[i] = False
             self._go_one(t, i, Phase.RETRACT, "released")
@@ -543,10 +547,16 @@ class BatchedTaskMachine:
     def _fail_one(self, t: float, i: int, why: str) -> None:
         self._go_one(t, i, Phase.FAILED, why)
 
+    # -- the arm trajectories in tensors -------------------------------------------------------------
+    def _mirror(self, i: int) -> None:
+        """Copy world ``i``'s trajectory (its last segments and their compensation tables) to the tensors."""
+        self.segments.mirror(i, self.arms[i], float(self.mass_np[i]))
+        self.t_end[i] = self.arms[i].t_end
 
     def arm_targets(self, t: float, compensated: bool = True) -> torch.Tensor:
-        """[N, 15] every world's arm targets at ``t`` (:meth:`BatchedArmTrajectories.targets`)."""
-        return self.arms.targets(t, self.payload, compensated)
+        """[N, 15] ``JointTrajectory.sample(t)`` of every world, gravity-compensated for its payload
+        (``UpperBodyIK.gravity_compensated_targets``) unless ``compensated`` is False."""
+        return self.segments.targets(t, self.payload, compensated)
 
 
 class _Labels:
