@@ -164,7 +164,7 @@ def test_none_yaml_disables_everything():
         ({"base_mass_offset": {"sampled": "reset"}}, r"base_mass_offset: sampled 'reset' not supported"),
         ({"action_latency": {"unit": "s"}}, r"action_latency: unit is 'ms'"),
         ({"ground_friction": {"range": [0.1]}}, r"ground_friction.*\[lo, hi\]"),
-        ({"ground_friction": {"range": ["1e-3", 1.0]}}, r"ground_friction.*finite number.*1.0e-3"),
+        ({"ground_friction": {"range": ["1e-3", 1.0]}}, r"ground_friction.*finite number.*YAML 1.1 reads"),
         ({"ground_friction": {"enabled": "yes"}}, r"ground_friction.enabled: expected true/false"),
         ({"pushes": {"interval_s": [0.0, 2.0]}}, r"pushes.interval_s must be > 0"),
     ],

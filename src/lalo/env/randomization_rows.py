@@ -23,7 +23,6 @@ declarations of Table III are :mod:`lalo.env.randomization_table`.
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import math
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -31,6 +30,8 @@ from typing import TYPE_CHECKING, Any, ClassVar
 
 import torch
 from torch import Tensor
+
+from lalo.config_checks import did_you_mean, is_number, yaml_float_hint
 
 if TYPE_CHECKING:
     from lalo.env.randomizer import Randomizer
@@ -281,15 +282,12 @@ def restitution_from_damping_ratio(z: Tensor) -> Tensor:
 
 
 # ------------------------------------------------------------------------------------------ config parsing
-def suggest(word: str, options: Sequence[str]) -> str:
-    close = difflib.get_close_matches(word, list(options), n=1, cutoff=0.6)
-    return f" (did you mean {close[0]!r}?)" if close else ""
+suggest = did_you_mean  # the one did-you-mean hint of lalo.config_checks
 
 
 def parse_num(v: Any, where: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
-        hint = " (YAML 1.1 reads '1e-3' as a string: write 1.0e-3)" if isinstance(v, str) else ""
-        raise ValueError(f"{where}: expected a finite number, got {v!r}{hint}")
+    if not is_number(v) or not math.isfinite(float(v)):
+        raise ValueError(f"{where}: expected a finite number, got {v!r}{yaml_float_hint(v)}")
     return float(v)
 
 
