@@ -22,6 +22,7 @@ declarations of Table III are :mod:`lalo.env.randomization_table`.
 """
 from __future__ import annotations
 
+import abc
 import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -197,7 +198,7 @@ class Draw:
 
 
 # ------------------------------------------------------------------------------------------ the row
-class TableRow:
+class TableRow(abc.ABC):
     """One randomization row, declared once (subclass it; see the module docstring). Instances are stateless:
     the per-world values live in the ``Randomizer`` (attributes named by ``state``)."""
 
@@ -249,9 +250,9 @@ class TableRow:
         """Checks that need the model (called when the row is on); raise ``ValueError`` naming the row."""
 
     # -- values --------------------------------------------------------------------------------------
+    @abc.abstractmethod
     def draw(self, d: Draw) -> dict[str, Tensor]:
-        """New effective values for all worlds: ``{state name: tensor}``."""
-        raise NotImplementedError(f"{type(self).__name__}.draw")
+        """New effective values for all worlds: ``{state name: tensor}`` (every row declares it)."""
 
     def write(self, w: dict[str, Tensor], rz: Randomizer) -> None:
         """Edit the working tensors ``w`` of :data:`TARGETS` named in ``writes`` from the row's state."""

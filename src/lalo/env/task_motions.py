@@ -162,17 +162,10 @@ class _Timeline:
         self.hold(max(0, step - self.k), z, override)
 
 
-def _pose(x: float, y: float, z: float, yaw: float = 0.0) -> np.ndarray:
-    T = np.eye(4)
-    c, s = math.cos(yaw), math.sin(yaw)
-    T[:3, :3] = [[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]]
-    T[:3, 3] = (x, y, z)
-    return T
-
-
 def _clip(name: str, planner, mc, cfg: TaskMotionConfig, dt: float, height_rate: float | None, carry: str,
           side: float, pick_h: float, place_h: float, offset: tuple[float, float, float]) -> MotionClip:
     """One pick-carry-place motion of the phase machine (lalo.task.phases), planned in the pelvis frame."""
+    from lalo.task.boxes import pose_from_xyz_yaw as _pose
     from lalo.task.manipulation import JointTrajectory
 
     squat = lambda h: float(np.clip(h - mc.box_above_pelvis, mc.min_height, mc.max_height))  # noqa: E731  the machine's

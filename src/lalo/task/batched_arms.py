@@ -13,15 +13,12 @@ import math
 import numpy as np
 import torch
 
+from lalo.env.task_motions import minimum_jerk  # the torch form of JointTrajectory.minimum_jerk
+
 __all__ = ["ArmSegments", "COMP_NODES", "SEGMENTS"]
 
 SEGMENTS = 4        # arm segments mirrored per world (an event appends at most 3; older ones have ended)
 COMP_NODES = 9      # gravity-compensation table nodes along a segment
-
-
-def _minimum_jerk(s: torch.Tensor) -> torch.Tensor:
-    s = s.clamp(0.0, 1.0)
-    return s ** 3 * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
 class ArmSegments:
@@ -83,7 +80,7 @@ class ArmSegments:
         k = idx.clamp(min=0)
         ar = torch.arange(N, device=self.device)
         t0, T = self.t0[ar, k], self.T[ar, k]
-        u = torch.where(idx >= 0, _minimum_jerk((t - t0) / T), torch.zeros_like(t0))
+        u = torch.where(idx >= 0, minimum_jerk((t - t0) / T), torch.zeros_like(t0))
         qa, qb = self.qa[ar, k], self.qb[ar, k]
         q = qa + (qb - qa) * u[:, None]
         if not compensated:
