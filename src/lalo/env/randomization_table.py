@@ -186,6 +186,11 @@ def _box_on_hand(rz: Randomizer) -> Tensor:
     return 0.5 * (rz.box_mass * rz.box_load)[:, None]
 
 
+def _hand_mass(rz: Randomizer) -> Tensor:
+    """[N, 2] kg each paddle now: nominal + its Hand Mass Offset + its half of the box share held."""
+    return rz._nom["body_mass"][rz._hands_t] + rz.hand_mass_offset + _box_on_hand(rz)
+
+
 class HandMassOffset(TableRow):
     """Each paddle (hand) mass + its own sample (kg); the carried box (:class:`CarriedBoxRow`) hangs half on each
     hand on top (its share on the hands now), and the critic's hand columns hold the total extra mass on each hand."""
@@ -209,8 +214,7 @@ class HandMassOffset(TableRow):
         return {"hand_mass_offset": d.uniform(2)}
 
     def write(self, w, rz):
-        m_hand = rz._nom["body_mass"][rz._hands_t]
-        w["body_mass_scale"][:, rz._hands_t] = (m_hand + rz.hand_mass_offset + _box_on_hand(rz)) / m_hand
+        w["body_mass_scale"][:, rz._hands_t] = _hand_mass(rz) / rz._nom["body_mass"][rz._hands_t]
 
 
 class BaseComOffset(TableRow):
@@ -448,7 +452,7 @@ class CarriedBoxRow(TableRow):
         if mass is None or inertia is None:
             return
         m_hand = rz._nom["body_mass"][rz._hands_t]
-        m = m_hand + rz.hand_mass_offset + _box_on_hand(rz)
+        m = _hand_mass(rz)
         if rz._subtreemass is not None:
             rz._subtreemass.add_(((m - mass[:, rz._hands_t]).unsqueeze(2) * rz._hand_subtrees).sum(1))
         mass[:, rz._hands_t] = m
