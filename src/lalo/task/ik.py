@@ -14,8 +14,18 @@ it) and solves both paddles at once with damped least squares in the paddles' lo
   on the face,
 * joint limits (with a margin) by projection after every step and a posture bias toward
   ``q_rest`` in the null space,
-* static torque limits: gravity of the arms plus each paddle's share of the payload and the squeeze
-  force, ``tau = g(q) + sum_h J_h^T f_h``, within ``torque_margin`` x the effort limit.
+* static torque limits while holding a box (:meth:`UpperBodyIK.holding_statics`): the paddle faces are
+  flat contact patches, so the box acts on each paddle with a contact *wrench*, not a force at the face
+  centre. The wrench is a sum of forces at the patch corners, each inside MuJoCo's pyramidal friction
+  cone (the scene's ``cone="pyramidal"``, the paddle's friction), with each paddle's normal force at
+  least the squeeze ``squeeze_n`` (the friction it takes to hold the box, with the planner's safety
+  factor) and the two wrenches balancing the box's weight at its centre of mass. Among those, a linear
+  program (scipy's HiGHS) takes the one with the smallest largest ``|tau_j| / effort_j`` of
+  ``tau = g(q) - sum_h J_h^T w_h``; it must stay within ``torque_margin``. The corners are pulled in to
+  ``cop_fraction`` of the patch, so the centre of pressure keeps a margin from the paddle's edges.
+  (A force at the face centre, :meth:`UpperBodyIK.static_torque`, puts the whole squeeze 0.14 m from the
+  wrist-roll axis: 8.6 Nm for a 10 kg box, where a flat paddle pressed on a flat face shifts its centre of
+  pressure toward the wrist and needs 4-5 Nm.)
 
 A target that fails any check is **refused**: :meth:`UpperBodyIK.solve` returns an
 :class:`IKResult` with ``ok=False`` and ``reason`` naming what failed, and
@@ -26,12 +36,14 @@ from __future__ import annotations
 
 import dataclasses
 
+import mujoco
 import numpy as np
 import pinocchio as pin
+from scipy.optimize import linprog
 
 from lalo.robot import Robot, load_robot
 
-__all__ = ["IKConfig", "IKResult", "UnreachableError", "UpperBodyIK", "GRAVITY"]
+__all__ = ["GraspStatics", "IKConfig", "IKResult", "UnreachableError", "UpperBodyIK", "GRAVITY"]
 
 GRAVITY = 9.81
 
@@ -55,6 +67,7 @@ class IKConfig:
     limit_margin: float = 0.02        # rad kept from the joint limits
     posture_gain: float = 0.05        # null-space pull toward q_rest per iteration
     torque_margin: float = 0.9        # static torque must stay below this fraction of the effort limit
+    cop_fraction: float = 0.7         # the centre of pressure stays within this fraction of the paddle's half-sizes
 
 
 @dataclasses.dataclass
@@ -71,6 +84,22 @@ class IKResult:
     torque: np.ndarray          # [15] static torque at q with the payload (Nm)
     torque_ratio: float         # max |torque| / effort limit over the upper body
     iterations: int
+
+
+@dataclasses.dataclass
+class GraspStatics:
+    """Static torques holding a box between the paddles (:meth:`UpperBodyIK.holding_statics`).
+
+    ``wrench`` [2, 6]: force and moment (about the face centre, pelvis axes) of the box on the left / right
+    paddle; ``normal`` [2]: their normal (squeeze) forces (N); ``cop`` [2, 2]: centre of pressure in each
+    face (m, along the paddle's x and z from the face centre); ``torque`` [15] (Nm); ``ratio``: largest
+    ``|torque| / effort``."""
+
+    torque: np.ndarray
+    ratio: float
+    wrench: np.ndarray
+    normal: np.ndarray
+    cop: np.ndarray
 
 
 class UpperBodyIK:
@@ -102,6 +131,14 @@ class UpperBodyIK:
         self.frames = tuple(self.pm.frame_id(s) for s in self.robot.hand_sites)  # left, right
         self.q_default = self.robot.default_pos[self.upper_ids].copy()
         self._q_full = self.robot.default_pos.copy()
+        # the paddle faces (MuJoCo geoms of the hand bodies): half-sizes along the paddle's x and z, friction
+        mj = mujoco.MjModel.from_xml_path(str(self.robot.mjcf))
+        geoms = [g for g in range(mj.ngeom) if mj.geom_bodyid[g] == mj.body(self.robot.hand_bodies[0]).id
+                 and mj.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX]
+        if not geoms:
+            raise ValueError(f"{self.robot.mjcf.name}: hand body {self.robot.hand_bodies[0]!r} has no box geom (paddle)")
+        self.face_half = mj.geom_size[geoms[0]][[0, 2]].copy()   # [x, z] half-sizes of the face (m)
+        self.face_friction = float(mj.geom_friction[geoms[0], 0])  # MuJoCo takes the larger of the two geoms'
 
     # -- kinematics ------------------------------------------------------------------------------
     def _pin_q(self, q_upper: np.ndarray) -> np.ndarray:
@@ -130,10 +167,74 @@ class UpperBodyIK:
             tau -= J.T @ f  # generalized gravity is the torque the motors must supply; external forces reduce it
         return tau
 
+    def holding_statics(self, q_upper: np.ndarray, payload_kg: float, squeeze_n: float = 0.0,
+                        box_com: np.ndarray | None = None) -> GraspStatics:
+        """The least-loading static torques [15] holding a box of ``payload_kg`` between the paddle faces at
+        ``q_upper``: a linear program over the contact wrenches of the two face patches (module docstring).
+        ``box_com`` [3] (pelvis frame): the box's centre of mass; None: midway between the face centres.
+        ``squeeze_n``: the least normal force per paddle."""
+        cfg = self.cfg
+        qp = self._pin_q(q_upper)
+        g = pin.computeGeneralizedGravity(self.model, self.data, qp)[self.v_idx].copy()
+        pin.computeJointJacobians(self.model, self.data, qp)
+        pin.updateFramePlacements(self.model, self.data)
+        mu = self.face_friction
+        hx, hz = cfg.cop_fraction * self.face_half
+        origins, cols, A, cop_rows = [], [], [], []
+        for fid, side in zip(self.frames, (1.0, -1.0)):
+            M = self.data.oMf[fid]
+            o, R = M.translation.copy(), M.rotation
+            n, tx, tz = side * R[:, 1], R[:, 0], R[:, 2]  # force of the box on the paddle pushes it outward
+            J = pin.getFrameJacobian(self.model, self.data, fid, pin.LOCAL_WORLD_ALIGNED)[:, self.v_idx]
+            origins.append(o)
+            for a in (-hx, hx):
+                for b in (-hz, hz):
+                    r = a * tx + b * tz
+                    for t_dir in (tx, -tx, tz, -tz):  # the edges of MuJoCo's pyramidal friction cone
+                        d = n + mu * t_dir
+                        w = np.concatenate([d, np.cross(r, d)])
+                        cols.append((len(origins) - 1, o + r, d))
+                        A.append(-J.T @ w)
+                        cop_rows.append((a, b))
+        A = np.array(A).T                                  # [15, K]: tau = g + A lam
+        K = A.shape[1]
+        c = np.mean(origins, axis=0) if box_com is None else np.asarray(box_com, dtype=np.float64)
+        # the box in equilibrium: the paddles carry its weight, no net moment about its centre of mass
+        Aeq = np.zeros((6, K))
+        for k, (_, p, d) in enumerate(cols):
+            Aeq[:3, k], Aeq[3:, k] = d, np.cross(p - c, d)
+        beq = np.array([0.0, 0.0, -payload_kg * GRAVITY, 0.0, 0.0, 0.0])
+        side_of = np.array([h for h, _, _ in cols])
+        # variables [lam (K), s]: minimise s with |g + A lam| <= s effort, normal force per paddle >= squeeze_n
+        e = self.effort
+        Aub = np.block([[A, -e[:, None]], [-A, -e[:, None]],
+                        [-(side_of == 0)[None, :].astype(float), np.zeros((1, 1))],
+                        [-(side_of == 1)[None, :].astype(float), np.zeros((1, 1))]])
+        bub = np.concatenate([-g, g, [-squeeze_n, -squeeze_n]])
+        cost = np.concatenate([np.full(K, 1e-6), [1.0]])   # a tie-break toward the smallest squeeze
+        res = linprog(cost, A_ub=Aub, b_ub=bub, A_eq=np.hstack([Aeq, np.zeros((6, 1))]), b_eq=beq,
+                      bounds=[(0, None)] * (K + 1), method="highs")
+        if res.status != 0:
+            nan = np.full(len(g), np.nan)
+            return GraspStatics(nan, float("inf"), np.full((2, 6), np.nan), np.full(2, np.nan), np.full((2, 2), np.nan))
+        lam = res.x[:K]
+        tau = g + A @ lam
+        wrench, normal, cop = np.zeros((2, 6)), np.zeros(2), np.zeros((2, 2))
+        for k, (h, p, d) in enumerate(cols):
+            wrench[h, :3] += lam[k] * d
+            wrench[h, 3:] += lam[k] * np.cross(p - origins[h], d)
+            normal[h] += lam[k]
+            cop[h] += lam[k] * np.array(cop_rows[k])
+        cop /= np.maximum(normal, 1e-9)[:, None]
+        return GraspStatics(tau, float(np.max(np.abs(tau) / e)), wrench, normal, cop)
+
     # -- solve -----------------------------------------------------------------------------------
     def solve(self, T_left: np.ndarray, T_right: np.ndarray, q_seed: np.ndarray | None = None,
-              q_rest: np.ndarray | None = None, payload_kg: float = 0.0, squeeze_n: float = 0.0) -> IKResult:
-        """Joint vector [15] putting the paddle faces on ``T_left`` / ``T_right`` (4x4, pelvis frame)."""
+              q_rest: np.ndarray | None = None, payload_kg: float = 0.0, squeeze_n: float = 0.0,
+              box_com: np.ndarray | None = None) -> IKResult:
+        """Joint vector [15] putting the paddle faces on ``T_left`` / ``T_right`` (4x4, pelvis frame); with a
+        payload, held between the faces with at least ``squeeze_n`` per paddle, its centre of mass at
+        ``box_com`` [3] (None: midway between the targets)."""
         cfg = self.cfg
         targets = [np.asarray(T, dtype=np.float64) for T in (T_left, T_right)]
         for side, T in zip(("left", "right"), targets):
@@ -172,7 +273,7 @@ class UpperBodyIK:
             if step > cfg.step_limit:
                 dq *= cfg.step_limit / step
             q = np.clip(q + dq, self.lower, self.upper)
-        return self._check(q, goals, it, payload_kg, squeeze_n)
+        return self._check(q, goals, it, payload_kg, squeeze_n, box_com)
 
     def solve_or_raise(self, what: str, T_left: np.ndarray, T_right: np.ndarray, **kw) -> IKResult:
         res = self.solve(T_left, T_right, **kw)
@@ -199,10 +300,16 @@ class UpperBodyIK:
         return bool(pos.max() < 0.2 * self.cfg.pos_tol and nrm.max() < 0.2 * self.cfg.normal_tol_deg
                     and twist.max() < 0.5)
 
-    def _check(self, q: np.ndarray, goals: list[pin.SE3], iters: int, payload_kg: float, squeeze_n: float) -> IKResult:
+    def _check(self, q: np.ndarray, goals: list[pin.SE3], iters: int, payload_kg: float, squeeze_n: float,
+               box_com: np.ndarray | None = None) -> IKResult:
         cfg = self.cfg
         pos, nrm, twist = self._errors(q, goals)
-        tau = self.static_torque(q, payload_kg, squeeze_n)
+        if payload_kg > 0.0:
+            if box_com is None:
+                box_com = 0.5 * (goals[0].translation + goals[1].translation)
+            tau = self.holding_statics(q, payload_kg, squeeze_n, box_com).torque
+        else:
+            tau = self.static_torque(q, 0.0, squeeze_n)
         ratio_j = np.abs(tau) / self.effort
         reasons = []
         at_limit = [self.names[i] for i in range(len(q)) if q[i] <= self.lower[i] + 1e-6 or q[i] >= self.upper[i] - 1e-6]
@@ -214,7 +321,9 @@ class UpperBodyIK:
                                f"(tolerance {cfg.normal_tol_deg:.1f} deg)")
         if reasons and at_limit:
             reasons.append("joint(s) at their limit: " + ", ".join(at_limit))
-        if not reasons and ratio_j.max() > cfg.torque_margin:
+        if not reasons and not np.isfinite(tau).all():
+            reasons.append(f"no contact wrench of the paddle faces holds {payload_kg:.1f} kg here")
+        elif not reasons and ratio_j.max() > cfg.torque_margin:
             j = int(np.argmax(ratio_j))
             reasons.append(f"{self.names[j]} needs {abs(tau[j]):.1f} Nm to hold {payload_kg:.1f} kg "
                            f"(limit {self.effort[j]:.1f} Nm x margin {cfg.torque_margin})")

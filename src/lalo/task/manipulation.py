@@ -40,6 +40,11 @@ class GraspConfig:
     ready_position: tuple[float, float, float] = (0.30, 0.0, 0.15)  # between the open paddles while walking
     ready_open: float = 0.10
     pitches_deg: tuple[float, ...] = (0.0, 25.0, 50.0, 70.0)   # paddle pitch candidates (0 = along the box, forward)
+    # heavy boxes: if no centred grasp holds, paddles slid toward the box's far edge (the wrist nearer above the
+    # box's centre of mass: less lever for its weight) at these pitches, and these heights on the face (m)
+    slid_pitches_deg: tuple[float, ...] = (25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 70.0, 90.0)
+    slid_heights: tuple[float, ...] = (0.0, -0.03, 0.03, -0.05)
+    face_margin: float = 0.005        # a slid paddle stays this far inside the edges of the box's face
     friction: float = 1.2             # paddle-box friction (the paddle geoms' mu; MuJoCo takes the larger)
     squeeze_safety: float = 1.5       # squeeze = safety * m g / (2 mu): the friction it takes to hold the box
 
@@ -72,18 +77,22 @@ class BoxGrasp:
 
     Both paddle frames share the rotation ``[x, y, z] = [y × z, lateral, -d]`` with the paddle direction
     ``d = cos(pitch) forward - sin(pitch) up`` (pitch 0: the paddles point forward along the box, 90: down).
+    ``offset`` (m): the face centres slid ``offset[0]`` along ``forward`` and ``offset[1]`` along ``up`` from
+    the centres of the box's side faces.
     """
 
-    def __init__(self, box_size: np.ndarray, cfg: GraspConfig, pitch_deg: float):
+    def __init__(self, box_size: np.ndarray, cfg: GraspConfig, pitch_deg: float,
+                 offset: tuple[float, float] = (0.0, 0.0)):
         self.size = np.asarray(box_size, dtype=np.float64)
         if self.size.shape != (3,) or not (self.size > 0).all():
             raise ValueError(f"box size must be 3 positive edge lengths, got {box_size}")
         self.cfg, self.pitch = cfg, float(pitch_deg)
+        self.offset = (float(offset[0]), float(offset[1]))
 
     def targets(self, T_pelvis_box: np.ndarray, opening: float) -> tuple[np.ndarray, np.ndarray]:
         """Left/right paddle targets with each face ``opening`` m outside its box face (negative: inside)."""
         lateral, forward, up, half_w, _ = box_axes(T_pelvis_box, self.size)
-        c = np.asarray(T_pelvis_box, dtype=np.float64)[:3, 3]
+        c = np.asarray(T_pelvis_box, dtype=np.float64)[:3, 3] + self.offset[0] * forward + self.offset[1] * up
         p = math.radians(self.pitch)
         d = math.cos(p) * forward - math.sin(p) * up
         z = -d
@@ -112,6 +121,7 @@ class PickPlan:
     T_carry_box: np.ndarray  # the box pose while carrying (pelvis frame)
     results: dict[str, IKResult]
     approach: np.ndarray | None = None  # open paddles over the box before the pre-grasp, if the arms reach there
+    grasp_offset: tuple[float, float] = (0.0, 0.0)  # face centres slid along / up the box faces (BoxGrasp)
 
 
 @dataclasses.dataclass
@@ -143,7 +153,8 @@ class ArmPlanner:
         self.box_size = np.asarray(box_size, dtype=np.float64)
         self._ready: np.ndarray | None = None
 
-    def open_above(self, T_box: np.ndarray, pitch_deg: float, opening: float, seed: np.ndarray) -> IKResult:
+    def open_above(self, T_box: np.ndarray, pitch_deg: float, opening: float, seed: np.ndarray,
+                   offset: tuple[float, float] = (0.0, 0.0)) -> IKResult:
         """Open paddles over the box at ``T_box`` (a via point): their centres ``clear_height`` over its top if
         they reach, at least ``clear_margin`` (their half-width) over it; tips tilted up if that helps.
         ``ok`` False with the reason if no pitch gets them over the box."""
@@ -152,7 +163,7 @@ class ArmPlanner:
         above = _translate(T_box, np.array([0.0, 0.0, top - T_box[2, 3] + cfg.clear_height]))
         first = None
         for pitch in (pitch_deg, -20.0, -40.0):
-            r = ik.solve(*BoxGrasp(self.box_size, cfg, pitch).targets(above, opening), q_seed=seed)
+            r = ik.solve(*BoxGrasp(self.box_size, cfg, pitch, offset).targets(above, opening), q_seed=seed)
             first = first or r
             low = min(T[2, 3] for T in ik.fk(r.q))
             if low >= top + cfg.clear_margin and r.torque_ratio <= ik.cfg.torque_margin:
@@ -192,42 +203,92 @@ class ArmPlanner:
         T[:3, 3] = self.cfg.carry_position
         return T
 
+    def grasp_candidates(self, T_pelvis_box: np.ndarray) -> list[tuple[float, tuple[float, float]]]:
+        """(pitch, offset) of the grasps :meth:`plan_pick` tries, in order: the centred grasp at each of
+        ``pitches_deg``, then paddles slid toward the box's far edge as far as they stay on the face
+        (``slid_pitches_deg`` x ``slid_heights``)."""
+        cfg = self.cfg
+        out = [(float(p), (0.0, 0.0)) for p in cfg.pitches_deg]
+        lateral, forward, up, _, half_h = box_axes(T_pelvis_box, self.box_size)
+        R = np.asarray(T_pelvis_box, dtype=np.float64)[:3, :3]
+        half_f = 0.5 * float(self.box_size @ np.abs(R.T @ forward))
+        hx, hz = self.ik.face_half
+        for pitch in cfg.slid_pitches_deg:
+            c, s = abs(math.cos(math.radians(pitch))), abs(math.sin(math.radians(pitch)))
+            f = half_f - (hz * c + hx * s) - cfg.face_margin        # the paddle's extent along the box's depth
+            room_h = half_h - (hz * s + hx * c) - cfg.face_margin   # ... and height
+            if f <= 1e-3:
+                continue
+            for h in cfg.slid_heights:
+                if abs(h) <= room_h:
+                    out.append((float(pitch), (round(f, 4), float(h))))
+        return out
+
     def plan_pick(self, T_pelvis_box: np.ndarray, mass_kg: float, q_now: np.ndarray | None = None) -> PickPlan:
         """Waypoints of a pick of the box at ``T_pelvis_box``; raises :class:`UnreachableError` naming, per
-        paddle pitch tried, the first waypoint that failed and why."""
+        grasp tried (:meth:`grasp_candidates`), the first waypoint that failed and why.
+
+        The centred grasps are tried first, in ``pitches_deg`` order, and the first that holds is taken. If
+        none holds (a heavy box: the wrists cannot hold its weight at their lever), the slid grasps are
+        solved at the grasp waypoint and tried in the order of their static torque there (the least loaded
+        first): torque-aware."""
         cfg, ik = self.cfg, self.ik
         T_box = np.asarray(T_pelvis_box, dtype=np.float64)
         squeeze = self.squeeze_force(mass_kg)
-        failures = []
-        for pitch in cfg.pitches_deg:
-            g = BoxGrasp(self.box_size, cfg, pitch)
-            lift_box = _translate(T_box, np.array([0.0, 0.0, cfg.lift_height]))
-            carry_box = self.carry_box_pose(T_box)
-            stages = [("pre-grasp", g.targets(T_box, cfg.pregrasp_open), 0.0, 0.0),
-                      ("grasp", g.targets(T_box, -cfg.squeeze_depth), mass_kg, squeeze),
-                      ("lift", g.targets(lift_box, -cfg.squeeze_depth), mass_kg, squeeze),
-                      ("carry", g.targets(carry_box, -cfg.squeeze_depth), mass_kg, squeeze)]
-            seed = self.ready if q_now is None else np.asarray(q_now, dtype=np.float64)
+        lift_box = _translate(T_box, np.array([0.0, 0.0, cfg.lift_height]))
+        carry_box = self.carry_box_pose(T_box)
+        seed0 = self.ready if q_now is None else np.asarray(q_now, dtype=np.float64)
+        failures: list[str] = []
+        best_ratio = math.inf
+
+        def attempt(pitch: float, offset: tuple[float, float]) -> PickPlan | None:
+            nonlocal best_ratio
+            g = BoxGrasp(self.box_size, cfg, pitch, offset)
+            stages = [("pre-grasp", g.targets(T_box, cfg.pregrasp_open), 0.0, 0.0, T_box),
+                      ("grasp", g.targets(T_box, -cfg.squeeze_depth), mass_kg, squeeze, T_box),
+                      ("lift", g.targets(lift_box, -cfg.squeeze_depth), mass_kg, squeeze, lift_box),
+                      ("carry", g.targets(carry_box, -cfg.squeeze_depth), mass_kg, squeeze, carry_box)]
+            seed = seed0
             results: dict[str, IKResult] = {}
-            failed = None
-            for name, (TL, TR), m, f in stages:
-                res = ik.solve(TL, TR, q_seed=seed, payload_kg=m, squeeze_n=f)
+            for name, (TL, TR), m, f, Tb in stages:
+                res = ik.solve(TL, TR, q_seed=seed, payload_kg=m, squeeze_n=f, box_com=Tb[:3, 3])
                 results[name] = res
+                if m > 0 and np.isfinite(res.torque_ratio) and res.pos_err.max() <= ik.cfg.pos_tol:
+                    best_ratio = min(best_ratio, res.torque_ratio)
                 if not res.ok:
-                    failed = f"pitch {pitch:.0f} deg, {name}: {res.reason}"
-                    break
+                    where = f"pitch {pitch:.0f} deg" + (f", slid {100 * offset[0]:.1f}/{100 * offset[1]:+.1f} cm"
+                                                        if offset != (0.0, 0.0) else "")
+                    failures.append(f"{where}, {name}: {res.reason}")
+                    return None
                 seed = res.q
-            if failed:
-                failures.append(failed)
-                continue
             TL, TR = g.targets(T_box, -cfg.squeeze_depth)
             inv = np.linalg.inv(T_box)
             # come down onto the box from above when the arms reach over it (the paddles then cannot sweep into it)
-            over = self.open_above(T_box, pitch, cfg.pregrasp_open, self.ready if q_now is None else q_now)
+            over = self.open_above(T_box, pitch, cfg.pregrasp_open, seed0, offset)
             return PickPlan(pitch, results["pre-grasp"].q, results["grasp"].q, results["lift"].q,
                             results["carry"].q, inv @ TL, inv @ TR, carry_box, results,
-                            approach=over.q if over.ok else None)
-        raise UnreachableError(f"pick of the box at {np.round(T_box[:3, 3], 3).tolist()} (pelvis frame)",
+                            approach=over.q if over.ok else None, grasp_offset=offset)
+
+        candidates = self.grasp_candidates(T_box)
+        centred = [c for c in candidates if c[1] == (0.0, 0.0)]
+        for pitch, offset in centred:
+            plan = attempt(pitch, offset)
+            if plan is not None:
+                return plan
+        if mass_kg > 0.0:
+            ranked = []
+            for pitch, offset in candidates[len(centred):]:
+                TL, TR = BoxGrasp(self.box_size, cfg, pitch, offset).targets(T_box, -cfg.squeeze_depth)
+                r = ik.solve(TL, TR, q_seed=seed0, payload_kg=mass_kg, squeeze_n=squeeze, box_com=T_box[:3, 3])
+                reach = r.pos_err.max() <= ik.cfg.pos_tol and r.normal_err_deg.max() <= ik.cfg.normal_tol_deg
+                ranked.append((not reach, r.torque_ratio if np.isfinite(r.torque_ratio) else math.inf, pitch, offset))
+            for _, _, pitch, offset in sorted(ranked, key=lambda x: (x[0], x[1])):
+                plan = attempt(pitch, offset)
+                if plan is not None:
+                    return plan
+        hint = (f" (least static torque reached: {best_ratio:.2f} x the effort limit, "
+                f"margin {ik.cfg.torque_margin})" if math.isfinite(best_ratio) else "")
+        raise UnreachableError(f"pick of the box at {np.round(T_box[:3, 3], 3).tolist()} (pelvis frame){hint}",
                                _summary(failures))
 
     def plan_place(self, T_pelvis_target: np.ndarray, pick: PickPlan, mass_kg: float,
@@ -244,23 +305,23 @@ class ArmPlanner:
         flip = np.diag([-1.0, -1.0, 1.0, 1.0])
         T_t = min((T_t, T_t @ flip), key=lambda T: -np.trace(held.T @ T[:3, :3]))
         squeeze = self.squeeze_force(mass_kg)
-        g = BoxGrasp(self.box_size, cfg, pick.pitch_deg)
+        g = BoxGrasp(self.box_size, cfg, pick.pitch_deg, pick.grasp_offset)
         above = _translate(T_t, np.array([0.0, 0.0, cfg.place_clearance]))
-        stages = [("pre-place", (above @ pick.T_box_left, above @ pick.T_box_right), mass_kg, squeeze),
-                  ("place", (T_t @ pick.T_box_left, T_t @ pick.T_box_right), mass_kg, squeeze),
-                  ("release", g.targets(T_t, cfg.release_open), 0.0, 0.0),
-                  ("clear", g.targets(_translate(T_t, np.array([0.0, 0.0, box_axes(T_t, self.box_size)[4]
-                                                                + cfg.clear_height])), cfg.release_open), 0.0, 0.0)]
+        T_clear = _translate(T_t, np.array([0.0, 0.0, box_axes(T_t, self.box_size)[4] + cfg.clear_height]))
+        stages = [("pre-place", (above @ pick.T_box_left, above @ pick.T_box_right), mass_kg, squeeze, above),
+                  ("place", (T_t @ pick.T_box_left, T_t @ pick.T_box_right), mass_kg, squeeze, T_t),
+                  ("release", g.targets(T_t, cfg.release_open), 0.0, 0.0, T_t),
+                  ("clear", g.targets(T_clear, cfg.release_open), 0.0, 0.0, T_clear)]
         seed = (pick.carry if q_now is None else np.asarray(q_now, dtype=np.float64)).copy()
         # start the waist facing the target (a target behind the robot is reached by turning the waist), on the
         # side the waist already is (a target right behind is at +-pi: do not swing the box all the way round)
         branch = bearing + 2.0 * math.pi * round((seed[0] - bearing) / (2.0 * math.pi))
         seed[0] = float(np.clip(branch, ik.lower[0], ik.upper[0]))
         results: dict[str, IKResult] = {}
-        for name, (TL, TR), m, f in stages:
-            res = ik.solve(TL, TR, q_seed=seed, payload_kg=m, squeeze_n=f)
+        for name, (TL, TR), m, f, Tb in stages:
+            res = ik.solve(TL, TR, q_seed=seed, payload_kg=m, squeeze_n=f, box_com=Tb[:3, 3])
             if name == "clear" and not res.ok:
-                res = self.open_above(T_t, pick.pitch_deg, cfg.release_open, seed)
+                res = self.open_above(T_t, pick.pitch_deg, cfg.release_open, seed, pick.grasp_offset)
             results[name] = res
             if not res.ok:
                 raise UnreachableError(f"place at {np.round(T_t[:3, 3], 3).tolist()} (pelvis frame), {name}", res)
