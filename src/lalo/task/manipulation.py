@@ -35,6 +35,9 @@ class GraspConfig:
     clear_height: float = 0.10        # the open paddles' centres rise this much above the released box's top
     clear_margin: float = 0.07        # ... and at least this much (the paddle's half-width is 0.06 m)
     lift_height: float = 0.06         # the box is raised this much off its support (pelvis frame)
+    # if the arms cannot raise the box straight up by lift_height (a high or heavy box: the wrists at their
+    # limits), a lower lift drawn toward the torso: (up, toward the torso) m
+    lift_fallback: tuple[float, float] = (0.03, 0.03)
     place_clearance: float = 0.04     # pre-place: the box this far above its final pose
     carry_position: tuple[float, float, float] = (0.42, 0.0, 0.12)  # box centre while carrying (pelvis frame)
     ready_position: tuple[float, float, float] = (0.30, 0.0, 0.15)  # between the open paddles while walking
@@ -252,6 +255,12 @@ class ArmPlanner:
             results: dict[str, IKResult] = {}
             for name, (TL, TR), m, f, Tb in stages:
                 res = ik.solve(TL, TR, q_seed=seed, payload_kg=m, squeeze_n=f, box_com=Tb[:3, 3])
+                if name == "lift" and not res.ok:
+                    low = _translate(T_box, cfg.lift_fallback[0] * box_axes(T_box, self.box_size)[2]
+                                     - cfg.lift_fallback[1] * box_axes(T_box, self.box_size)[1])
+                    alt = ik.solve(*g.targets(low, -cfg.squeeze_depth), q_seed=seed, payload_kg=m, squeeze_n=f,
+                                   box_com=low[:3, 3])
+                    res = alt if alt.ok else res
                 results[name] = res
                 if m > 0 and np.isfinite(res.torque_ratio) and res.pos_err.max() <= ik.cfg.pos_tol:
                     best_ratio = min(best_ratio, res.torque_ratio)
