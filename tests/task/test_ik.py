@@ -66,9 +66,11 @@ def test_out_of_reach_box_is_refused_with_a_reason(ik):
 
 
 def test_overload_is_refused_naming_the_joint(ik):
+    """20 kg is beyond the 6.3 Nm wrists at every grasp tried; the refusal names the joint and the least torque."""
     planner = ArmPlanner(ik=ik)
-    with pytest.raises(UnreachableError, match=r"wrist_(pitch|roll) needs .* Nm to hold 10.0 kg"):
-        planner.plan_pick(_box(0.42, 0.0, 0.05), mass_kg=10.0)
+    with pytest.raises(UnreachableError, match=r"least static torque reached: 1\.\d\d x .*wrist_(pitch|roll) needs .* Nm "
+                                               r"to hold 20.0 kg"):
+        planner.plan_pick(_box(0.42, 0.0, 0.05), mass_kg=20.0)
 
 
 def test_bad_targets_are_refused(ik):

@@ -47,6 +47,11 @@ class WeldGrasp:
             return self.held == box
         if not all(self.contact(data, box)):
             return False
+        self.weld(data, box)
+        return True
+
+    def weld(self, data: mujoco.MjData, box: str) -> None:
+        """Weld ``box`` to both paddles at their current relative poses (no contact check: :meth:`attach` checks)."""
         bid, eqs = self.boxes[box]
         for eq, pb in zip(eqs, self.paddle_bodies):
             qi = np.zeros(4)
@@ -60,7 +65,6 @@ class WeldGrasp:
             self.model.eq_data[eq, 6:10] = quat
             data.eq_active[eq] = 1
         self.held = box
-        return True
 
     def release(self, data: mujoco.MjData) -> None:
         if self.held is None:
