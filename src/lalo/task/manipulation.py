@@ -207,9 +207,10 @@ class ArmPlanner:
         return T
 
     def grasp_candidates(self, T_pelvis_box: np.ndarray) -> list[tuple[float, tuple[float, float]]]:
-        """(pitch, offset) of the grasps :meth:`plan_pick` tries, in order: the centred grasp at each of
-        ``pitches_deg``, then paddles slid toward the box's far edge as far as they stay on the face
-        (``slid_pitches_deg`` x ``slid_heights``)."""
+        """(pitch, offset) of the grasps :meth:`plan_pick` tries, in order of pitch (the flattest first: it
+        leaves the wrists the most range for the swing and the place), at each pitch the centred grasp of
+        ``pitches_deg`` first, then the paddles slid toward the box's far edge as far as they stay on the
+        face (``slid_pitches_deg`` x ``slid_heights``)."""
         cfg = self.cfg
         out = [(float(p), (0.0, 0.0)) for p in cfg.pitches_deg]
         lateral, forward, up, _, half_h = box_axes(T_pelvis_box, self.box_size)
@@ -224,17 +225,16 @@ class ArmPlanner:
                 continue
             for h in cfg.slid_heights:
                 if abs(h) <= room_h:
-                    out.append((float(pitch), (round(f, 4), float(h))))
-        return out
+                    out.append((float(pitch), (round(float(f), 4), float(h))))
+        return sorted(out, key=lambda c: c[0])  # stable: centred before slid at one pitch
 
     def plan_pick(self, T_pelvis_box: np.ndarray, mass_kg: float, q_now: np.ndarray | None = None) -> PickPlan:
         """Waypoints of a pick of the box at ``T_pelvis_box``; raises :class:`UnreachableError` naming, per
         grasp tried (:meth:`grasp_candidates`), the first waypoint that failed and why.
 
-        The centred grasps are tried first, in ``pitches_deg`` order, and the first that holds is taken. If
-        none holds (a heavy box: the wrists cannot hold its weight at their lever), the slid grasps are
-        solved at the grasp waypoint and tried in the order of their static torque there (the least loaded
-        first): torque-aware."""
+        The first grasp whose every waypoint is reached and held within the torque limits is taken: a 5 kg
+        box gets the centred grasp at pitch 0 as before; a heavier one, whose weight the wrists cannot hold
+        at the centred grasp's lever, the flattest slid grasp that holds it."""
         cfg, ik = self.cfg, self.ik
         T_box = np.asarray(T_pelvis_box, dtype=np.float64)
         squeeze = self.squeeze_force(mass_kg)
@@ -278,23 +278,12 @@ class ArmPlanner:
                             results["carry"].q, inv @ TL, inv @ TR, carry_box, results,
                             approach=over.q if over.ok else None, grasp_offset=offset)
 
-        candidates = self.grasp_candidates(T_box)
-        centred = [c for c in candidates if c[1] == (0.0, 0.0)]
-        for pitch, offset in centred:
+        for pitch, offset in self.grasp_candidates(T_box):
+            if offset != (0.0, 0.0) and mass_kg <= 0.0:
+                continue
             plan = attempt(pitch, offset)
             if plan is not None:
                 return plan
-        if mass_kg > 0.0:
-            ranked = []
-            for pitch, offset in candidates[len(centred):]:
-                TL, TR = BoxGrasp(self.box_size, cfg, pitch, offset).targets(T_box, -cfg.squeeze_depth)
-                r = ik.solve(TL, TR, q_seed=seed0, payload_kg=mass_kg, squeeze_n=squeeze, box_com=T_box[:3, 3])
-                reach = r.pos_err.max() <= ik.cfg.pos_tol and r.normal_err_deg.max() <= ik.cfg.normal_tol_deg
-                ranked.append((not reach, r.torque_ratio if np.isfinite(r.torque_ratio) else math.inf, pitch, offset))
-            for _, _, pitch, offset in sorted(ranked, key=lambda x: (x[0], x[1])):
-                plan = attempt(pitch, offset)
-                if plan is not None:
-                    return plan
         hint = (f" (least static torque reached: {best_ratio:.2f} x the effort limit, "
                 f"margin {ik.cfg.torque_margin})" if math.isfinite(best_ratio) else "")
         raise UnreachableError(f"pick of the box at {np.round(T_box[:3, 3], 3).tolist()} (pelvis frame){hint}",
