@@ -25,7 +25,7 @@ it) and solves both paddles at once with damped least squares in the paddles' lo
   ``cop_fraction`` of the patch, so the centre of pressure keeps a margin from the paddle's edges.
   (A force at the face centre, :meth:`UpperBodyIK.static_torque`, puts the whole squeeze 0.14 m from the
   wrist-roll axis: 8.6 Nm for a 10 kg box, where a flat paddle pressed on a flat face shifts its centre of
-  pressure toward the wrist and needs 4-5 Nm.)
+  pressure toward the wrist and needs about 5 Nm.)
 
 A target that fails any check is **refused**: :meth:`UpperBodyIK.solve` returns an
 :class:`IKResult` with ``ok=False`` and ``reason`` naming what failed, and
