@@ -7,6 +7,9 @@ paddle-face targets of the five waypoints of a pick -- **pre-grasp** (paddles op
 (box close to the chest) -- and of a place (**pre-place** above the target, **place**, **release**
 (opened), **clear** (opened paddles raised)). :class:`ArmPlanner` solves them with :class:`lalo.task.ik.UpperBodyIK` and refuses the
 whole plan when one waypoint is unreachable or overloads a joint (:class:`lalo.task.ik.UnreachableError`).
+It tries the grasps of :meth:`ArmPlanner.grasp_candidates` flattest pitch first: centred on the side faces,
+and for a box too heavy for the wrists there, slid along them toward the box's far edge (the wrist-pitch
+axes nearer above the box's centre of mass: less lever for its weight; docs/task.md "Heavy boxes").
 :class:`JointTrajectory` interpolates between waypoints with a minimum-jerk profile whose duration
 keeps every joint below ``speed_fraction`` x its velocity limit; :meth:`JointTrajectory.sample` gives
 the 15 upper-body targets (waist + arms, ``robot.ids("upper_body")``) of each 10 ms policy step, the
