@@ -166,3 +166,8 @@ def test_face_centre_weight_is_mujocos_only_for_a_centred_grasp(planner):
     plan10 = planner.plan_pick(PALLET_PICKS["lower box"], mass_kg=10.0)
     q10, _ = _hold(planner, plan10, 10.0, ik.static_torque(plan10.lift, 10.0))
     assert np.abs(q10 - plan10.lift).max() > 0.03
+
+
+def test_bad_payload_is_rejected_naming_it(planner):
+    with pytest.raises(ValueError, match="payload -1.0 kg"):
+        planner.ik.holding_statics(planner.ik.q_default, -1.0)

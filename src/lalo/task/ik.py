@@ -173,6 +173,8 @@ class UpperBodyIK:
         ``q_upper``: a linear program over the contact wrenches of the two face patches (module docstring).
         ``box_com`` [3] (pelvis frame): the box's centre of mass; None: midway between the face centres.
         ``squeeze_n``: the least normal force per paddle."""
+        if not (np.isfinite(payload_kg) and payload_kg >= 0 and np.isfinite(squeeze_n) and squeeze_n >= 0):
+            raise ValueError(f"payload {payload_kg} kg / squeeze {squeeze_n} N must be finite and >= 0")
         cfg = self.cfg
         qp = self._pin_q(q_upper)
         g = pin.computeGeneralizedGravity(self.model, self.data, qp)[self.v_idx].copy()
