@@ -138,7 +138,7 @@ class _World:
     pose_yaw_err: list[float] = dataclasses.field(default_factory=list)
     est_err: list[float] = dataclasses.field(default_factory=list)
     est_rot_err: list[float] = dataclasses.field(default_factory=list)
-    placed: list[tuple[int, int]] = dataclasses.field(default_factory=list)   # (box, slot)
+    placed: list[tuple[int, np.ndarray]] = dataclasses.field(default_factory=list)   # (box, world target it was put at)
 
 
 class BatchedTrials:
@@ -461,9 +461,9 @@ class BatchedTrials:
                         worlds[i].pose_yaw_err.append(abs(math.degrees(_yaw_diff(Te, Tt))))
                 rel = mach.release & active & (held >= 0)
                 if bool(rel.any()):
-                    slot = mach.place_index
+                    target = mach.place_target.cpu().numpy()
                     for i in rel.nonzero().flatten().cpu().tolist():
-                        worlds[i].placed.append((int(held[i]), int(slot[i])))
+                        worlds[i].placed.append((int(held[i]), target[i]))
                     self._unweld(rel, held)
                     held = torch.where(rel, -1, held)
                 # height error per phase group, against the command the policy observes
@@ -567,11 +567,10 @@ class BatchedTrials:
             place_err, place_yaw = [], []
             n_drops = int(drops[i])
             top = trial.place_top
-            for b, s in worlds[i].placed:
+            for b, target in worlds[i].placed:
                 Tb = np.eye(4)
                 Tb[:3, :3] = _quat_matrix(torch.as_tensor(final_box[i, b, 3:])).numpy()
                 Tb[:3, 3] = final_box[i, b, :3]
-                target = L.place_targets[s]
                 place_err.append(float(np.linalg.norm(Tb[:2, 3] - target[:2, 3])))
                 place_yaw.append(abs(math.degrees(_yaw_diff(Tb, target, symmetric=True))))
                 if Tb[2, 3] < top + 0.5 * trial.box_size[2] - 0.05:  # fell off the platform

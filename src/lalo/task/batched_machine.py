@@ -29,7 +29,7 @@ import torch
 from lalo.task.batched_arms import ArmSegments
 from lalo.task.ik import UnreachableError
 from lalo.task.manipulation import ArmPlanner, JointTrajectory, PickPlan, PlacePlan, box_axes
-from lalo.task.phases import NAV_PHASES, MachineConfig, Phase, TaskGoal
+from lalo.task.phases import NAV_PHASES, MachineConfig, Phase, TaskGoal, place_candidates, place_refusal
 
 __all__ = ["BatchedTaskMachine", "PHASES"]
 
@@ -89,6 +89,10 @@ class BatchedTaskMachine:
         self.tracked_at_pick = torch.eye(4, **f64).repeat(N, 1, 1)
         self.nav_xy, self.nav_yaw = z(N, 2), z(N)
         self.reapproaches = torch.zeros(N, dtype=torch.long, device=dev)
+        self.realigns = torch.zeros(N, dtype=torch.long, device=dev)
+        self.fine_align = torch.zeros(N, dtype=torch.bool, device=dev)     # NAV_ALIGN re-aligns before the squat
+        self.place_T = torch.eye(4, **f64).repeat(N, 1, 1)                 # the target the place was planned for
+        self.has_place_T = torch.zeros(N, dtype=torch.bool, device=dev)
         self.z_target = torch.full((N,), self.cfg.walk_height, **f64)
         self.payload = z(N)
         self.has_pick = torch.zeros(N, dtype=torch.bool, device=dev)
@@ -135,7 +139,8 @@ class BatchedTaskMachine:
 
     @property
     def place_target(self) -> torch.Tensor:
-        return self.places[self.place_index]
+        """[N, 4, 4] ``BoxTaskMachine.place_target``: the planned (possibly shifted) target, else the slot's centre."""
+        return torch.where(self.has_place_T[:, None, None], self.place_T, self.places[self.place_index])
 
     # -- bookkeeping -------------------------------------------------------------------------------
     def _none(self, mask: torch.Tensor) -> bool:
@@ -151,6 +156,7 @@ class BatchedTaskMachine:
         self.phase_start = torch.where(mask, t, self.phase_start)
         self.settled_since = torch.where(mask, math.nan, self.settled_since)
         self.turn_heading = torch.where(mask, math.nan, self.turn_heading)
+        self.fine_align = self.fine_align & ~mask
 
     def _fail(self, t: float, mask: torch.Tensor, why: str, val: torch.Tensor | None = None) -> None:
         self._go(t, mask, Phase.FAILED, why, val)
@@ -235,6 +241,7 @@ class BatchedTaskMachine:
         if self._none(mask):
             return
         self.reapproaches = torch.where(mask, 0, self.reapproaches)
+        self.realigns = torch.where(mask, 0, self.realigns)
         xy, yaw = self._pick_pose()
         self.nav_xy = torch.where(mask[:, None], xy, self.nav_xy)
         self.nav_yaw = torch.where(mask, yaw, self.nav_yaw)
@@ -317,9 +324,11 @@ class BatchedTaskMachine:
         # NAV_ALIGN
         ma = m & (ph == P[Phase.NAV_ALIGN])
         err = _wrap(self.nav_yaw - base_yaw)
-        self._go(t, ma & (err.abs() < c.heading_tolerance), Phase.NAV_APPROACH, "facing the goal")
-        cmd = torch.where(ma[:, None], torch.stack([zero, zero, torch.copysign(torch.full_like(z, c.turn_rate), err),
-                                                    z], -1), cmd)
+        fine = self.fine_align.clone()
+        tol = torch.where(fine, torch.full_like(z, c.squat_heading_tolerance), torch.full_like(z, c.heading_tolerance))
+        rate = torch.where(fine, torch.full_like(z, c.fine_turn_rate), torch.full_like(z, c.turn_rate))
+        self._go(t, ma & (err.abs() < tol), Phase.NAV_APPROACH, "facing the goal")
+        cmd = torch.where(ma[:, None], torch.stack([zero, zero, torch.copysign(rate, err), z], -1), cmd)
         # NAV_APPROACH
         mp = m & (ph == P[Phase.NAV_APPROACH])
         along, cross, _ = self._line_coords(base_xy)
@@ -340,8 +349,16 @@ class BatchedTaskMachine:
         self._fail(t, late, "does not stop at the pick pose: walks on at {v:.2f} m/s "
                             f"{c.stop_timeout:.0f} s after the stop command", speed)
         ok = self._settled(t, ms & ~late, speed < c.still_speed)
+        err = _wrap(self.nav_yaw - base_yaw)
+        realign = ok & (err.abs() > c.squat_heading_tolerance) & (self.realigns < c.max_realigns)
+        self.realigns = self.realigns + realign.long()
+        self._go(t, realign, Phase.NAV_ALIGN, "heading {v[0]:+.0f} deg off the box before the squat: turn again "
+                 "({v[1]:.0f}/" f"{c.max_realigns})", torch.stack([torch.rad2deg(err), self.realigns.double()], -1))
+        self.fine_align = self.fine_align | realign
+        ok = ok & ~realign
         self.z_target = torch.where(ok, self._squat_height(self.tracked[:, 2, 3]), self.z_target)
-        self._go(t, ok, Phase.SQUAT, "at the pick pose; squat to {v:.2f} m", self.z_target)
+        self._go(t, ok, Phase.SQUAT, "at the pick pose ({v[0]:+.0f} deg); squat to {v[1]:.2f} m",
+                 torch.stack([torch.rad2deg(err), self.z_target], -1))
         return cmd
 
     # -- the step --------------------------------------------------------------------------------
@@ -500,9 +517,10 @@ class BatchedTaskMachine:
             self._go_one(t, i, Phase.LOWER, "place planned")
         for i in released.nonzero().flatten().cpu().tolist():
             s = int(self.slot[i])
-            self.placed[i].append((s, self.goal.place_targets[s]))
+            self.placed[i].append((s, self.place_T[i].cpu().numpy()))
             self.free[i, s] = False
             self.slot[i] = -1
+            self.has_place_T[i] = False
             pp = self.place_plans[i]
             self.arms[i].go_to(t, pp.release)
             self.arms[i].go_to(t, pp.clear)
@@ -517,26 +535,30 @@ class BatchedTaskMachine:
 
     def _plan_place(self, t: float, i: int, T_wp: np.ndarray, q_now: np.ndarray, h: float,
                     predict_squat: bool) -> PlacePlan | None:
+        """``BoxTaskMachine._plan_place`` of world ``i``: the chosen target, else the free slots nearest the robot,
+        each at its centre and then shifted toward it (:func:`lalo.task.phases.place_candidates`)."""
         free = self.free[i].cpu().numpy()
         slot = int(self.slot[i])
         free_ids = [k for k in range(len(free)) if free[k]]
-        order = ([slot] if slot >= 0 else []) + [k for k in free_ids if k != slot]
+        chosen = [(slot, self.place_T[i].cpu().numpy(), 0.0)] if bool(self.has_place_T[i]) else []
         errors = []
-        for k in order:
-            target = self.goal.place_targets[k]
+        c = self.cfg
+        base_xy = self._obs_xy[i].cpu().numpy()
+        for k, target, shift in chosen + place_candidates(self.goal.place_targets, free_ids, base_xy, c):
             T = np.array(T_wp, dtype=np.float64, copy=True)
             if predict_squat:
-                c = self.cfg
                 T[2, 3] += float(np.clip(target[2, 3] - c.box_above_pelvis, c.min_height, c.max_height)) - h
             try:
                 plan = self.planner.plan_place(np.linalg.inv(T) @ target, self.picks[i], float(self.mass_np[i]),
                                                q_now=q_now)
             except (UnreachableError, ValueError) as e:
-                errors.append(f"slot {k}: {e}")
+                errors.append((k, shift, str(e)))
                 continue
             self.slot[i] = k
+            self.place_T[i] = torch.as_tensor(target, dtype=torch.float64, device=self.device)
+            self.has_place_T[i] = True
             return plan
-        self._fail_one(t, i, "place refused: " + " | ".join(errors))
+        self._fail_one(t, i, place_refusal(errors, c))
         return None
 
     def _go_one(self, t: float, i: int, phase: Phase, why: str) -> None:

@@ -33,7 +33,8 @@ from lalo.task.ik import UnreachableError
 from lalo.task.manipulation import ArmPlanner, JointTrajectory, PickPlan, box_axes
 from lalo.task.perception import BoxDetection
 
-__all__ = ["BoxTaskMachine", "MachineConfig", "Phase", "TaskAction", "TaskObservation", "TaskGoal"]
+__all__ = ["BoxTaskMachine", "MachineConfig", "Phase", "TaskAction", "TaskObservation", "TaskGoal", "place_candidates",
+           "place_refusal"]
 
 
 class Phase(str, enum.Enum):
@@ -98,6 +99,21 @@ class MachineConfig:
     arm_speed_fraction: float = 0.25   # arm joints peak at this fraction of their velocity limit
     waist_speed: float = 0.3           # rad/s peak of the waist (its reaction on the base makes the robot step)
     loaded_stand_vx: float = -0.2      # m/s commanded to stand still with a box (see BoxTaskMachine._stand)
+    squat_heading_tolerance: float = math.radians(4.0)
+    """rad: standing at the pick pose, the heading error to the (re-estimated) box beyond which the robot turns in
+    place again before it squats: a robot 5-12 deg off the box (the waist swings of the last cycle turn it on its
+    feet) swayed sideways while squatting to the lower box and fell reaching for it (docs/task.md)."""
+    fine_turn_rate: float = 0.6
+    """rad/s commanded for that re-alignment: the slowest turn the policy answers (it overshoots less)."""
+    max_realigns: int = 3
+    """re-alignments before a squat at most; then it squats with the heading it has (the transition says so)."""
+    place_shift_max: float = 0.10
+    """m: a place target may move this far toward the robot on its table when the arms do not reach the slot's
+    centre from where the robot stands (a box offset of 5 cm puts the robot up to 10 cm sideways of the nominal pick
+    pose). The tables are the box footprint + 5 cm, so the box's centre stays >= 10 cm inside the table edge;
+    placement error is measured against the shifted target."""
+    place_shift_step: float = 0.025
+    """m between the shifts tried (0, step, 2 step, ... place_shift_max)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,6 +157,39 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def place_candidates(place_targets: Sequence[np.ndarray], free_slots: Sequence[int], base_xy: np.ndarray,
+                     cfg: MachineConfig) -> list[tuple[int, np.ndarray, float]]:
+    """(slot, world target, shift) to try for a place, in order: the free slots nearest the robot (xy) first, each
+    at its centre and then moved 0 < shift <= ``cfg.place_shift_max`` toward the robot (same height and yaw): the
+    arms' reach decides where on its table the box goes, from where the robot actually stands."""
+    xy = np.asarray(base_xy, dtype=np.float64)
+    order = sorted(free_slots, key=lambda i: (float(np.linalg.norm(place_targets[i][:2, 3] - xy)), i))
+    n = int(round(cfg.place_shift_max / cfg.place_shift_step)) if cfg.place_shift_step > 0 else 0
+    out = []
+    for i in order:
+        T0 = np.asarray(place_targets[i], dtype=np.float64)
+        d = xy - T0[:2, 3]
+        u = d / max(float(np.linalg.norm(d)), 1e-9)
+        for k in range(n + 1):
+            shift = min(k * cfg.place_shift_step, cfg.place_shift_max)
+            T = T0.copy()
+            T[:2, 3] += shift * u
+            out.append((i, T, shift))
+    return out
+
+
+def place_refusal(errors: Sequence[tuple[int, float, str]], cfg: MachineConfig) -> str:
+    """The reason of a refused place: per slot, the arms' error at its centre and at the largest shift tried."""
+    parts = []
+    for i in dict.fromkeys(e[0] for e in errors):
+        tried = [e for e in errors if e[0] == i]
+        text = f"slot {i}: {tried[0][2]}"
+        if len(tried) > 1:
+            text += f"; moved {tried[-1][1]:.3f} m toward the robot: {tried[-1][2]}"
+        parts.append(text)
+    return "place refused: " + " | ".join(parts)
+
+
 class BoxTaskMachine:
     """Phase machine of one robot; see the module docstring for the phases."""
 
@@ -180,6 +229,9 @@ class BoxTaskMachine:
         self._odometry: list[tuple[float, np.ndarray]] = []   # (t, xy) of the last 0.3 s
         self._turn_heading: float | None = None
         self.reapproaches = 0
+        self.realigns = 0
+        self._fine_align = False                    # NAV_ALIGN is a re-alignment before the squat
+        self._place_T: np.ndarray | None = None     # the (possibly shifted) target the place was planned for
 
     # -- bookkeeping -------------------------------------------------------------------------------
     def _go(self, t: float, phase: Phase, why: str) -> None:
@@ -189,6 +241,7 @@ class BoxTaskMachine:
         self.phase, self.phase_start = phase, t
         self._settled_since = None
         self._turn_heading = None
+        self._fine_align = False
 
     def fail(self, t: float, reason: str) -> None:
         self.reason = reason
@@ -269,6 +322,7 @@ class BoxTaskMachine:
         cfg = self.cfg
         self.nav_kind = kind
         self.reapproaches = 0
+        self.realigns = 0
         self.nav_goal = self._pick_pose() if kind == "pick" else self._place_pose()
         xy, yaw = self.nav_goal
         along, cross, _ = self._line_coords(obs, xy, yaw)
@@ -327,9 +381,10 @@ class BoxTaskMachine:
             return np.array([cfg.walk_speed, 0.0, wz, z])
         if self.phase == Phase.NAV_ALIGN:
             err = _wrap(yaw - obs.base_yaw)
-            if abs(err) < cfg.heading_tolerance:
+            fine = self._fine_align
+            if abs(err) < (cfg.squat_heading_tolerance if fine else cfg.heading_tolerance):
                 self._go(t, Phase.NAV_APPROACH, "facing the goal")
-            return np.array([0.0, 0.0, math.copysign(cfg.turn_rate, err), z])
+            return np.array([0.0, 0.0, math.copysign(cfg.fine_turn_rate if fine else cfg.turn_rate, err), z])
         if self.phase == Phase.NAV_APPROACH:
             along, cross, _ = self._line_coords(obs, xy, yaw)
             if along < cfg.line_tolerance + 0.15 and abs(cross) > cfg.max_final_offset:
@@ -355,8 +410,16 @@ class BoxTaskMachine:
             return self._stand(z)
         if self._settled(t, speed < cfg.still_speed):
             if self.nav_kind == "pick":
+                err = _wrap(yaw - obs.base_yaw)
+                if abs(err) > cfg.squat_heading_tolerance and self.realigns < cfg.max_realigns:
+                    self.realigns += 1
+                    self._go(t, Phase.NAV_ALIGN, f"heading {math.degrees(err):+.0f} deg off the box before the squat: "
+                                                 f"turn again ({self.realigns}/{cfg.max_realigns})")
+                    self._fine_align = True
+                    return self._stand(z)
                 self.z_target = self._squat_height(self.tracked[2, 3])
-                self._go(t, Phase.SQUAT, f"at the pick pose; squat to {self.z_target:.2f} m")
+                self._go(t, Phase.SQUAT, f"at the pick pose ({math.degrees(err):+.0f} deg); squat to "
+                                         f"{self.z_target:.2f} m")
             else:
                 self.z_target = self._squat_height(self.place_target[2, 3])
                 self._go(t, Phase.PLACE_SQUAT, f"at the place pose; squat to {self.z_target:.2f} m")
@@ -450,6 +513,7 @@ class BoxTaskMachine:
                 self.placed.append((self.slot, self.place_target))
                 self.free_slots.remove(self.slot)
                 self.slot = None
+                self._place_T = None
                 self.arm.go_to(t, self._place_plan.release)
                 self.arm.go_to(t, self._place_plan.clear)
                 self.arm.go_to(t, self.planner.ready)
@@ -505,7 +569,10 @@ class BoxTaskMachine:
 
     @property
     def place_target(self) -> np.ndarray:
-        """World pose of the slot the held box goes to (the first free slot until one is chosen)."""
+        """World pose the held box goes to: the target its place was planned for (a slot's centre, or shifted toward
+        the robot, ``MachineConfig.place_shift_max``), the first free slot's centre until one is chosen."""
+        if self._place_T is not None:
+            return self._place_T
         return self.goal.place_targets[self.free_slots[0] if self.slot is None else self.slot]
 
     def _swing(self, t: float, obs: TaskObservation) -> None:
@@ -519,12 +586,13 @@ class BoxTaskMachine:
         self._go(t, Phase.SWING, f"turn the box over the place target with the waist ({plan.preplace[0]:+.2f} rad)")
 
     def _plan_place(self, t: float, obs: TaskObservation, predict_squat: bool):
-        """Place plan for the chosen slot, else the first free slot the arms reach (pelvis at the squat height it
-        will have if ``predict_squat``); None (and FAILED, naming every slot's reason) if none."""
-        order = ([self.slot] if self.slot is not None else []) + [i for i in self.free_slots if i != self.slot]
+        """Place plan for the chosen target, else for the free slots nearest the robot first, each at its centre and
+        then shifted toward the robot (:func:`place_candidates`; pelvis at the squat height it will have if
+        ``predict_squat``); None (and FAILED, naming every slot's reason) if the arms reach none."""
+        chosen = [] if self._place_T is None else [(self.slot, self._place_T, 0.0)]
         errors = []
-        for i in order:
-            target = self.goal.place_targets[i]
+        for i, target, shift in chosen + place_candidates(self.goal.place_targets, self.free_slots, obs.base_xy,
+                                                          self.cfg):
             T_wp = np.array(obs.T_world_pelvis, dtype=np.float64, copy=True)
             if predict_squat:
                 T_wp[2, 3] += self._squat_height(target[2, 3]) - obs.base_height
@@ -532,11 +600,11 @@ class BoxTaskMachine:
                 plan = self.planner.plan_place(np.linalg.inv(T_wp) @ target, self.pick, self.cfg.nominal_mass,
                                                q_now=obs.q_upper)
             except (UnreachableError, ValueError) as e:  # ValueError: the target is tilted in the pelvis frame
-                errors.append(f"slot {i}: {e}")
+                errors.append((i, shift, str(e)))
                 continue
-            self.slot = i
+            self.slot, self._place_T = i, target
             return plan
-        self.fail(t, "place refused: " + " | ".join(errors))
+        self.fail(t, place_refusal(errors, self.cfg))
         return None
 
     def _place_squat(self, t: float, obs: TaskObservation) -> None:

@@ -55,7 +55,10 @@ class TrialConfig:
     box_yaw_deg: float = 0.0               # every source box turned about z
     rack_height: float = 0.80              # m, shelf top (scenario a)
     pallet_height: float = 0.45            # m, top of the static part of the stack (pallet + lower layer), scenario b
-    place_height: float | None = None      # m, place platform top; None: 0.40 (a) / 0.75 (b) / 0.78 (b, carry="waist")
+    place_height: float | None = None      # m, place platform top; None: 0.50 (a, carry="waist") / 0.40 (a, carry="walk")
+                                           # / 0.75 (b) / 0.78 (b, carry="waist"). (a) with the waist carry: the box
+                                           # centre 0.05 m above the pelvis at the lowest trained squat (0.60 m), the
+                                           # lowest a paddle grasp reaches 0.56 m to the side (docs/task.md)
     carry: str = "waist"                   # "waist": place on slots beside the pick pose, turning the waist (no
                                            # walking with the box); "walk": carry it to a station behind the start
     perception_pos_std: float = 0.0        # m, noise of the estimated box position (ground-truth estimator)
@@ -83,7 +86,9 @@ class TrialConfig:
     def place_top(self) -> float:
         if self.place_height is not None:
             return float(self.place_height)
-        return 0.40 if self.scenario == "rack" else (0.78 if self.carry == "waist" else 0.75)
+        if self.scenario == "rack":
+            return 0.50 if self.carry == "waist" else 0.40
+        return 0.78 if self.carry == "waist" else 0.75
 
     @classmethod
     def sample(cls, scenario: str, rng: np.random.Generator, mass: tuple[float, float] = (2.0, 10.0),
@@ -159,9 +164,13 @@ def build_task_model(robot: Robot, trial: TrialConfig, source_x: float = 2.0, pl
     place_top = trial.place_top
     places = []
     if waist:
-        # slots beside the (first) pick pose, left then right (a quarter turn of the waist), then behind it
-        px = source_x - standoff
-        slots = [(px, side_offset, 0.5 * math.pi), (px, -side_offset, -0.5 * math.pi), (place_x, 0.0, 0.0)][:n]
+        # slots beside the pick poses, left then right (a quarter turn of the waist), then behind it: on the pallet
+        # beside its one column, at the rack beside its outermost boxes (each is reached from the pick pose of the
+        # box next to it; 8 cm back, so a box moved toward the robot, MachineConfig.place_shift_max, clears the shelf)
+        px = source_x - standoff - (0.0 if trial.scenario == "pallet" else 0.08)
+        reach_y = 0.0 if trial.scenario == "pallet" else float(np.max(np.abs(ys)))
+        slots = [(px, reach_y + side_offset, 0.5 * math.pi), (px, -reach_y - side_offset, -0.5 * math.pi),
+                 (place_x, 0.0, 0.0)][:n]
         place_yaw = 0.0
     else:
         ys = (np.arange(n) - 0.5 * (n - 1)) * slot_spacing
