@@ -1,5 +1,6 @@
 """BatchedTaskMachine (torch, N worlds) against BoxTaskMachine (one world, Python) on a kinematic stand-in of the
 robot: the same observations give the same transitions at the same times, through whole cycles."""
+import dataclasses
 import math
 
 import numpy as np
@@ -28,8 +29,8 @@ class Plant:
     """Unicycle base (a backward command stands; the policy turns at about half the commanded rate), pelvis
     height following z* at 0.5 m/s, arms tracking exactly; boxes static until held, a released box on its slot."""
 
-    def __init__(self, boxes: list[np.ndarray], q0: np.ndarray):
-        self.x = self.y = self.yaw = 0.0
+    def __init__(self, boxes: list[np.ndarray], q0: np.ndarray, start: tuple[float, float, float] = (0.0, 0.0, 0.0)):
+        self.x, self.y, self.yaw = start
         self.h = 0.85
         self.q = q0.copy()
         self.boxes = [b.copy() for b in boxes]
@@ -70,23 +71,25 @@ def _layout(trial):
     return L, boxes
 
 
-def test_batched_machine_matches_the_python_machine_through_two_cycles(planner):
-    trials = [TrialConfig(scenario="pallet", box_mass=5.0),
-              TrialConfig(scenario="pallet", box_mass=4.0, box_offset=(0.04, -0.05), box_yaw_deg=8.0)]
+def _run_both(planner, trials, starts=None, t_max=90.0, cfg=None, cycles=2):
+    """Step the Python machines and the batched machine on kinematic plants of ``trials`` (the same observations);
+    assert equal transitions, times, reasons, cycle times and plant poses; return both."""
+    cfg = cfg or MachineConfig()
+    starts = starts or [(0.0, 0.0, 0.0)] * len(trials)
     layouts = [_layout(t) for t in trials]
     L = layouts[0][0]
     goal = TaskGoal(source_center=L.source_center, source_yaw=L.source_yaw, place_targets=L.place_targets,
-                    place_yaw=L.place_yaw, cycles=2, pick_rule="highest", carry="waist")
+                    place_yaw=L.place_yaw, cycles=cycles, pick_rule="highest", carry="waist")
     singles = [BoxTaskMachine(TaskGoal(**{**goal.__dict__, "source_center": lay.source_center}), planner,
-                              MachineConfig(nominal_mass=t.box_mass)) for t, (lay, _) in zip(trials, layouts)]
-    batched = BatchedTaskMachine(goal, planner, [t.box_mass for t in trials], MachineConfig(),
+                              dataclasses.replace(cfg, nominal_mass=t.box_mass)) for t, (lay, _) in zip(trials, layouts)]
+    batched = BatchedTaskMachine(goal, planner, [t.box_mass for t in trials], cfg,
                                  source_centers=torch.tensor(np.stack([lay.source_center for lay, _ in layouts])))
-    plants_s = [Plant(b, planner.ready) for _, b in layouts]
-    plants_b = [Plant(b, planner.ready) for _, b in layouts]
+    plants_s = [Plant(b, planner.ready, st) for (_, b), st in zip(layouts, starts)]
+    plants_b = [Plant(b, planner.ready, st) for (_, b), st in zip(layouts, starts)]
     N, B = len(trials), len(layouts[0][1])
     t, k = 0.0, 0
     comp_checked = 0
-    while t < 90.0 and not (all(m.finished for m in singles) and bool(batched.finished.all())):
+    while t < t_max and not (all(m.finished for m in singles) and bool(batched.finished.all())):
         frame = k % 10 == 0
         # the Python machines
         for i, (m, p) in enumerate(zip(singles, plants_s)):
@@ -136,9 +139,7 @@ def test_batched_machine_matches_the_python_machine_through_two_cycles(planner):
             p.apply(cmd[i].numpy(), q_plain[i].numpy())
         t += DT
         k += 1
-    assert comp_checked > 10
-    # world 0 runs both cycles; world 1 (box 4-5 cm off, turned 8 deg) fails its place in both machines alike
-    assert singles[0].phase == Phase.DONE, (singles[0].reason, singles[0].history[-3:])
+    assert comp_checked >= t // (250 * DT)
     for i, m in enumerate(singles):
         assert PHASES[int(batched.phase[i])] == m.phase, (i, batched.history[i][-3:], m.history[-3:])
         assert batched.reason[i] == m.reason
@@ -151,10 +152,38 @@ def test_batched_machine_matches_the_python_machine_through_two_cycles(planner):
         assert [x[3] for x in batched.history[i]] == [x[3] for x in m.history]
         assert np.allclose(batched.cycle_times[i], m.cycle_times, atol=0.025)
         assert abs(plants_b[i].x - plants_s[i].x) < 1e-6 and abs(plants_b[i].yaw - plants_s[i].yaw) < 1e-6
+        assert len(batched.placed[i]) == len(m.placed)
+        for (sb, Tb), (ss, Ts) in zip(batched.placed[i], m.placed):
+            assert sb == ss and np.allclose(Tb, Ts)
+    return singles, batched
+
+
+def test_batched_machine_matches_the_python_machine_through_two_cycles(planner):
+    trials = [TrialConfig(scenario="pallet", box_mass=5.0),
+              TrialConfig(scenario="pallet", box_mass=4.0, box_offset=(0.04, -0.05), box_yaw_deg=8.0)]
+    singles, batched = _run_both(planner, trials)
+    # world 0 runs both cycles; world 1 (box 4-5 cm off, turned 8 deg) too, its far slot moved toward the robot
+    assert singles[0].phase == Phase.DONE, (singles[0].reason, singles[0].history[-3:])
     phases = [b for _, _, b, _ in batched.history[0]]
     for p in ("squat", "reach", "grasp", "lift", "swing", "place_squat", "lower", "release", "retract", "done"):
         assert p in phases
     assert phases.count("release") == 2 and len(batched.cycle_times[0]) == 2
+
+
+def test_batched_machine_mirrors_the_realignment_and_the_place_shift(planner):
+    """A robot starting at the pick pose 7 deg off the box (re-aligned before the squat, in both machines alike), one
+    10 cm right of it (its far slot is moved toward it), and the same without the shift (refused alike)."""
+    trials = [TrialConfig(scenario="pallet", num_boxes=1), TrialConfig(scenario="pallet", num_boxes=1,
+                                                                      box_offset=(0.0, -0.10))]
+    starts = [(2.0 - 0.44, 0.0, math.radians(7.0)), (2.0 - 0.44, -0.10, 0.0)]
+    singles, batched = _run_both(planner, trials, starts, t_max=40.0, cycles=1)
+    assert any("before the squat: turn again" in h[3] for h in batched.history[0])
+    assert all(m.phase == Phase.DONE for m in singles), [m.reason for m in singles]
+    # one slot only (num_boxes=1): the left one, 0.66 m from the second robot
+    assert batched.placed[1][0][1][1, 3] < singles[0].placed[0][1][1, 3] - 0.04
+    singles, batched = _run_both(planner, trials[1:], starts[1:], t_max=40.0, cfg=MachineConfig(place_shift_max=0.0),
+                                 cycles=1)
+    assert singles[0].phase == Phase.FAILED and singles[0].reason.startswith("place refused: slot 0")
 
 
 def test_batched_machine_refuses_carry_walk(planner):

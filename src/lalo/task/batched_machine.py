@@ -91,6 +91,8 @@ class BatchedTaskMachine:
         self.reapproaches = torch.zeros(N, dtype=torch.long, device=dev)
         self.realigns = torch.zeros(N, dtype=torch.long, device=dev)
         self.fine_align = torch.zeros(N, dtype=torch.bool, device=dev)     # NAV_ALIGN re-aligns before the squat
+        self.fine_heading = z(N)                                            # ... to this (box) heading
+        self.stop_heading = z(N, 2)            # sum of (cos, sin) of the box heading estimated in NAV_STOP
         self.place_T = torch.eye(4, **f64).repeat(N, 1, 1)                 # the target the place was planned for
         self.has_place_T = torch.zeros(N, dtype=torch.bool, device=dev)
         self.z_target = torch.full((N,), self.cfg.walk_height, **f64)
@@ -157,6 +159,7 @@ class BatchedTaskMachine:
         self.settled_since = torch.where(mask, math.nan, self.settled_since)
         self.turn_heading = torch.where(mask, math.nan, self.turn_heading)
         self.fine_align = self.fine_align & ~mask
+        self.stop_heading = torch.where(mask[:, None], 0.0, self.stop_heading)
 
     def _fail(self, t: float, mask: torch.Tensor, why: str, val: torch.Tensor | None = None) -> None:
         self._go(t, mask, Phase.FAILED, why, val)
@@ -325,6 +328,7 @@ class BatchedTaskMachine:
         ma = m & (ph == P[Phase.NAV_ALIGN])
         err = _wrap(self.nav_yaw - base_yaw)
         fine = self.fine_align.clone()
+        err = torch.where(fine, _wrap(self.fine_heading - base_yaw), err)
         tol = torch.where(fine, torch.full_like(z, c.squat_heading_tolerance), torch.full_like(z, c.heading_tolerance))
         rate = torch.where(fine, torch.full_like(z, c.fine_turn_rate), torch.full_like(z, c.turn_rate))
         self._go(t, ma & (err.abs() < tol), Phase.NAV_APPROACH, "facing the goal")
@@ -344,17 +348,23 @@ class BatchedTaskMachine:
         cmd = torch.where(go_on[:, None], torch.stack([torch.full_like(z, c.approach_speed), zero, wz, z], -1), cmd)
         # NAV_STOP
         ms = m & (ph == P[Phase.NAV_STOP])
+        add = ms & upd
+        self.stop_heading = self.stop_heading + add[:, None] * torch.stack([torch.cos(self.nav_yaw),
+                                                                             torch.sin(self.nav_yaw)], -1)
         speed = self._speed()
         late = ms & (t - self.phase_start > c.stop_timeout)
         self._fail(t, late, "does not stop at the pick pose: walks on at {v:.2f} m/s "
                             f"{c.stop_timeout:.0f} s after the stop command", speed)
         ok = self._settled(t, ms & ~late, speed < c.still_speed)
-        err = _wrap(self.nav_yaw - base_yaw)
+        seen = (self.stop_heading != 0).any(-1)
+        box_yaw = torch.where(seen, torch.atan2(self.stop_heading[:, 1], self.stop_heading[:, 0]), self.nav_yaw)
+        err = _wrap(box_yaw - base_yaw)
         realign = ok & (err.abs() > c.squat_heading_tolerance) & (self.realigns < c.max_realigns)
         self.realigns = self.realigns + realign.long()
         self._go(t, realign, Phase.NAV_ALIGN, "heading {v[0]:+.0f} deg off the box before the squat: turn again "
                  "({v[1]:.0f}/" f"{c.max_realigns})", torch.stack([torch.rad2deg(err), self.realigns.double()], -1))
         self.fine_align = self.fine_align | realign
+        self.fine_heading = torch.where(realign, box_yaw, self.fine_heading)
         ok = ok & ~realign
         self.z_target = torch.where(ok, self._squat_height(self.tracked[:, 2, 3]), self.z_target)
         self._go(t, ok, Phase.SQUAT, "at the pick pose ({v[0]:+.0f} deg); squat to {v[1]:.2f} m",
@@ -517,7 +527,7 @@ class BatchedTaskMachine:
             self._go_one(t, i, Phase.LOWER, "place planned")
         for i in released.nonzero().flatten().cpu().tolist():
             s = int(self.slot[i])
-            self.placed[i].append((s, self.place_T[i].cpu().numpy()))
+            self.placed[i].append((s, self.place_T[i].cpu().numpy().copy()))
             self.free[i, s] = False
             self.slot[i] = -1
             self.has_place_T[i] = False

@@ -231,6 +231,8 @@ class BoxTaskMachine:
         self.reapproaches = 0
         self.realigns = 0
         self._fine_align = False                    # NAV_ALIGN is a re-alignment before the squat
+        self._fine_heading = 0.0                    # ... to this heading (the box's, averaged while standing)
+        self._stop_heading = np.zeros(2)            # sum of (cos, sin) of the box heading estimated in NAV_STOP
         self._place_T: np.ndarray | None = None     # the (possibly shifted) target the place was planned for
 
     # -- bookkeeping -------------------------------------------------------------------------------
@@ -242,6 +244,7 @@ class BoxTaskMachine:
         self._settled_since = None
         self._turn_heading = None
         self._fine_align = False
+        self._stop_heading = np.zeros(2)
 
     def fail(self, t: float, reason: str) -> None:
         self.reason = reason
@@ -353,7 +356,8 @@ class BoxTaskMachine:
     def _nav_step(self, t: float, obs: TaskObservation) -> np.ndarray:
         cfg = self.cfg
         z = self.z_target
-        if self.nav_kind == "pick" and self._track(obs):
+        tracked_now = self.nav_kind == "pick" and self._track(obs)
+        if tracked_now:
             self.nav_goal = self._pick_pose()  # re-estimated while walking up to it
         xy, yaw = self.nav_goal
         if self.phase == Phase.NAV_TURN:
@@ -382,6 +386,8 @@ class BoxTaskMachine:
         if self.phase == Phase.NAV_ALIGN:
             err = _wrap(yaw - obs.base_yaw)
             fine = self._fine_align
+            if fine:
+                err = _wrap(self._fine_heading - obs.base_yaw)
             if abs(err) < (cfg.squat_heading_tolerance if fine else cfg.heading_tolerance):
                 self._go(t, Phase.NAV_APPROACH, "facing the goal")
             return np.array([0.0, 0.0, math.copysign(cfg.fine_turn_rate if fine else cfg.turn_rate, err), z])
@@ -403,6 +409,8 @@ class BoxTaskMachine:
             wz = self._steer(cfg.heading_gain * err + cfg.cross_track_gain * cross)
             return np.array([cfg.approach_speed, 0.0, wz, z])
         # NAV_STOP: stand until the base is still for settle_time
+        if tracked_now:
+            self._stop_heading += [math.cos(yaw), math.sin(yaw)]
         speed = self._speed(obs)
         if t - self.phase_start > cfg.stop_timeout:
             self.fail(t, f"does not stop at the {self.nav_kind} pose: walks on at {speed:.2f} m/s "
@@ -410,12 +418,14 @@ class BoxTaskMachine:
             return self._stand(z)
         if self._settled(t, speed < cfg.still_speed):
             if self.nav_kind == "pick":
-                err = _wrap(yaw - obs.base_yaw)
+                # the box's heading averaged over the frames of this stop (one frame's estimate is noisy)
+                box_yaw = math.atan2(self._stop_heading[1], self._stop_heading[0]) if self._stop_heading.any() else yaw
+                err = _wrap(box_yaw - obs.base_yaw)
                 if abs(err) > cfg.squat_heading_tolerance and self.realigns < cfg.max_realigns:
                     self.realigns += 1
                     self._go(t, Phase.NAV_ALIGN, f"heading {math.degrees(err):+.0f} deg off the box before the squat: "
                                                  f"turn again ({self.realigns}/{cfg.max_realigns})")
-                    self._fine_align = True
+                    self._fine_align, self._fine_heading = True, box_yaw
                     return self._stand(z)
                 self.z_target = self._squat_height(self.tracked[2, 3])
                 self._go(t, Phase.SQUAT, f"at the pick pose ({math.degrees(err):+.0f} deg); squat to "
