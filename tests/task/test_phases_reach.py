@@ -160,14 +160,26 @@ def test_far_slot_without_the_shift_is_refused_naming_the_slot(planner):
     assert mach.phase == Phase.FAILED and "moved 0.020 m toward the robot" in mach.reason
 
 
-def test_rack_slots_stand_beside_the_outer_boxes_and_the_platform_is_reachable():
-    """Scenario (a) with the waist carry: each slot is beside the pick pose of the box next to it, clear of the
-    shelf, on a 0.50 m platform (the lowest the arms place on at the 0.60 m squat)."""
-    trial = TrialConfig(scenario="rack", num_boxes=2)
-    assert trial.place_top == 0.50 and TrialConfig(scenario="rack", carry="walk").place_top == 0.40
-    model, L = build_task_model(load_robot(), trial)
-    boxes = [model.body(n).pos for n in L.box_names]
-    for T in L.place_targets:
-        beside = min(boxes, key=lambda p: abs(p[1] - T[1, 3]))
-        assert abs(abs(T[1, 3] - beside[1]) - 0.56) < 1e-9
-        assert T[0, 3] + 0.20 <= 2.0 - 0.30  # the box's far edge (its 0.40 m side along x) clears the shelf's front
+def test_rack_slots_stand_beside_the_pick_poses_and_the_platform_is_reachable():
+    """Scenario (a) with the waist carry: each slot is beside the pick pose of a box, clear of the shelf, on a 0.50 m
+    platform (the lowest the arms place on at the 0.60 m squat). The deep rack holds the boxes front to back (the next
+    pick pose 0.30 m straight ahead); the row rack side by side, its slots beside the outer boxes."""
+    assert TrialConfig(scenario="rack").place_top == 0.50 and TrialConfig(scenario="rack", carry="walk").place_top == 0.40
+    with pytest.raises(ValueError, match="rack_layout"):
+        TrialConfig(scenario="rack", rack_layout="stacked")
+    for layout, n in (("deep", 2), ("deep", 3), ("row", 2)):
+        model, L = build_task_model(load_robot(), TrialConfig(scenario="rack", num_boxes=n, rack_layout=layout))
+        boxes = [np.array(model.body(b).pos) for b in L.box_names]
+        shelf = model.geom("rack_shelf")
+        front = model.body("rack").pos[0] - shelf.size[0]
+        for k, T in enumerate(L.place_targets):
+            if layout == "deep":
+                assert np.all(np.diff([b[0] for b in boxes]) > 0.29)     # front to back, the nearest first
+                assert T[0, 3] == pytest.approx(boxes[k][0] - 0.44) and abs(T[1, 3]) == pytest.approx(0.56)
+            else:
+                beside = min(boxes, key=lambda p: abs(p[1] - T[1, 3]))
+                assert abs(abs(T[1, 3] - beside[1]) - 0.56) < 1e-9
+            # a box on the slot (its 0.40 m side along x), moved up to 10 cm toward the robot, misses the shelf
+            clear_x = T[0, 3] + 0.20 <= front
+            clear_y = abs(T[1, 3]) - 0.15 - 0.10 >= shelf.size[1]
+            assert clear_x or clear_y, (layout, k)

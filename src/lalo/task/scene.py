@@ -37,9 +37,10 @@ import numpy as np
 from lalo.robot import Robot
 from lalo.task.camera import HeadCameraConfig, add_head_camera
 
-__all__ = ["SCENARIOS", "TaskLayout", "TrialConfig", "build_task_model"]
+__all__ = ["RACK_LAYOUTS", "SCENARIOS", "TaskLayout", "TrialConfig", "build_task_model"]
 
 SCENARIOS = ("rack", "pallet")
+RACK_LAYOUTS = ("deep", "row")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -54,6 +55,10 @@ class TrialConfig:
     box_offset: tuple[float, float] = (0.0, 0.0)   # m, every source box shifted in x / y
     box_yaw_deg: float = 0.0               # every source box turned about z
     rack_height: float = 0.80              # m, shelf top (scenario a)
+    rack_layout: str = "deep"              # scenario a: "deep": the boxes one behind the other on a deep shelf (the next
+                                           # pick pose is 0.30 m straight ahead: the shipped policy walks forward well,
+                                           # but re-positioning 0.6 m sideways it turns in place for 20 s and drifts);
+                                           # "row": side by side, 0.6 m apart
     pallet_height: float = 0.45            # m, top of the static part of the stack (pallet + lower layer), scenario b
     place_height: float | None = None      # m, place platform top; None: 0.50 (a, carry="waist") / 0.40 (a, carry="walk")
                                            # / 0.75 (b) / 0.78 (b, carry="waist"). (a) with the waist carry: the box
@@ -70,6 +75,8 @@ class TrialConfig:
             raise ValueError(f"scenario must be one of {SCENARIOS}, got {self.scenario!r}")
         if self.carry not in ("walk", "waist"):
             raise ValueError(f"carry must be 'walk' or 'waist', got {self.carry!r}")
+        if self.rack_layout not in RACK_LAYOUTS:
+            raise ValueError(f"rack_layout must be one of {RACK_LAYOUTS}, got {self.rack_layout!r}")
         if not 1 <= self.num_boxes <= 3:
             raise ValueError(f"num_boxes must be 1..3, got {self.num_boxes}")
         if not self.box_mass > 0:
@@ -139,18 +146,26 @@ def build_task_model(robot: Robot, trial: TrialConfig, source_x: float = 2.0, pl
     world = spec.worldbody
     yaw = math.radians(trial.box_yaw_deg)
     off = np.array([trial.box_offset[0], trial.box_offset[1], 0.0])
+    deep = trial.scenario == "rack" and trial.rack_layout == "deep"
     if trial.scenario == "rack":
         top = trial.rack_height
         rack = world.add_body(name="rack", pos=[source_x, 0.0, 0.0])
-        width = 0.5 * n * slot_spacing + 0.1
-        _box_geom(rack, "rack_shelf", np.array([0.3, width, 0.02]), (0.0, 0.0, top - 0.02))
-        for sx in (-0.28, 0.28):
+        if deep:  # one column of boxes, front to back: the shelf is n box depths deep
+            depth, width = 0.5 * n * size[0] + 0.05, half[1] + 0.05
+            xs = (np.arange(n) - 0.5 * (n - 1)) * size[0]
+        else:
+            depth, width = 0.3, 0.5 * n * slot_spacing + 0.1
+        _box_geom(rack, "rack_shelf", np.array([depth, width, 0.02]), (0.0, 0.0, top - 0.02))
+        for sx in (-depth + 0.02, depth - 0.02):
             for sy in (-width + 0.02, width - 0.02):
                 g = rack.add_geom(type=mujoco.mjtGeom.mjGEOM_BOX, size=[0.02, 0.02, 0.5 * (top - 0.04)],
                                   pos=[sx, sy, 0.5 * (top - 0.04)], rgba=[0.4, 0.4, 0.45, 1])
                 g.contype = g.conaffinity = 0
-        ys = (np.arange(n) - 0.5 * (n - 1)) * slot_spacing
-        centers = [np.array([source_x, y, top + half[2]]) + off for y in ys]
+        if deep:
+            centers = [np.array([source_x + x, 0.0, top + half[2]]) + off for x in xs]   # front first
+        else:
+            ys = (np.arange(n) - 0.5 * (n - 1)) * slot_spacing
+            centers = [np.array([source_x, y, top + half[2]]) + off for y in ys]
     else:
         top = trial.pallet_height
         pallet = world.add_body(name="pallet", pos=[source_x, 0.0, 0.0])
@@ -163,7 +178,12 @@ def build_task_model(robot: Robot, trial: TrialConfig, source_x: float = 2.0, pl
         centers = [np.array([source_x, 0.0, top + half[2] + k * size[2]]) + off for k in reversed(range(n))]
     place_top = trial.place_top
     places = []
-    if waist:
+    if waist and deep:
+        # one slot beside each pick pose (the next box is 0.30 m further in: so is the next pick pose), left, right, left
+        slots = [(source_x + x - standoff, (1 - 2 * (k % 2)) * side_offset, (1 - 2 * (k % 2)) * 0.5 * math.pi)
+                 for k, x in enumerate(xs)]
+        place_yaw = 0.0
+    elif waist:
         # slots beside the pick poses, left then right (a quarter turn of the waist), then behind it: on the pallet
         # beside its one column, at the rack beside its outermost boxes (each is reached from the pick pose of the
         # box next to it; 8 cm back, so a box moved toward the robot, MachineConfig.place_shift_max, clears the shelf)
