@@ -1,6 +1,6 @@
 """BoxTaskMachine's rules for the randomized trials' failures (docs/task.md "Randomized trials"), on a kinematic robot:
 the heading re-aligned to the estimated box before the pick squat, and the place chosen by the arms' reach from where
-the robot stands (nearest slot first, moved toward the robot on its table, a refusal naming both otherwise)."""
+the robot stands (each free slot in turn, moved toward the robot on its table, a refusal naming both otherwise)."""
 import math
 from collections import deque
 
@@ -121,12 +121,12 @@ def test_realignment_is_bounded_when_the_turn_overshoots(planner):
     assert abs(off) > 4.0
 
 
-def test_place_candidates_nearest_slot_first_then_shifted_toward_the_robot():
+def test_place_candidates_slots_in_order_each_then_shifted_toward_the_robot():
     cfg = MachineConfig(place_shift_max=0.10, place_shift_step=0.05)
     left, right = _T(1.56, 0.56, 0.93, math.pi / 2), _T(1.56, -0.56, 0.93, -math.pi / 2)
     c = place_candidates([left, right], [0, 1], np.array([1.56, -0.10]), cfg)
-    assert [(i, s) for i, _, s in c] == [(1, 0.0), (1, 0.05), (1, 0.10), (0, 0.0), (0, 0.05), (0, 0.10)]
-    T = c[-1][1]
+    assert [(i, s) for i, _, s in c] == [(0, 0.0), (0, 0.05), (0, 0.10), (1, 0.0), (1, 0.05), (1, 0.10)]
+    T = c[2][1]
     assert T[:2, 3] == pytest.approx([1.56, 0.46])                  # 10 cm toward the robot
     assert T[2, 3] == 0.93 and np.allclose(T[:3, :3], left[:3, :3])  # same height and yaw
     assert [i for i, _, _ in place_candidates([left, right], [0], np.array([1.56, -0.10]), cfg)] == [0, 0, 0]

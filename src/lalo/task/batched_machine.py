@@ -545,8 +545,8 @@ class BatchedTaskMachine:
 
     def _plan_place(self, t: float, i: int, T_wp: np.ndarray, q_now: np.ndarray, h: float,
                     predict_squat: bool) -> PlacePlan | None:
-        """``BoxTaskMachine._plan_place`` of world ``i``: the chosen target, else the free slots nearest the robot,
-        each at its centre and then shifted toward it (:func:`lalo.task.phases.place_candidates`)."""
+        """``BoxTaskMachine._plan_place`` of world ``i``: the chosen target, else the free slots in order, each
+        at its centre and then shifted toward it (:func:`lalo.task.phases.place_candidates`)."""
         free = self.free[i].cpu().numpy()
         slot = int(self.slot[i])
         free_ids = [k for k in range(len(free)) if free[k]]

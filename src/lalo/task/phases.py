@@ -159,11 +159,12 @@ def _wrap(a: float) -> float:
 
 def place_candidates(place_targets: Sequence[np.ndarray], free_slots: Sequence[int], base_xy: np.ndarray,
                      cfg: MachineConfig) -> list[tuple[int, np.ndarray, float]]:
-    """(slot, world target, shift) to try for a place, in order: the free slots nearest the robot (xy) first, each
-    at its centre and then moved 0 < shift <= ``cfg.place_shift_max`` toward the robot (same height and yaw): the
-    arms' reach decides where on its table the box goes, from where the robot actually stands."""
+    """(slot, world target, shift) to try for a place, in order: the free slots in the goal's order (slot i is
+    cycle i's: on the deep rack it stands beside cycle i's pick pose), each at its centre and then moved
+    0 < shift <= ``cfg.place_shift_max`` toward the robot (same height and yaw): the arms' reach from where the robot
+    actually stands decides where on its table the box goes."""
     xy = np.asarray(base_xy, dtype=np.float64)
-    order = sorted(free_slots, key=lambda i: (float(np.linalg.norm(place_targets[i][:2, 3] - xy)), i))
+    order = sorted(free_slots)
     n = int(round(cfg.place_shift_max / cfg.place_shift_step)) if cfg.place_shift_step > 0 else 0
     out = []
     for i in order:
@@ -596,8 +597,8 @@ class BoxTaskMachine:
         self._go(t, Phase.SWING, f"turn the box over the place target with the waist ({plan.preplace[0]:+.2f} rad)")
 
     def _plan_place(self, t: float, obs: TaskObservation, predict_squat: bool):
-        """Place plan for the chosen target, else for the free slots nearest the robot first, each at its centre and
-        then shifted toward the robot (:func:`place_candidates`; pelvis at the squat height it will have if
+        """Place plan for the chosen target, else for the free slots in order, each at its centre and then shifted
+        toward the robot (:func:`place_candidates`; pelvis at the squat height it will have if
         ``predict_squat``); None (and FAILED, naming every slot's reason) if the arms reach none."""
         chosen = [] if self._place_T is None else [(self.slot, self._place_T, 0.0)]
         errors = []
