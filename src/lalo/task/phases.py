@@ -103,8 +103,9 @@ class MachineConfig:
     """rad: standing at the pick pose, the heading error to the (re-estimated) box beyond which the robot turns in
     place again before it squats: a robot 5-12 deg off the box (the waist swings of the last cycle turn it on its
     feet) swayed sideways while squatting to the lower box and fell reaching for it (docs/task.md)."""
-    fine_turn_rate: float = 0.6
-    """rad/s commanded for that re-alignment: the slowest turn the policy answers (it overshoots less)."""
+    fine_turn_rate: float = 0.8
+    """rad/s commanded for that re-alignment (at 0.6 rad/s the shipped policy did not turn: the heading stayed 5-13 deg
+    off through three re-alignments in the 2026-12-18 trials)."""
     max_realigns: int = 3
     """re-alignments before a squat at most; then it squats with the heading it has (the transition says so)."""
     place_shift_max: float = 0.10
