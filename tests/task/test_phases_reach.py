@@ -183,3 +183,30 @@ def test_rack_slots_stand_beside_the_pick_poses_and_the_platform_is_reachable():
             clear_x = T[0, 3] + 0.20 <= front
             clear_y = abs(T[1, 3]) - 0.15 - 0.10 >= shelf.size[1]
             assert clear_x or clear_y, (layout, k)
+
+
+def test_retract_turns_the_waist_back_above_the_placed_box(planner):
+    """After a release the paddles leave the box above its top: the direct clear -> ready segment lowered them while
+    the waist turned back and swept them 2.5-4 cm into the placed box (it dragged boxes off their tables)."""
+    from lalo.task.manipulation import JointTrajectory
+    from lalo.task.phases import retract_waypoints
+
+    pick = planner.plan_pick(_T(0.44, 0.0, 0.08), 5.0)
+    vmax = planner.robot.velocity_limit[planner.ik.upper_ids].copy()
+    vmax[0] = 0.3 / 0.25
+    for y in (0.56, 0.46):  # the slot's centre and moved 10 cm toward the robot
+        T_place = _T(0.0, y, 0.08, math.pi / 2)
+        plan = planner.plan_place(T_place, pick, 5.0)
+        clearance = {}
+        for first in (False, True):
+            arm = JointTrajectory(plan.place, vmax, speed_fraction=0.25)
+            ends = [arm.go_to(0.0, q) for q in retract_waypoints(plan, planner.ready,
+                                                                 MachineConfig(retract_waist_first=first))]
+            worst = math.inf
+            for t in np.linspace(ends[1], arm.t_end, 300):   # from the clear pose on
+                for F in planner.ik.fk(arm.sample(t)):
+                    p = np.linalg.inv(T_place) @ np.r_[F[:3, 3], 1.0]
+                    worst = min(worst, float((np.abs(p[:3]) - [0.15, 0.20, 0.15]).max()))   # > 0: outside the box
+            clearance[first] = worst
+        assert clearance[True] > 0.05, clearance
+        assert clearance[False] < 0.0, clearance   # the old retract enters the box

@@ -29,7 +29,8 @@ import torch
 from lalo.task.batched_arms import ArmSegments
 from lalo.task.ik import UnreachableError
 from lalo.task.manipulation import ArmPlanner, JointTrajectory, PickPlan, PlacePlan, box_axes
-from lalo.task.phases import NAV_PHASES, MachineConfig, Phase, TaskGoal, place_candidates, place_refusal
+from lalo.task.phases import NAV_PHASES, MachineConfig, Phase, TaskGoal, place_candidates, place_refusal, \
+    retract_waypoints
 
 __all__ = ["BatchedTaskMachine", "PHASES"]
 
@@ -532,9 +533,8 @@ class BatchedTaskMachine:
             self.slot[i] = -1
             self.has_place_T[i] = False
             pp = self.place_plans[i]
-            self.arms[i].go_to(t, pp.release)
-            self.arms[i].go_to(t, pp.clear)
-            self.arms[i].go_to(t, self.planner.ready)
+            for q in retract_waypoints(pp, self.planner.ready, self.cfg):
+                self.arms[i].go_to(t, q)
             self._mirror(i)
             self.picks[i] = None
             self.has_pick[i] = False

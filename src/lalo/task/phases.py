@@ -17,8 +17,11 @@ Navigation only walks forward and turns (the shipped policy stands for backward 
 commands): to reach a pose it turns toward a waypoint ``approach_distance`` behind the goal, walks
 there, turns to the goal heading and walks the last straight stretch with a line-following steering
 law, stopping ``coast_distance`` early (the gait coasts that far). The box target comes from the
-estimator only; the arms are planned from the estimate re-taken after the squat. Every transition is
-in :attr:`BoxTaskMachine.history` (time, from, to, why).
+estimator only; the arms are planned from the estimate re-taken after the squat. Standing at the pick pose,
+the robot turns in place again when it is more than ``squat_heading_tolerance`` off the box heading
+(averaged over the stop's frames) before it squats. A place is planned for the free slots in turn, each at
+its centre and then moved toward where the robot stands (:func:`place_candidates`), so the arms' reach
+from the actual stance decides it. Every transition is in :attr:`BoxTaskMachine.history` (time, from, to, why).
 """
 from __future__ import annotations
 
@@ -34,7 +37,7 @@ from lalo.task.manipulation import ArmPlanner, JointTrajectory, PickPlan, box_ax
 from lalo.task.perception import BoxDetection
 
 __all__ = ["BoxTaskMachine", "MachineConfig", "Phase", "TaskAction", "TaskObservation", "TaskGoal", "place_candidates",
-           "place_refusal"]
+           "place_refusal", "retract_waypoints"]
 
 
 class Phase(str, enum.Enum):
@@ -115,6 +118,10 @@ class MachineConfig:
     placement error is measured against the shifted target."""
     place_shift_step: float = 0.025
     """m between the shifts tried (0, step, 2 step, ... place_shift_max)."""
+    retract_waist_first: bool = True
+    """after a release, turn the waist back to the front with the arms still in the clear pose (paddles above the
+    placed box's top) before lowering them to the ready pose: the direct clear -> ready segment lowers the paddles
+    while the waist turns back, and they dragged the placed box 13-48 cm off its table (2026-12-18 trials)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,6 +185,17 @@ def place_candidates(place_targets: Sequence[np.ndarray], free_slots: Sequence[i
             T[:2, 3] += shift * u
             out.append((i, T, shift))
     return out
+
+
+def retract_waypoints(plan, ready: np.ndarray, cfg: MachineConfig) -> list[np.ndarray]:
+    """Arm waypoints after a release (:class:`lalo.task.manipulation.PlacePlan` ``plan``): open, clear (paddles above
+    the box), [the clear pose with the waist of the ready pose], ready."""
+    out = [plan.release, plan.clear]
+    if cfg.retract_waist_first:
+        q = np.array(plan.clear, dtype=np.float64, copy=True)
+        q[0] = ready[0]   # the waist (index 0 of the upper-body vector) only: the arms keep their pose in the torso
+        out.append(q)
+    return out + [ready]
 
 
 def place_refusal(errors: Sequence[tuple[int, float, str]], cfg: MachineConfig) -> str:
@@ -526,9 +544,8 @@ class BoxTaskMachine:
                 self.free_slots.remove(self.slot)
                 self.slot = None
                 self._place_T = None
-                self.arm.go_to(t, self._place_plan.release)
-                self.arm.go_to(t, self._place_plan.clear)
-                self.arm.go_to(t, self.planner.ready)
+                for q in retract_waypoints(self._place_plan, self.planner.ready, cfg):
+                    self.arm.go_to(t, q)
                 self.z_target = cfg.walk_height
                 self.pick = None
                 self._go(t, Phase.RETRACT, "released")
