@@ -81,7 +81,8 @@ def _run_both(planner, trials, starts=None, t_max=90.0, cfg=None, cycles=2):
     goal = TaskGoal(source_center=L.source_center, source_yaw=L.source_yaw, place_targets=L.place_targets,
                     place_yaw=L.place_yaw, cycles=cycles, pick_rule="highest", carry="waist")
     singles = [BoxTaskMachine(TaskGoal(**{**goal.__dict__, "source_center": lay.source_center}), planner,
-                              dataclasses.replace(cfg, nominal_mass=t.box_mass)) for t, (lay, _) in zip(trials, layouts)]
+                              dataclasses.replace(cfg, nominal_mass=t.box_mass))
+               for t, (lay, _) in zip(trials, layouts)]
     batched = BatchedTaskMachine(goal, planner, [t.box_mass for t in trials], cfg,
                                  source_centers=torch.tensor(np.stack([lay.source_center for lay, _ in layouts])))
     plants_s = [Plant(b, planner.ready, st) for (_, b), st in zip(layouts, starts)]

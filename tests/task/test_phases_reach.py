@@ -164,7 +164,8 @@ def test_rack_slots_stand_beside_the_pick_poses_and_the_platform_is_reachable():
     """Scenario (a) with the waist carry: each slot is beside the pick pose of a box, clear of the shelf, on a 0.50 m
     platform (the lowest the arms place on at the 0.60 m squat). The deep rack holds the boxes front to back (the next
     pick pose 0.30 m straight ahead); the row rack side by side, its slots beside the outer boxes."""
-    assert TrialConfig(scenario="rack").place_top == 0.50 and TrialConfig(scenario="rack", carry="walk").place_top == 0.40
+    assert TrialConfig(scenario="rack").place_top == 0.50
+    assert TrialConfig(scenario="rack", carry="walk").place_top == 0.40
     with pytest.raises(ValueError, match="rack_layout"):
         TrialConfig(scenario="rack", rack_layout="stacked")
     for layout, n in (("deep", 2), ("deep", 3), ("row", 2)):
