@@ -56,14 +56,14 @@ class TrialConfig:
     box_yaw_deg: float = 0.0               # every source box turned about z
     rack_height: float = 0.80              # m, shelf top (scenario a)
     rack_layout: str = "deep"              # scenario a: "deep": the boxes one behind the other on a deep shelf (the
-                                           # next pick pose 0.30 m straight ahead: the shipped policy walks forward well,
+                                           # next pick pose 0.30 m straight ahead: the shipped policy walks forward,
                                            # but re-positioning 0.6 m sideways it turns in place for 20 s and drifts);
                                            # "row": side by side, 0.6 m apart
     pallet_height: float = 0.45            # m, top of the static part of the stack (pallet + lower layer), scenario b
     place_height: float | None = None      # m, place platform top; None: 0.50 (a, carry="waist") / 0.40 (a,
                                            # carry="walk") / 0.75 (b) / 0.78 (b, carry="waist"). (a) with the waist
                                            # carry: the box centre 0.05 m above the pelvis at the lowest trained squat
-                                           # (0.60 m), the lowest a paddle grasp reaches 0.56 m to the side (docs/task.md)
+                                           # (0.60 m), the lowest the paddles place 0.56 m to the side (docs/task.md)
     carry: str = "waist"                   # "waist": place on slots beside the pick pose, turning the waist (no
                                            # walking with the box); "walk": carry it to a station behind the start
     perception_pos_std: float = 0.0        # m, noise of the estimated box position (ground-truth estimator)
