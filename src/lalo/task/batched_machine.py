@@ -550,7 +550,7 @@ class BatchedTaskMachine:
         free = self.free[i].cpu().numpy()
         slot = int(self.slot[i])
         free_ids = [k for k in range(len(free)) if free[k]]
-        chosen = [(slot, self.place_T[i].cpu().numpy(), 0.0)] if bool(self.has_place_T[i]) else []
+        chosen = [(slot, self.place_T[i].cpu().numpy().copy(), 0.0)] if bool(self.has_place_T[i]) else []
         errors = []
         c = self.cfg
         base_xy = self._obs_xy[i].cpu().numpy()
@@ -568,7 +568,7 @@ class BatchedTaskMachine:
             self.place_T[i] = torch.as_tensor(target, dtype=torch.float64, device=self.device)
             self.has_place_T[i] = True
             return plan
-        self._fail_one(t, i, place_refusal(errors, c))
+        self._fail_one(t, i, place_refusal(errors))
         return None
 
     def _go_one(self, t: float, i: int, phase: Phase, why: str) -> None:

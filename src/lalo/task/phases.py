@@ -198,7 +198,7 @@ def retract_waypoints(plan, ready: np.ndarray, cfg: MachineConfig) -> list[np.nd
     return out + [ready]
 
 
-def place_refusal(errors: Sequence[tuple[int, float, str]], cfg: MachineConfig) -> str:
+def place_refusal(errors: Sequence[tuple[int, float, str]]) -> str:
     """The reason of a refused place: per slot, the arms' error at its centre and at the largest shift tried."""
     parts = []
     for i in dict.fromkeys(e[0] for e in errors):
@@ -633,7 +633,7 @@ class BoxTaskMachine:
                 continue
             self.slot, self._place_T = i, target
             return plan
-        self.fail(t, place_refusal(errors, self.cfg))
+        self.fail(t, place_refusal(errors))
         return None
 
     def _place_squat(self, t: float, obs: TaskObservation) -> None:
