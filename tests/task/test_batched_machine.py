@@ -177,7 +177,7 @@ def test_batched_machine_mirrors_the_realignment_and_the_place_shift(planner):
     trials = [TrialConfig(scenario="pallet", num_boxes=1), TrialConfig(scenario="pallet", num_boxes=1,
                                                                       box_offset=(0.0, -0.10))]
     starts = [(2.0 - 0.44, 0.0, math.radians(7.0)), (2.0 - 0.44, -0.10, 0.0)]
-    singles, batched = _run_both(planner, trials, starts, t_max=40.0, cycles=1)
+    singles, batched = _run_both(planner, trials, starts, t_max=40.0, cycles=1, cfg=MachineConfig(max_realigns=3))
     assert any("before the squat: turn again" in h[3] for h in batched.history[0])
     assert all(m.phase == Phase.DONE for m in singles), [m.reason for m in singles]
     # one slot only (num_boxes=1): the left one, 0.66 m from the second robot

@@ -69,7 +69,7 @@ def test_box_mass_loads_the_hands():
     """With the weld active, the box weight reaches the arms: shoulder torque rises by about the box's moment."""
     trial = TrialConfig(scenario="pallet", num_boxes=1, carry="waist", box_mass=5.0)
     ep = TaskEpisode(lalo.default_policy(), trial, GroundTruthBoxEstimator(GroundTruthEstimatorConfig(target="topmost")))
-    res = ep.run(max_time=15.0)  # up to the lift (after ~2 heading re-alignments before the squat)
+    res = ep.run(max_time=12.0)  # up to the lift
     assert any(b == "lift" for _, _, b, _ in res.transitions), res.transitions
     d, m = ep._data, ep.model
     assert ep.grasp.held == "box_0"

@@ -83,7 +83,8 @@ def test_heading_off_the_box_is_realigned_before_the_squat(planner):
     let such a robot squat before), it turns again, slowly, to within 4 deg before it squats."""
     box = _T(1.5, 0.0, 0.75)
     robot = LaggyRobot(x=1.5 - 0.44, yaw=math.radians(7.0))
-    mach = BoxTaskMachine(_pallet_goal(box, [_T(1.06, 0.56, 0.93, math.pi / 2)]), planner, MachineConfig())
+    goal = _pallet_goal(box, [_T(1.06, 0.56, 0.93, math.pi / 2)])
+    mach = BoxTaskMachine(goal, planner, MachineConfig(max_realigns=3))
     rates = []
     t = 0.0
     while mach.phase != Phase.SQUAT and not mach.finished and t < 20.0:

@@ -109,8 +109,11 @@ class MachineConfig:
     fine_turn_rate: float = 0.8
     """rad/s commanded for that re-alignment (at 0.6 rad/s the shipped policy did not turn: the heading stayed 5-13 deg
     off through three re-alignments in the 2026-12-18 trials)."""
-    max_realigns: int = 3
-    """re-alignments before a squat at most; then it squats with the heading it has (the transition says so)."""
+    max_realigns: int = 0
+    """re-alignments before a squat at most; then it squats with the heading it has (the transition says so). Off (0)
+    by default: with the shipped policy a re-alignment did not reduce the heading error (it does not make turns of a
+    few degrees; the robot swings back while it settles), and 10 trials per scenario gave 9/10 (pallet) and 7/10 (rack)
+    with 3 against 10/10 and 7/10 without, each re-alignment costing ~1 s (docs/task.md, 2026-12-18)."""
     place_shift_max: float = 0.10
     """m: a place target may move this far toward the robot on its table when the arms do not reach the slot's
     centre from where the robot stands (a box offset of 5 cm puts the robot up to 10 cm sideways of the nominal pick
