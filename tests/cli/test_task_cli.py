@@ -89,3 +89,51 @@ def test_batched_trials_refuse_the_depth_camera_and_walk_carry(tmp_path):
         main(["trials", "pallet", "-n", "1", "--batched", "--carry", "walk", "--out", str(tmp_path)])
     with pytest.raises(SystemExit, match="--device applies to --batched only"):
         main(["trials", "pallet", "-n", "1", "--device", "cuda:0", "--out", str(tmp_path)])
+
+
+def test_trials_record_after_every_trial_and_resume_skips_the_done_ones(tmp_path, capsys, monkeypatch):
+    """The C runner writes its record after each trial; ``--resume`` runs only the missing trials and keeps the
+    finished ones as they were; a record of other trials is refused, naming what differs."""
+    import lalo.task.trials as trials_mod
+
+    args = ["trials", "pallet", "--max-time", "0.3", "--boxes", "1", "--perception", "truth", "--out", str(tmp_path)]
+    assert main(args + ["-n", "1"]) == 0
+    first = json.loads((tmp_path / "trials_pallet.json").read_text())
+    assert first["planned"] == 1 and len(first["trials"]) == 1 and first["settings"]["seed"] == 0
+    capsys.readouterr()
+
+    ran = []
+    real = trials_mod.TaskEpisode
+
+    class Counting(real):
+        def run(self, *a, **k):
+            ran.append(self.trial)
+            return super().run(*a, **k)
+
+    monkeypatch.setattr(trials_mod, "TaskEpisode", Counting)
+    seen = []  # the record on disk after each trial of the resumed run
+    write = trials_mod.write_report
+
+    def spy(results, path, **kw):
+        out = write(results, path, **kw)
+        seen.append(len(json.loads(open(path).read())["trials"]))
+        return out
+
+    monkeypatch.setattr(trials_mod, "write_report", spy)   # lalo-task imports it from lalo.task.trials per call
+    assert main(args + ["-n", "3", "--resume"]) == 0
+    out = capsys.readouterr().out
+    assert "--resume: 1 of 3 trials already done" in out and "[3/3]" in out
+    rep = json.loads((tmp_path / "trials_pallet.json").read_text())
+    assert len(rep["trials"]) == 3 and rep["summary"]["pallet"]["trials"] == 3 and rep["planned"] == 3
+    assert rep["trials"][0] == first["trials"][0]                     # kept, not rerun
+    assert len(ran) == 2 and ran[0] == trials_mod.result_from_json(rep["trials"][1]).trial
+    assert seen[:2] == [2, 3]                                         # on disk after each new trial
+    assert "from an earlier run (--resume)" in (tmp_path / "trials_pallet.md").read_text()
+
+    with pytest.raises(SystemExit, match=r"seed 0 \(record\) vs 5 \(now\)"):
+        main(args + ["-n", "3", "--resume", "--seed", "5"])
+    with pytest.raises(SystemExit, match="already holds 3 trials, more than -n 2"):
+        main(args + ["-n", "2", "--resume"])
+    (tmp_path / "trials_pallet.json").write_text("{not json")
+    with pytest.raises(SystemExit, match="cannot read the trials report"):
+        main(args + ["-n", "3", "--resume"])

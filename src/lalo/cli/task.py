@@ -4,6 +4,7 @@
     lalo-task pallet --carry walk         # ... carrying them 3 m (fails with the shipped policy, see docs/task.md)
     lalo-task rack --boxes 2              # scenario (a): rack -> low platform (squat to place)
     lalo-task trials pallet -n 100        # randomized trials one after the other (CPU), JSON + Markdown report
+    lalo-task trials pallet -n 100 --resume   # continue an interrupted run (its record is written after every trial)
     lalo-task trials pallet -n 100 --batched --device cuda:0   # the same trials at once in MuJoCo Warp worlds
 
 Perception (``--perception``): the box poses reach the phase machine only through a ``BoxPoseEstimator``.
@@ -93,6 +94,44 @@ def _episode(args: argparse.Namespace) -> int:
     return 0 if res.success else 1
 
 
+def _trial_settings(args: argparse.Namespace, policy) -> dict:
+    """What defines a run's trials and their outcome (all but ``-n``): a ``--resume`` must match it."""
+    return {"scenario": args.scenario, "seed": args.seed, "mass_min": args.mass_min, "mass_max": args.mass_max,
+            "boxes": args.boxes, "carry": args.carry, "perception": args.perception, "perception_hz": args.perception_hz,
+            "latency": args.latency, "dropout": args.dropout, "max_time": args.max_time, "policy": str(policy.name),
+            "runner": f"batched {args.device}" if args.batched else "mujoco_c"}
+
+
+def _resumed(path: Path, settings: dict, trials: list) -> list:
+    """The finished trials of the record at ``path`` that a ``--resume`` keeps; exits naming what differs if the
+    record is of other trials."""
+    from lalo.task.trials import load_report
+
+    if not path.is_file():
+        print(f"--resume: no record at {path}, starting from the first trial", flush=True)
+        return []
+    try:
+        record = load_report(path)
+    except ValueError as e:
+        raise SystemExit(f"lalo-task: --resume: {e}")
+    old = record.get("settings")
+    if old is None:
+        raise SystemExit(f"lalo-task: --resume: {path} has no settings (written by an older lalo-task); "
+                         "use another --out")
+    diff = [f"{k} {old.get(k)!r} (record) vs {settings[k]!r} (now)" for k in settings if old.get(k) != settings[k]]
+    if diff:
+        raise SystemExit(f"lalo-task: --resume: {path} is a record of other trials: " + "; ".join(diff))
+    done = record["results"]
+    if len(done) > len(trials):
+        raise SystemExit(f"lalo-task: --resume: {path} already holds {len(done)} trials, more than -n {len(trials)}")
+    for i, r in enumerate(done):
+        if r.trial != trials[i]:
+            raise SystemExit(f"lalo-task: --resume: trial {i + 1} of {path} is not trial {i + 1} of seed "
+                             f"{settings['seed']} (the trial sampler changed since the record was written)")
+    print(f"--resume: {len(done)} of {len(trials)} trials already done in {path}", flush=True)
+    return done
+
+
 def _trials(args: argparse.Namespace) -> int:
     import time
 
@@ -104,35 +143,51 @@ def _trials(args: argparse.Namespace) -> int:
     trials = sample_trials(args.scenario, args.n, seed=args.seed, mass=(args.mass_min, args.mass_max),
                            num_boxes=args.boxes, carry=args.carry)
     policy = resolve_policy_arg(args.policy)
+    out = Path(args.out)
+    report = out / f"trials_{args.scenario}.json"
+    settings = _trial_settings(args, policy)
+    results = _resumed(report, settings, trials) if args.resume else []
+    if not args.resume and report.is_file():
+        print(f"note: {report} is overwritten (--resume continues it instead)", flush=True)
+
+    def record(done: list) -> None:  # the record after every trial: an interrupted run keeps what it did
+        write_report(done, report, planned=len(trials), settings=settings)
+
     t0 = time.time()
-    if args.batched:
-        results, how = _batched_trials(args, policy, trials)
+    todo = trials[len(results):]
+    if not todo:
+        how = "resumed: every trial already done"
+    elif args.batched:
+        results, how = _batched_trials(args, policy, todo, results, record)
     else:
         if args.device != "cpu":
             raise SystemExit("lalo-task: --device applies to --batched only (the MuJoCo C runner is CPU)")
 
         def progress(i, r):
-            print(f"[{i + 1}/{len(trials)}] mass {r.trial.box_mass:.1f} kg: {r.metrics_line()}", flush=True)
+            results.append(r)
+            record(results)
+            print(f"[{len(results)}/{len(trials)}] mass {r.trial.box_mass:.1f} kg: {r.metrics_line()}", flush=True)
 
-        results = run_trials(policy, trials, lambda tr: make_estimator(tr, args.perception, args.latency,
-                                                                       args.dropout),
-                             max_time=args.max_time, progress=progress, **_episode_kwargs(args))
+        run_trials(policy, todo, lambda tr: make_estimator(tr, args.perception, args.latency, args.dropout),
+                   max_time=args.max_time, progress=progress, **_episode_kwargs(args))
         how = f"MuJoCo C, one trial after the other, perception {args.perception}"
     wall = time.time() - t0
-    out = Path(args.out)
-    summary = write_report(results, out / f"trials_{args.scenario}.json")
+    summary = write_report(results, report, planned=len(trials), settings=settings)
+    resumed = len(trials) - len(todo)
     notes = [f"`lalo-task {' '.join(args.argv)}`: {len(trials)} trials of scenario {args.scenario} "
              f"(seed {args.seed}, box mass U[{args.mass_min:g}, {args.mass_max:g}] kg, {args.boxes} box(es), carry "
              f"{args.carry}, {args.max_time:g} s per episode at most), policy {policy.name}.",
-             f"{how}; wall time {wall:.0f} s ({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC)."]
+             f"{how}; wall time {wall:.0f} s ({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC)"
+             + (f"; {resumed} trial(s) from an earlier run (--resume)." if resumed else ".")]
     write_markdown(summary, out / f"trials_{args.scenario}.md", notes=notes)
     print(json.dumps(summary, indent=1))
-    print(f"report: {out / f'trials_{args.scenario}.json'} and .md (wall time {wall:.0f} s)")
+    print(f"report: {report} and .md (wall time {wall:.0f} s)")
     return 0
 
 
-def _batched_trials(args: argparse.Namespace, policy, trials):
-    """The trials in batches of ``--batch-size`` MuJoCo Warp worlds (:class:`lalo.task.batched.BatchedTrials`)."""
+def _batched_trials(args: argparse.Namespace, policy, trials, results: list, record):
+    """The trials in batches of ``--batch-size`` MuJoCo Warp worlds (:class:`lalo.task.batched.BatchedTrials`),
+    appended to ``results`` (the trials done before) and recorded after every batch."""
     from lalo.task.batched import BatchedTrials
 
     if args.perception == "depth":
@@ -146,18 +201,20 @@ def _batched_trials(args: argparse.Namespace, policy, trials):
     size = args.batch_size or len(trials)
     if size < 1:
         raise SystemExit(f"lalo-task: --batch-size must be >= 1, got {size}")
-    results = []
+    first = len(results)
     for start in range(0, len(trials), size):
         part = trials[start:start + size]
         runner = BatchedTrials(policy, part, device=args.device, perception_period=1.0 / hz,
                                perception_latency=args.latency, dropout=args.dropout)
-        print(f"batch {start // size + 1}: trials {start + 1}-{start + len(part)} in {len(part)} MuJoCo Warp worlds "
+        print(f"batch {start // size + 1}: trials {first + start + 1}-{first + start + len(part)} in {len(part)} MuJoCo Warp worlds "
               f"on {args.device}", flush=True)
         res = runner.run(max_time=args.max_time, progress=lambda t, n: print(f"  t = {t:6.1f} s, {n} ended",
                                                                              flush=True) if int(t) % 10 == 0 else None)
         for i, r in enumerate(res):
-            print(f"[{start + i + 1}/{len(trials)}] mass {r.trial.box_mass:.1f} kg: {r.metrics_line()}", flush=True)
+            print(f"[{first + start + i + 1}/{first + len(trials)}] mass {r.trial.box_mass:.1f} kg: "
+                  f"{r.metrics_line()}", flush=True)
         results += res
+        record(results)
     return results, (f"MuJoCo Warp on {args.device}, batches of {size} worlds, ground-truth perception "
                      f"(the trial's noise, latency {args.latency:g} s, dropout {args.dropout:g}, {hz:g} Hz)")
 
@@ -190,6 +247,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="run the trials at once in MuJoCo Warp worlds (ground-truth perception, carry waist)")
     t.add_argument("--device", default="cpu", help="--batched: Warp/torch device, e.g. cuda:0 (default cpu)")
     t.add_argument("--batch-size", type=int, default=None, help="--batched: worlds per batch (default: all trials)")
+    t.add_argument("--resume", action="store_true",
+                   help="continue the record in --out (written after every trial): run only the trials it lacks; "
+                        "refused if it holds other trials (seed, masses, perception, policy ...)")
     for q in [*sub.choices.values()]:
         q.add_argument("--perception", choices=("depth", "truth"), default=None,
                        help="depth: the rendered head depth camera and DepthBoxEstimator (default; --batched: truth); "

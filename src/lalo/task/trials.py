@@ -19,7 +19,8 @@ from lalo.task.episode import EpisodeResult, TaskEpisode
 from lalo.task.perception import BoxPoseEstimator
 from lalo.task.scene import TrialConfig
 
-__all__ = ["run_trials", "sample_trials", "summarize", "write_markdown", "write_report"]
+__all__ = ["load_report", "result_from_json", "run_trials", "sample_trials", "summarize", "write_markdown",
+           "write_report"]
 
 MASS_BINS = ((2.0, 4.0), (4.0, 6.0), (6.0, 8.0), (8.0, 10.0))   # kg, success rate by box mass
 
@@ -122,14 +123,46 @@ def write_markdown(summary: dict[str, Any], path: str | os.PathLike, title: str 
     p.write_text("\n".join(lines) + "\n", encoding="utf-8")
 
 
-def write_report(results: Sequence[EpisodeResult], path: str | os.PathLike) -> dict[str, Any]:
-    """``path``.json with the summary and every trial's result."""
+def write_report(results: Sequence[EpisodeResult], path: str | os.PathLike, planned: int | None = None,
+                 settings: dict[str, Any] | None = None) -> dict[str, Any]:
+    """``path``.json with the summary and every trial's result; ``planned`` (the run's trial count, when it writes
+    its record after every trial) and ``settings`` (what defines the trials, checked by a resume) go with them.
+    Written to a temporary file first and renamed, so an interrupted write never leaves a broken record."""
     summary = summarize(results)
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps({"summary": summary, "trials": [r.to_json() for r in results]}, indent=1,
-                            default=_json_default), encoding="utf-8")
+    record = {"summary": summary, "trials": [r.to_json() for r in results]}
+    if planned is not None:
+        record["planned"] = int(planned)
+    if settings is not None:
+        record["settings"] = settings
+    tmp = p.with_name(p.name + ".tmp")
+    tmp.write_text(json.dumps(record, indent=1, default=_json_default), encoding="utf-8")
+    os.replace(tmp, p)
     return summary
+
+
+def result_from_json(d: dict[str, Any]) -> EpisodeResult:
+    """The :class:`EpisodeResult` of one trial of a report (the inverse of ``EpisodeResult.to_json``)."""
+    fields = {f.name: f for f in dataclasses.fields(TrialConfig)}
+    trial = {k: (tuple(v) if isinstance(v, list) else v) for k, v in d["trial"].items() if k in fields}
+    res = dict(d)
+    res["trial"] = TrialConfig(**trial)
+    res["transitions"] = [tuple(x) for x in d.get("transitions", [])]
+    return EpisodeResult(**{f.name: res[f.name] for f in dataclasses.fields(EpisodeResult) if f.name in res})
+
+
+def load_report(path: str | os.PathLike) -> dict[str, Any]:
+    """A report written by :func:`write_report`: its JSON with ``results`` (the trials as :class:`EpisodeResult`)."""
+    p = Path(path)
+    try:
+        record = json.loads(p.read_text(encoding="utf-8"))
+    except (OSError, json.JSONDecodeError) as e:
+        raise ValueError(f"cannot read the trials report {p}: {e}") from e
+    if not isinstance(record, dict) or not isinstance(record.get("trials"), list):
+        raise ValueError(f"{p} is not a trials report (no 'trials' list)")
+    record["results"] = [result_from_json(t) for t in record["trials"]]
+    return record
 
 
 def _json_default(o: Any) -> Any:
