@@ -577,7 +577,18 @@ class BoxTaskMachine:
                 return self._stand(self.z_target)
         if t - self.phase_start > self.cfg.perception_timeout:
             self.fail(t, f"no box detected at the source for {self.cfg.perception_timeout:.0f} s")
-        return self._stand(self.z_target)
+        return self._look_at_source(obs)
+
+    def _look_at_source(self, obs: TaskObservation) -> np.ndarray:
+        """No box in view: turn in place toward the source centre while it is more than ``heading_tolerance`` off
+        the heading (the head camera sees +-30 deg sideways; after a cycle on the deep rack the waist swings leave
+        the robot 10-12 deg off, and the next box, 0.8 m ahead, is cut by the image border), else stand."""
+        d = np.asarray(self.goal.source_center[:2], dtype=np.float64) - obs.base_xy
+        err = _wrap(math.atan2(d[1], d[0]) - obs.base_yaw)
+        cmd = self._stand(self.z_target)
+        if abs(err) > self.cfg.heading_tolerance:
+            cmd[2] = math.copysign(self.cfg.turn_rate, err)
+        return cmd
 
     def _squat(self, t: float, obs: TaskObservation) -> None:
         self._track(obs)
