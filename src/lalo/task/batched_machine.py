@@ -411,6 +411,11 @@ class BatchedTaskMachine:
         self._start_nav(t, found, base_xy, base_yaw)
         self._fail(t, m & ~found & (t - self.phase_start > c.perception_timeout),
                    f"no box detected at the source for {c.perception_timeout:.0f} s")
+        # no box in view: turn in place toward the source centre (BoxTaskMachine._look_at_source)
+        d = self.source[:, :2] - base_xy
+        err = _wrap(torch.atan2(d[:, 1], d[:, 0]) - base_yaw)
+        look = m & ~found & (err.abs() > c.heading_tolerance)
+        cmd[:, 2] = torch.where(look, torch.copysign(torch.full_like(err, c.turn_rate), err), cmd[:, 2])
         # navigation
         m = torch.isin(ph, _NAV.to(self.device))
         if not self._none(m):
