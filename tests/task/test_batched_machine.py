@@ -191,3 +191,37 @@ def test_batched_machine_refuses_carry_walk(planner):
     goal = TaskGoal(np.zeros(3), 0.0, [np.eye(4)], 0.0, cycles=1, carry="walk")
     with pytest.raises(ValueError, match="carry='waist'"):
         BatchedTaskMachine(goal, planner, [5.0])
+
+
+def test_batched_machine_turns_toward_the_source_while_seek_sees_no_box(planner):
+    """No box in view (cut by the image border): both machines turn in place toward the source centre alike, and
+    stand once the heading is within ``heading_tolerance``; the first has no detection for 3 s and fails alike."""
+    L, boxes = _layout(TrialConfig(scenario="rack", box_offset=(0.01, 0.01)))
+    goal = TaskGoal(source_center=L.source_center, source_yaw=L.source_yaw, place_targets=L.place_targets,
+                    place_yaw=L.place_yaw, cycles=2, pick_rule="nearest", carry="waist")
+    cfg = MachineConfig()
+    single = BoxTaskMachine(goal, planner, cfg)
+    batched = BatchedTaskMachine(goal, planner, [cfg.nominal_mass], cfg)
+    ps, pb = (Plant(boxes, planner.ready, (1.44, -0.01, math.radians(-11.0))) for _ in range(2))
+    B = len(boxes)
+    turned = 0
+    for k in range(int(3.5 / DT)):
+        t = k * DT
+        frame = k % 25 == 0
+        act = single.step(TaskObservation(t, np.array([ps.x, ps.y]), ps.yaw, ps.h, ps.T_pelvis(), ps.q,
+                                          [] if frame else None))
+        T_wp = torch.tensor(pb.T_pelvis())[None]
+        cmd, _ = batched.step(t, T_wp[:, :2, 3].clone(), torch.tensor([pb.yaw]), torch.tensor([pb.h]), T_wp,
+                              torch.tensor(pb.q)[None], torch.tensor(np.stack(boxes))[None],
+                              torch.zeros(1, B, dtype=torch.bool), torch.tensor([frame]),
+                              torch.zeros(1, 2, dtype=torch.bool), torch.zeros(1, dtype=torch.bool),
+                              torch.ones(1, dtype=torch.bool))
+        assert np.allclose(cmd[0].numpy(), act.command), (t, cmd, act.command)
+        turned += act.command[2] > 0
+        ps.apply(act.command, act.q_upper)
+        pb.apply(cmd[0].numpy(), act.q_upper)
+    d = L.source_center[:2] - np.array([ps.x, ps.y])
+    err = math.atan2(d[1], d[0]) - ps.yaw
+    assert turned > 0 and abs(err) <= cfg.heading_tolerance + 0.05, math.degrees(err)   # turned left, to the source
+    assert single.phase == Phase.FAILED and batched.reason[0] == single.reason
+    assert "no box detected" in single.reason
