@@ -98,6 +98,7 @@ class BatchedTaskMachine:
         self.has_place_T = torch.zeros(N, dtype=torch.bool, device=dev)
         self.z_target = torch.full((N,), self.cfg.walk_height, **f64)
         self.payload = z(N)
+        self.seek_missed_at = torch.full((N,), -math.inf, **f64)   # last SEEK frame without a box at the source
         self.has_pick = torch.zeros(N, dtype=torch.bool, device=dev)
         self.slot = torch.full((N,), -1, dtype=torch.long, device=dev)
         self.free = torch.ones(N, S, dtype=torch.bool, device=dev)
@@ -411,10 +412,11 @@ class BatchedTaskMachine:
         self._start_nav(t, found, base_xy, base_yaw)
         self._fail(t, m & ~found & (t - self.phase_start > c.perception_timeout),
                    f"no box detected at the source for {c.perception_timeout:.0f} s")
-        # no box in view: turn in place toward the source centre (BoxTaskMachine._look_at_source)
+        # a frame showed no box: turn in place toward the source centre (BoxTaskMachine._look_at_source)
+        self.seek_missed_at = torch.where(m & has_frame & ~found, t, self.seek_missed_at)
         d = self.source[:, :2] - base_xy
         err = _wrap(torch.atan2(d[:, 1], d[:, 0]) - base_yaw)
-        look = m & ~found & (err.abs() > c.heading_tolerance)
+        look = m & ~found & (self.seek_missed_at >= self.phase_start) & (err.abs() > c.heading_tolerance)
         cmd[:, 2] = torch.where(look, torch.copysign(torch.full_like(err, c.turn_rate), err), cmd[:, 2])
         # navigation
         m = torch.isin(ph, _NAV.to(self.device))

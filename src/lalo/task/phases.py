@@ -257,6 +257,7 @@ class BoxTaskMachine:
         self._fine_heading = 0.0                    # ... to this heading (the box's, averaged while standing)
         self._stop_heading = np.zeros(2)            # sum of (cos, sin) of the box heading estimated in NAV_STOP
         self._place_T: np.ndarray | None = None     # the (possibly shifted) target the place was planned for
+        self._seek_missed_at = -math.inf            # time of the last SEEK frame without a box at the source
 
     # -- bookkeeping -------------------------------------------------------------------------------
     def _go(self, t: float, phase: Phase, why: str) -> None:
@@ -575,18 +576,20 @@ class BoxTaskMachine:
                 self._last_seen = t
                 self._start_nav(t, obs, "pick")
                 return self._stand(self.z_target)
+            self._seek_missed_at = t
         if t - self.phase_start > self.cfg.perception_timeout:
             self.fail(t, f"no box detected at the source for {self.cfg.perception_timeout:.0f} s")
         return self._look_at_source(obs)
 
     def _look_at_source(self, obs: TaskObservation) -> np.ndarray:
-        """No box in view: turn in place toward the source centre while it is more than ``heading_tolerance`` off
-        the heading (the head camera sees +-30 deg sideways; after a cycle on the deep rack the waist swings leave
-        the robot 10-12 deg off, and the next box, 0.8 m ahead, is cut by the image border), else stand."""
+        """A frame of this SEEK showed no box: turn in place toward the source centre while it is more than
+        ``heading_tolerance`` off the heading (the head camera sees +-30 deg sideways; after a cycle on the deep rack
+        the waist swings leave the robot 10-12 deg off, and the next box, 0.8 m ahead, is cut by the image border),
+        else stand."""
         d = np.asarray(self.goal.source_center[:2], dtype=np.float64) - obs.base_xy
         err = _wrap(math.atan2(d[1], d[0]) - obs.base_yaw)
         cmd = self._stand(self.z_target)
-        if abs(err) > self.cfg.heading_tolerance:
+        if self._seek_missed_at >= self.phase_start and abs(err) > self.cfg.heading_tolerance:
             cmd[2] = math.copysign(self.cfg.turn_rate, err)
         return cmd
 
