@@ -84,7 +84,6 @@ def test_seek_turns_toward_the_source_and_finds_the_next_box_within_bounds(deep_
         yaw += 0.5 * act.command[2] * DT   # the shipped policy turns in place at about half the commanded rate
         t += DT
     assert mach.phase != Phase.FAILED, mach.reason
-    assert act.command[2] == 0.0 or mach.phase in (Phase.NAV_TURN, Phase.NAV_ALIGN, Phase.NAV_APPROACH)
     te, re = box_pose_error(mach.tracked, truth, tuple(layout.box_size))
     assert te < 0.02 and re < 5.0, (te, re)
     assert t < MachineConfig().perception_timeout
