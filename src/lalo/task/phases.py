@@ -102,6 +102,12 @@ class MachineConfig:
     arm_speed_fraction: float = 0.25   # arm joints peak at this fraction of their velocity limit
     waist_speed: float = 0.3           # rad/s peak of the waist (its reaction on the base makes the robot step)
     loaded_stand_vx: float = -0.2      # m/s commanded to stand still with a box (see BoxTaskMachine._stand)
+    rise_after_carry: bool = False
+    """after the grasp, keep the squat height until the arms have lifted the box and drawn it to the carry pose,
+    then stand up (staged lift); False: stand up while the arms move."""
+    lift_rise_rate: float = 0.0
+    """m/s: the machine raises z_b* after the grasp at this rate toward ``walk_height`` (0: at once, the episode's
+    trained slew of 0.5 m/s then sets the rate)."""
     squat_heading_tolerance: float = math.radians(4.0)
     """rad: standing at the pick pose, the heading error to the (re-estimated) box beyond which the robot turns in
     place again before it squats: a robot 5-12 deg off the box (the waist swings of the last cycle turn it on its
@@ -244,6 +250,7 @@ class BoxTaskMachine:
         self.nav_kind = "pick"
         self.pick: PickPlan | None = None
         self.payload = 0.0
+        self._rise_from: tuple[float, float | None] = (self.z_target, None)   # (z*, t) the stand-up with a box starts from
         self._last_seen = 0.0
         self._settled_since: float | None = None
         self._attach = False
@@ -476,6 +483,22 @@ class BoxTaskMachine:
         not walk backward) instead of 0, at which the front load makes it walk on."""
         return np.array([self.cfg.loaded_stand_vx if self.payload > 0 else 0.0, 0.0, 0.0, z])
 
+    def _rise(self, t: float) -> None:
+        """z_b* of the stand-up with the box (LIFT): from the grasp height, once the rise has started (at the grasp,
+        or when the arms are at the carry pose with ``rise_after_carry``), at ``lift_rise_rate`` (0: at once)."""
+        c = self.cfg
+        z0, t0 = self._rise_from
+        if t0 is None:
+            if not self.arm.done(t):
+                self.z_target = z0
+                return
+            t0 = t
+            self._rise_from = (z0, t0)
+        if c.lift_rise_rate > 0:
+            self.z_target = float(min(c.walk_height, z0 + c.lift_rise_rate * (t - t0)))
+        else:
+            self.z_target = c.walk_height
+
     def _squat_height(self, box_z: float) -> float:
         c = self.cfg
         return float(np.clip(box_z - c.box_above_pelvis, c.min_height, c.max_height))
@@ -520,12 +543,14 @@ class BoxTaskMachine:
                 self.payload = cfg.nominal_mass
                 self.arm.go_to(t, self.pick.lift)
                 self.arm.go_to(t, self.pick.carry)
-                self.z_target = cfg.walk_height
+                self._rise_from = (self.z_target, None if cfg.rise_after_carry else t)
+                self._rise(t)
                 self._go(t, Phase.LIFT, "both paddles in contact: box held")
             elif t - self.phase_start > cfg.grasp_timeout:
                 self.fail(t, f"no grasp: paddle contact left/right = {obs.contact}")
         elif ph == Phase.LIFT:
-            if self.arm.done(t) and self._settled(t, abs(obs.base_height - self.z_target) < cfg.height_tolerance):
+            self._rise(t)
+            if self.arm.done(t) and self.z_target == cfg.walk_height and self._settled(t, abs(obs.base_height - self.z_target) < cfg.height_tolerance):
                 if self.goal.carry == "waist":
                     self._swing(t, obs)
                 else:
