@@ -191,3 +191,31 @@ def test_batched_machine_refuses_carry_walk(planner):
     goal = TaskGoal(np.zeros(3), 0.0, [np.eye(4)], 0.0, cycles=1, carry="walk")
     with pytest.raises(ValueError, match="carry='waist'"):
         BatchedTaskMachine(goal, planner, [5.0])
+
+
+def test_heavy_box_stands_up_slowly_and_stands_back_harder(planner):
+    """A 10 kg box (``MachineConfig.heavy_mass`` 6 kg or more): after the grasp z* rises at ``heavy_rise_rate`` from
+    the squat and the stand command is ``heavy_stand_vx``, in both machines alike; a 5 kg box stands up at once."""
+    cfg = MachineConfig()
+    trials = [TrialConfig(scenario="pallet", num_boxes=1, box_mass=5.0),
+              TrialConfig(scenario="pallet", num_boxes=1, box_mass=10.0)]
+    singles, batched = _run_both(planner, trials, t_max=40.0, cycles=1, cfg=cfg)
+
+    def lift_time(m):
+        t_in = next(t for t, _, b, _ in m.history if b == "lift")
+        t_out = next(t for t, a, _, _ in m.history if a == "lift")
+        return t_out - t_in
+
+    light, heavy = singles
+    assert [b for _, _, b, _ in heavy.history].count("lift") == 1
+    squat = next(float(w.split("squat to ")[1].split(" m")[0]) for _, _, b, w in heavy.history if b == "squat")
+    rise = (cfg.walk_height - squat) / cfg.heavy_rise_rate
+    assert rise > 0.5 and lift_time(heavy) >= rise + cfg.settle_time - 0.02
+    # the rule itself: z* and the stand command with a box of each mass
+    for m, mass in ((light, 5.0), (heavy, 10.0)):
+        m.payload, m._rise_from = mass, (0.62, 3.0)
+        m._rise(4.0)
+        assert m.z_target == pytest.approx(0.72 if mass >= cfg.heavy_mass else cfg.walk_height)
+        m._rise(10.0)
+        assert m.z_target == cfg.walk_height
+    assert heavy._stand(0.8)[0] == cfg.heavy_stand_vx and light._stand(0.8)[0] == cfg.loaded_stand_vx

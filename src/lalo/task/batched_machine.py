@@ -98,6 +98,7 @@ class BatchedTaskMachine:
         self.has_place_T = torch.zeros(N, dtype=torch.bool, device=dev)
         self.z_target = torch.full((N,), self.cfg.walk_height, **f64)
         self.payload = z(N)
+        self.rise_z0, self.rise_t0 = z(N), z(N)   # z* and time the stand-up with a box starts from (LIFT)
         self.has_pick = torch.zeros(N, dtype=torch.bool, device=dev)
         self.slot = torch.full((N,), -1, dtype=torch.long, device=dev)
         self.free = torch.ones(N, S, dtype=torch.bool, device=dev)
@@ -266,9 +267,23 @@ class BatchedTaskMachine:
         return torch.where(wz.abs() < c.steer_deadband, 0.0, torch.copysign(mag, wz))
 
     def _stand(self, z: torch.Tensor) -> torch.Tensor:
-        vx = torch.where(self.payload > 0, self.cfg.loaded_stand_vx, 0.0)
+        vx = torch.where(self.payload > 0, torch.where(self._heavy(), self.cfg.heavy_stand_vx,
+                                                       self.cfg.loaded_stand_vx), 0.0)
         zero = torch.zeros_like(z)
         return torch.stack([vx, zero, zero, z], -1)
+
+    def _heavy(self) -> torch.Tensor:
+        """[N] ``BoxTaskMachine.heavy``: the held box is ``heavy_mass`` or more."""
+        return self.payload >= self.cfg.heavy_mass
+
+    def _rise(self, t: float, m: torch.Tensor) -> None:
+        """``BoxTaskMachine._rise`` for the worlds of ``m``."""
+        c = self.cfg
+        z = torch.full_like(self.z_target, c.walk_height)
+        if c.heavy_rise_rate > 0:
+            rising = (self.rise_z0 + c.heavy_rise_rate * (t - self.rise_t0)).clamp(max=c.walk_height)
+            z = torch.where(self._heavy(), rising, z)
+        self.z_target = torch.where(m, z, self.z_target)
 
     def _squat_height(self, box_z: torch.Tensor) -> torch.Tensor:
         c = self.cfg
@@ -427,12 +442,15 @@ class BatchedTaskMachine:
         self.attach = m.clone()
         held = m & holding
         self.payload = torch.where(held, self.mass, self.payload)
-        self.z_target = torch.where(held, c.walk_height, self.z_target)
+        self.rise_z0 = torch.where(held, self.z_target, self.rise_z0)
+        self.rise_t0 = torch.where(held, t, self.rise_t0)
+        self._rise(t, held)
         self._fail(t, m & ~holding & (t - self.phase_start > c.grasp_timeout),
                    "no grasp: paddle contact left/right = {v}", None)
         grasp_fail_contact = contact.clone()
         # LIFT (settled only counts once the arm is done, as in the C machine)
-        m = (ph == P[Phase.LIFT]) & done
+        self._rise(t, ph == P[Phase.LIFT])
+        m = (ph == P[Phase.LIFT]) & done & (self.z_target == c.walk_height)
         swing = self._settled(t, m, (base_height - self.z_target).abs() < c.height_tolerance)
         # SWING
         m = (ph == P[Phase.SWING]) & done

@@ -102,12 +102,17 @@ class MachineConfig:
     arm_speed_fraction: float = 0.25   # arm joints peak at this fraction of their velocity limit
     waist_speed: float = 0.3           # rad/s peak of the waist (its reaction on the base makes the robot step)
     loaded_stand_vx: float = -0.2      # m/s commanded to stand still with a box (see BoxTaskMachine._stand)
-    rise_after_carry: bool = False
-    """after the grasp, keep the squat height until the arms have lifted the box and drawn it to the carry pose,
-    then stand up (staged lift); False: stand up while the arms move."""
-    lift_rise_rate: float = 0.0
-    """m/s: the machine raises z_b* after the grasp at this rate toward ``walk_height`` (0: at once, the episode's
-    trained slew of 0.5 m/s then sets the rate)."""
+    heavy_mass: float = 6.0
+    """kg: from this box mass on, the heavy-box rules below replace ``loaded_stand_vx`` and the stand-up at once
+    (the shipped policy holds a 5 kg box with them off; docs/task.md, *Heavy boxes*)."""
+    heavy_stand_vx: float = -1.0
+    """m/s commanded to stand still with a box of ``heavy_mass`` or more: at -0.2 m/s the robot walked 1.3-1.7 m
+    forward with a 10 kg box while standing up from the squat, and fell (6 of 10 trials); at -1.0 m/s 7 kg boxes went
+    from 0/10 to 8/10 trials done (2026-12-18)."""
+    heavy_rise_rate: float = 0.1
+    """m/s: with a box of ``heavy_mass`` or more, z_b* rises from the grasp height to ``walk_height`` at this rate
+    after the grasp (else at once, slewed at the trained 0.5 m/s): standing up fast with 10 kg the robot stepped
+    forward and fell even at ``heavy_stand_vx`` (3 of 9 picks); at 0.1 m/s none walked off (0.02-0.04 m)."""
     squat_heading_tolerance: float = math.radians(4.0)
     """rad: standing at the pick pose, the heading error to the (re-estimated) box beyond which the robot turns in
     place again before it squats: a robot 5-12 deg off the box (the waist swings of the last cycle turn it on its
@@ -250,7 +255,7 @@ class BoxTaskMachine:
         self.nav_kind = "pick"
         self.pick: PickPlan | None = None
         self.payload = 0.0
-        self._rise_from: tuple[float, float | None] = (self.z_target, None)   # (z*, t) the stand-up with a box starts from
+        self._rise_from = (self.z_target, 0.0)   # (z*, t) the stand-up with a box starts from
         self._last_seen = 0.0
         self._settled_since: float | None = None
         self._attach = False
@@ -481,21 +486,21 @@ class BoxTaskMachine:
     def _stand(self, z: float) -> np.ndarray:
         """Standing command; with a box in the hands a backward speed the policy answers by standing (it does
         not walk backward) instead of 0, at which the front load makes it walk on."""
-        return np.array([self.cfg.loaded_stand_vx if self.payload > 0 else 0.0, 0.0, 0.0, z])
+        vx = 0.0 if self.payload <= 0 else (self.cfg.heavy_stand_vx if self.heavy else self.cfg.loaded_stand_vx)
+        return np.array([vx, 0.0, 0.0, z])
+
+    @property
+    def heavy(self) -> bool:
+        """Whether the held box is heavy (``MachineConfig.heavy_mass`` or more): the heavy-box rules apply."""
+        return self.payload >= self.cfg.heavy_mass
 
     def _rise(self, t: float) -> None:
-        """z_b* of the stand-up with the box (LIFT): from the grasp height, once the rise has started (at the grasp,
-        or when the arms are at the carry pose with ``rise_after_carry``), at ``lift_rise_rate`` (0: at once)."""
+        """z_b* of the stand-up with the box (LIFT): at once, or with a heavy box from the grasp height at
+        ``heavy_rise_rate``."""
         c = self.cfg
         z0, t0 = self._rise_from
-        if t0 is None:
-            if not self.arm.done(t):
-                self.z_target = z0
-                return
-            t0 = t
-            self._rise_from = (z0, t0)
-        if c.lift_rise_rate > 0:
-            self.z_target = float(min(c.walk_height, z0 + c.lift_rise_rate * (t - t0)))
+        if self.heavy and c.heavy_rise_rate > 0:
+            self.z_target = float(min(c.walk_height, z0 + c.heavy_rise_rate * (t - t0)))
         else:
             self.z_target = c.walk_height
 
@@ -543,7 +548,7 @@ class BoxTaskMachine:
                 self.payload = cfg.nominal_mass
                 self.arm.go_to(t, self.pick.lift)
                 self.arm.go_to(t, self.pick.carry)
-                self._rise_from = (self.z_target, None if cfg.rise_after_carry else t)
+                self._rise_from = (self.z_target, t)
                 self._rise(t)
                 self._go(t, Phase.LIFT, "both paddles in contact: box held")
             elif t - self.phase_start > cfg.grasp_timeout:
