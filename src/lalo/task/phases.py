@@ -105,10 +105,11 @@ class MachineConfig:
     heavy_mass: float = 6.0
     """kg: from this box mass on, the heavy-box rules below replace ``loaded_stand_vx`` and the stand-up at once
     (the shipped policy holds a 5 kg box with them off; docs/task.md, *Heavy boxes*)."""
-    heavy_stand_vx: float = -1.0
-    """m/s commanded to stand still with a box of ``heavy_mass`` or more: at -0.2 m/s the robot walked 1.3-1.7 m
-    forward with a 10 kg box while standing up from the squat, and fell (6 of 10 trials); at -1.0 m/s 7 kg boxes went
-    from 0/10 to 8/10 trials done (2026-12-18)."""
+    heavy_stand_vx: float = -0.6
+    """m/s commanded to stand still with a box of ``heavy_mass`` or more (the end of the trained range, -0.6..1.0 m/s,
+    conf/env/lalo.yaml): at -0.2 m/s the robot walked 1.3-1.7 m forward with a 10 kg box while standing up from the
+    squat and fell (6 of 10 trials); with -0.6 m/s and ``heavy_rise_rate`` 7 kg boxes went from 0/10 to 10/10 trials
+    done (-1.0 m/s, outside the trained range: 8/10; 2026-12-18, docs/task.md)."""
     heavy_rise_rate: float = 0.1
     """m/s: with a box of ``heavy_mass`` or more, z_b* rises from the grasp height to ``walk_height`` at this rate
     after the grasp (else at once, slewed at the trained 0.5 m/s): standing up fast with 10 kg the robot stepped
