@@ -113,7 +113,7 @@ class MachineConfig:
     heavy_rise_rate: float = 0.1
     """m/s: with a box of ``heavy_mass`` or more, z_b* rises from the grasp height to ``walk_height`` at this rate
     after the grasp (else at once, slewed at the trained 0.5 m/s): standing up fast with 10 kg the robot stepped
-    forward and fell even at ``heavy_stand_vx`` (3 of 9 picks); at 0.1 m/s none walked off (0.02-0.04 m)."""
+    forward and fell even at -1.0 m/s (3 of 9 picks); at 0.1 m/s none walked off (0.02-0.04 m)."""
     squat_heading_tolerance: float = math.radians(4.0)
     """rad: standing at the pick pose, the heading error to the (re-estimated) box beyond which the robot turns in
     place again before it squats: a robot 5-12 deg off the box (the waist swings of the last cycle turn it on its
@@ -556,7 +556,8 @@ class BoxTaskMachine:
                 self.fail(t, f"no grasp: paddle contact left/right = {obs.contact}")
         elif ph == Phase.LIFT:
             self._rise(t)
-            if self.arm.done(t) and self.z_target == cfg.walk_height and self._settled(t, abs(obs.base_height - self.z_target) < cfg.height_tolerance):
+            up = self.z_target == cfg.walk_height
+            if self.arm.done(t) and up and self._settled(t, abs(obs.base_height - self.z_target) < cfg.height_tolerance):
                 if self.goal.carry == "waist":
                     self._swing(t, obs)
                 else:
