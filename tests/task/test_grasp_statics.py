@@ -6,13 +6,8 @@ import pytest
 
 from lalo.task.grasp import WeldGrasp
 from lalo.task.ik import GRAVITY, UnreachableError
-from lalo.task.manipulation import ArmPlanner, BoxGrasp
+from lalo.task.manipulation import BoxGrasp
 from lalo.task.scene import TrialConfig, build_task_model
-
-
-@pytest.fixture(scope="module")
-def planner():
-    return ArmPlanner()
 
 
 def _box(x, y=0.0, z=0.0):

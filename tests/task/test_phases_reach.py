@@ -8,25 +8,12 @@ import numpy as np
 import pytest
 
 from lalo.robot import load_robot
-from lalo.task.manipulation import ArmPlanner
+from lalo.task.boxes import pose_from_xyz_yaw as _T
 from lalo.task.perception import BoxDetection
 from lalo.task.phases import BoxTaskMachine, MachineConfig, Phase, TaskGoal, TaskObservation, place_candidates
 from lalo.task.scene import TrialConfig, build_task_model
 
 DT = 0.01
-
-
-@pytest.fixture(scope="module")
-def planner():
-    return ArmPlanner()
-
-
-def _T(x, y, z, yaw=0.0):
-    T = np.eye(4)
-    c, s = math.cos(yaw), math.sin(yaw)
-    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
-    T[:3, 3] = [x, y, z]
-    return T
 
 
 class LaggyRobot:
