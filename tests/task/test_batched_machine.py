@@ -29,8 +29,10 @@ class Plant:
     """Unicycle base (a backward command stands; the policy turns at about half the commanded rate), pelvis
     height following z* at 0.5 m/s, arms tracking exactly; boxes static until held, a released box on its slot."""
 
-    def __init__(self, boxes: list[np.ndarray], q0: np.ndarray, start: tuple[float, float, float] = (0.0, 0.0, 0.0)):
+    def __init__(self, boxes: list[np.ndarray], q0: np.ndarray, start: tuple[float, float, float] = (0.0, 0.0, 0.0),
+                 turn_gain: float = 0.5):
         self.x, self.y, self.yaw = start
+        self.turn_gain = turn_gain
         self.h = 0.85
         self.q = q0.copy()
         self.boxes = [b.copy() for b in boxes]
@@ -48,7 +50,7 @@ class Plant:
         vx = max(vx, 0.0)
         self.x += vx * math.cos(self.yaw) * DT
         self.y += vx * math.sin(self.yaw) * DT
-        self.yaw += 0.5 * wz * DT
+        self.yaw += self.turn_gain * wz * DT
         self.h += float(np.clip(z - self.h, -0.005, 0.005))
         self.q = np.asarray(q, dtype=np.float64).copy()
 
@@ -193,19 +195,23 @@ def test_batched_machine_refuses_carry_walk(planner):
         BatchedTaskMachine(goal, planner, [5.0])
 
 
-def test_batched_machine_turns_toward_the_source_while_seek_sees_no_box(planner):
+@pytest.mark.parametrize("turn_gain", [0.5, 0.015])
+def test_batched_machine_turns_toward_the_source_while_seek_sees_no_box(planner, turn_gain):
     """No box in view (cut by the image border): both machines turn in place toward the source centre alike, and
-    stand once the heading is within ``heading_tolerance``; the first has no detection for 3 s and fails alike."""
+    stand once the heading is within ``heading_tolerance``; with no detection for 3 s after the turn, both fail
+    alike. A robot that turns slowly (``turn_gain``) is not failed while it turns."""
     L, boxes = _layout(TrialConfig(scenario="rack", box_offset=(0.01, 0.01)))
     goal = TaskGoal(source_center=L.source_center, source_yaw=L.source_yaw, place_targets=L.place_targets,
                     place_yaw=L.place_yaw, cycles=2, pick_rule="nearest", carry="waist")
     cfg = MachineConfig()
     single = BoxTaskMachine(goal, planner, cfg)
     batched = BatchedTaskMachine(goal, planner, [cfg.nominal_mass], cfg)
-    ps, pb = (Plant(boxes, planner.ready, (1.44, -0.01, math.radians(-11.0))) for _ in range(2))
+    ps, pb = (Plant(boxes, planner.ready, (1.44, -0.01, math.radians(-11.0)), turn_gain) for _ in range(2))
     B = len(boxes)
-    turned = 0
-    for k in range(int(3.5 / DT)):
+    turned, last_turn = 0, 0.0
+    for k in range(int(15.0 / DT)):
+        if single.finished:
+            break
         t = k * DT
         frame = k % 25 == 0
         act = single.step(TaskObservation(t, np.array([ps.x, ps.y]), ps.yaw, ps.h, ps.T_pelvis(), ps.q,
@@ -218,6 +224,7 @@ def test_batched_machine_turns_toward_the_source_while_seek_sees_no_box(planner)
                               torch.ones(1, dtype=torch.bool))
         assert np.allclose(cmd[0].numpy(), act.command), (t, cmd, act.command)
         turned += act.command[2] > 0
+        last_turn = t if act.command[2] > 0 else last_turn
         ps.apply(act.command, act.q_upper)
         pb.apply(cmd[0].numpy(), act.q_upper)
     d = L.source_center[:2] - np.array([ps.x, ps.y])
@@ -225,6 +232,10 @@ def test_batched_machine_turns_toward_the_source_while_seek_sees_no_box(planner)
     assert turned > 0 and abs(err) <= cfg.heading_tolerance + 0.05, math.degrees(err)   # turned left, to the source
     assert single.phase == Phase.FAILED and batched.reason[0] == single.reason
     assert "no box detected" in single.reason
+    t_fail = single.history[-1][0]
+    assert t_fail == pytest.approx(last_turn + cfg.perception_timeout, abs=2 * DT)   # 3 s after the turn ended
+    if turn_gain < 0.5:
+        assert last_turn > cfg.perception_timeout     # the turn alone took longer than the timeout
 
 
 def test_heavy_box_stands_up_slowly_and_stands_back_harder(planner):

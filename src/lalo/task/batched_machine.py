@@ -30,7 +30,7 @@ from lalo.task.batched_arms import ArmSegments
 from lalo.task.ik import UnreachableError
 from lalo.task.manipulation import ArmPlanner, JointTrajectory, PickPlan, PlacePlan, box_axes
 from lalo.task.phases import NAV_PHASES, MachineConfig, Phase, TaskGoal, place_candidates, place_refusal, \
-    retract_waypoints
+    retract_waypoints, swing_reason
 
 __all__ = ["BatchedTaskMachine", "PHASES"]
 
@@ -99,6 +99,7 @@ class BatchedTaskMachine:
         self.z_target = torch.full((N,), self.cfg.walk_height, **f64)
         self.payload = z(N)
         self.seek_missed_at = torch.full((N,), -math.inf, **f64)   # last SEEK frame without a box at the source
+        self.seek_turned_at = torch.full((N,), -math.inf, **f64)   # last SEEK step turning toward the source
         self.rise_z0, self.rise_t0 = z(N), z(N)   # z* and time the stand-up with a box starts from (LIFT)
         self.has_pick = torch.zeros(N, dtype=torch.bool, device=dev)
         self.slot = torch.full((N,), -1, dtype=torch.long, device=dev)
@@ -425,13 +426,14 @@ class BatchedTaskMachine:
         self.has_tracked |= found
         self.took_estimate |= found
         self._start_nav(t, found, base_xy, base_yaw)
-        self._fail(t, m & ~found & (t - self.phase_start > c.perception_timeout),
-                   f"no box detected at the source for {c.perception_timeout:.0f} s")
+        timeout = m & ~found & (t - torch.maximum(self.phase_start, self.seek_turned_at) > c.perception_timeout)
+        self._fail(t, timeout, f"no box detected at the source for {c.perception_timeout:.0f} s")
         # a frame showed no box: turn in place toward the source centre (BoxTaskMachine._look_at_source)
         self.seek_missed_at = torch.where(m & has_frame & ~found, t, self.seek_missed_at)
         d = self.source[:, :2] - base_xy
         err = _wrap(torch.atan2(d[:, 1], d[:, 0]) - base_yaw)
-        look = m & ~found & (self.seek_missed_at >= self.phase_start) & (err.abs() > c.heading_tolerance)
+        look = m & ~found & ~timeout & (self.seek_missed_at >= self.phase_start) & (err.abs() > c.heading_tolerance)
+        self.seek_turned_at = torch.where(look, t, self.seek_turned_at)
         cmd[:, 2] = torch.where(look, torch.copysign(torch.full_like(err, c.turn_rate), err), cmd[:, 2])
         # navigation
         m = torch.isin(ph, _NAV.to(self.device))
@@ -535,15 +537,15 @@ class BatchedTaskMachine:
             self._mirror(i)
             self._go_one(t, i, Phase.LIFT, "both paddles in contact: box held")
         for i in swing.nonzero().flatten().cpu().tolist():
-            plan_ = self._plan_place(t, i, Twp[i], qn[i], h[i], predict_squat=True)
+            plan_ = self._plan_place(t, i, Twp[i], qn[i], h[i], for_swing=True)
             if plan_ is None:
                 continue
-            self.arms[i].go_to(t, plan_.preplace)
+            for q in plan_.swing_waypoints():
+                self.arms[i].go_to(t, q)
             self._mirror(i)
-            self._go_one(t, i, Phase.SWING, f"turn the box over the place target with the waist "
-                                            f"({plan_.preplace[0]:+.2f} rad)")
+            self._go_one(t, i, Phase.SWING, swing_reason(plan_))
         for i in place.nonzero().flatten().cpu().tolist():
-            plan_ = self._plan_place(t, i, Twp[i], qn[i], h[i], predict_squat=False)
+            plan_ = self._plan_place(t, i, Twp[i], qn[i], h[i], for_swing=False)
             if plan_ is None:
                 continue
             self.place_plans[i] = plan_
@@ -569,7 +571,7 @@ class BatchedTaskMachine:
             self.cycle_start[i] = t
 
     def _plan_place(self, t: float, i: int, T_wp: np.ndarray, q_now: np.ndarray, h: float,
-                    predict_squat: bool) -> PlacePlan | None:
+                    for_swing: bool) -> PlacePlan | None:
         """``BoxTaskMachine._plan_place`` of world ``i``: the chosen target, else the free slots in order, each
         at its centre and then shifted toward it (:func:`lalo.task.phases.place_candidates`)."""
         free = self.free[i].cpu().numpy()
@@ -581,11 +583,11 @@ class BatchedTaskMachine:
         base_xy = self._obs_xy[i].cpu().numpy()
         for k, target, shift in chosen + place_candidates(self.goal.place_targets, free_ids, base_xy, c):
             T = np.array(T_wp, dtype=np.float64, copy=True)
-            if predict_squat:
+            if for_swing:
                 T[2, 3] += float(np.clip(target[2, 3] - c.box_above_pelvis, c.min_height, c.max_height)) - h
             try:
                 plan = self.planner.plan_place(np.linalg.inv(T) @ target, self.picks[i], float(self.mass_np[i]),
-                                               q_now=q_now)
+                                               q_now=q_now, swing=for_swing)
             except (UnreachableError, ValueError) as e:
                 errors.append((k, shift, str(e)))
                 continue

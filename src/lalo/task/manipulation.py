@@ -43,6 +43,17 @@ class GraspConfig:
     lift_fallback: tuple[float, float] = (0.03, 0.03)
     place_clearance: float = 0.04     # pre-place: the box this far above its final pose
     carry_position: tuple[float, float, float] = (0.42, 0.0, 0.12)  # box centre while carrying (pelvis frame)
+    carry_clearance: float = 0.03
+    """m: the carry pose keeps the box at least this far above the height it was picked at (pelvis frame). Carried
+    at ``carry_position`` below it, a box taken from a shelf above the carry height was pressed back onto the shelf
+    (the robot stands 0.44 m from it, the carry pose is 0.42 m ahead: still over the shelf) and the waist swing
+    dragged it across the shelf and the next box; the friction held the torso while the legs turned the pelvis
+    30-75 deg the other way (held-out rack trials, 2026-12-18: 8 of 17 failures, "place refused")."""
+    swing_clearance: float = 0.01
+    """m: a place plan for a waist swing (``plan_place(..., swing=True)``) adds a **transfer** waypoint, the held box
+    over the target at its carry height, when that is more than this above the pre-place: the box then swings at
+    the carry height and comes down only over the target (a joint-space swing straight to the lower pre-place
+    would sweep it down the side of the shelf it came from)."""
     ready_position: tuple[float, float, float] = (0.30, 0.0, 0.15)  # between the open paddles while walking
     ready_open: float = 0.10
     pitches_deg: tuple[float, ...] = (0.0, 25.0, 50.0, 70.0)   # paddle pitch candidates (0 = along the box, forward)
@@ -140,6 +151,14 @@ class PlacePlan:
     release: np.ndarray
     clear: np.ndarray
     results: dict[str, IKResult]
+    transfer: np.ndarray | None = None
+    """the held box over the target at its carry height (``plan_place(..., swing=True)``, when that is above the
+    pre-place), else None"""
+
+    def swing_waypoints(self) -> list[np.ndarray]:
+        """The waist swing's waypoints from the carry pose: over the target at the carry height, then down to the
+        pre-place (only the pre-place without a transfer)."""
+        return ([] if self.transfer is None else [self.transfer]) + [self.preplace]
 
 
 def _translate(T: np.ndarray, dp: np.ndarray) -> np.ndarray:
@@ -197,7 +216,8 @@ class ArmPlanner:
         return self._ready.copy()
 
     def carry_box_pose(self, T_pelvis_box: np.ndarray) -> np.ndarray:
-        """The box pose while carrying: at ``carry_position``, upright, its lateral axis along the pelvis y."""
+        """The box pose while carrying: at ``carry_position``, upright, its lateral axis along the pelvis y; at least
+        ``carry_clearance`` above the box's pose at the pick (a box picked higher stays clear of its support)."""
         lateral, forward, up, _, _ = box_axes(T_pelvis_box, self.box_size)
         T = np.eye(4)
         T[:3, :3] = T_pelvis_box[:3, :3]
@@ -207,6 +227,7 @@ class ArmPlanner:
         Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         T[:3, :3] = Rz @ T_pelvis_box[:3, :3]
         T[:3, 3] = self.cfg.carry_position
+        T[2, 3] = max(T[2, 3], float(T_pelvis_box[2, 3]) + self.cfg.carry_clearance)
         return T
 
     def grasp_candidates(self, T_pelvis_box: np.ndarray) -> list[tuple[float, tuple[float, float]]]:
@@ -293,8 +314,10 @@ class ArmPlanner:
                                _summary(failures))
 
     def plan_place(self, T_pelvis_target: np.ndarray, pick: PickPlan, mass_kg: float,
-                   q_now: np.ndarray | None = None) -> PlacePlan:
-        """Waypoints putting the held box (paddle frames ``pick.T_box_*``) at ``T_pelvis_target``."""
+                   q_now: np.ndarray | None = None, swing: bool = False) -> PlacePlan:
+        """Waypoints putting the held box (paddle frames ``pick.T_box_*``) at ``T_pelvis_target``; with ``swing``
+        also the **transfer** (the box over the target at its carry height, ``GraspConfig.swing_clearance``), solved
+        first: a swing that cannot keep the carry height is refused like any other unreachable waypoint."""
         cfg, ik = self.cfg, self.ik
         T_t = np.asarray(T_pelvis_target, dtype=np.float64)
         # a box is symmetric under a half turn about its vertical axis: place it in the variant of the target
@@ -313,6 +336,10 @@ class ArmPlanner:
                   ("place", (T_t @ pick.T_box_left, T_t @ pick.T_box_right), mass_kg, squeeze, T_t),
                   ("release", g.targets(T_t, cfg.release_open), 0.0, 0.0, T_t),
                   ("clear", g.targets(T_clear, cfg.release_open), 0.0, 0.0, T_clear)]
+        carry_z = float(pick.T_carry_box[2, 3])
+        if swing and carry_z > above[2, 3] + cfg.swing_clearance:
+            over = _translate(above, np.array([0.0, 0.0, carry_z - above[2, 3]]))
+            stages.insert(0, ("transfer", (over @ pick.T_box_left, over @ pick.T_box_right), mass_kg, squeeze, over))
         seed = (pick.carry if q_now is None else np.asarray(q_now, dtype=np.float64)).copy()
         # start the waist facing the target (a target behind the robot is reached by turning the waist), on the
         # side the waist already is (a target right behind is at +-pi: do not swing the box all the way round)
@@ -328,7 +355,7 @@ class ArmPlanner:
                 raise UnreachableError(f"place at {np.round(T_t[:3, 3], 3).tolist()} (pelvis frame), {name}", res)
             seed = res.q
         return PlacePlan(results["pre-place"].q, results["place"].q, results["release"].q, results["clear"].q,
-                         results)
+                         results, transfer=results["transfer"].q if "transfer" in results else None)
 
 
 def _summary(failures: list[str]) -> IKResult:

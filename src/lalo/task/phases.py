@@ -33,11 +33,11 @@ from typing import Sequence
 import numpy as np
 
 from lalo.task.ik import UnreachableError
-from lalo.task.manipulation import ArmPlanner, JointTrajectory, PickPlan, box_axes
+from lalo.task.manipulation import ArmPlanner, JointTrajectory, PickPlan, PlacePlan, box_axes
 from lalo.task.perception import BoxDetection
 
 __all__ = ["BoxTaskMachine", "MachineConfig", "Phase", "TaskAction", "TaskObservation", "TaskGoal", "place_candidates",
-           "place_refusal", "retract_waypoints"]
+           "place_refusal", "retract_waypoints", "swing_reason"]
 
 
 class Phase(str, enum.Enum):
@@ -95,7 +95,11 @@ class MachineConfig:
     settle_time: float = 0.8           # s standing still before squatting / after the stop
     height_tolerance: float = 0.025    # m, |h - z*| to count a squat as reached
     association_radius: float = 0.35   # m, a detection within this of the tracked box is the same box
-    perception_timeout: float = 3.0    # s without a usable detection in SEEK -> FAILED
+    perception_timeout: float = 3.0
+    """s without a usable detection in SEEK -> FAILED, counted from the phase start or from the last step of the turn
+    toward the source (``_look_at_source``), whichever is later: the robot fails only after it has looked at the
+    source for that long. Counted from the phase start alone, a robot left 24 deg off by its last place failed while
+    still turning (held-out rack trial 35, 2026-12-18: 5 deg turned in 3 s)."""
     grasp_timeout: float = 1.5         # s waiting for both paddles to touch
     phase_timeout: float = 40.0        # s in any one phase -> FAILED
     nominal_mass: float = 5.0          # kg the arm planner checks torques for
@@ -213,6 +217,13 @@ def retract_waypoints(plan, ready: np.ndarray, cfg: MachineConfig) -> list[np.nd
     return out + [ready]
 
 
+def swing_reason(plan: PlacePlan) -> str:
+    """The SWING transition's reason: the waist angle of the pre-place, and whether the box swings at its carry height
+    (``PlacePlan.transfer``) before it comes down over the target."""
+    how = " at the carry height" if plan.transfer is not None else ""
+    return f"turn the box over the place target with the waist{how} ({plan.preplace[0]:+.2f} rad)"
+
+
 def place_refusal(errors: Sequence[tuple[int, float, str]]) -> str:
     """The reason of a refused place: per slot, the arms' error at its centre and at the largest shift tried."""
     parts = []
@@ -271,6 +282,7 @@ class BoxTaskMachine:
         self._stop_heading = np.zeros(2)            # sum of (cos, sin) of the box heading estimated in NAV_STOP
         self._place_T: np.ndarray | None = None     # the (possibly shifted) target the place was planned for
         self._seek_missed_at = -math.inf            # time of the last SEEK frame without a box at the source
+        self._seek_turned_at = -math.inf            # time of the last SEEK step that turned toward the source
 
     # -- bookkeeping -------------------------------------------------------------------------------
     def _go(self, t: float, phase: Phase, why: str) -> None:
@@ -609,11 +621,12 @@ class BoxTaskMachine:
                 self._start_nav(t, obs, "pick")
                 return self._stand(self.z_target)
             self._seek_missed_at = t
-        if t - self.phase_start > self.cfg.perception_timeout:
+        if t - max(self.phase_start, self._seek_turned_at) > self.cfg.perception_timeout:
             self.fail(t, f"no box detected at the source for {self.cfg.perception_timeout:.0f} s")
-        return self._look_at_source(obs)
+            return self._stand(self.z_target)
+        return self._look_at_source(t, obs)
 
-    def _look_at_source(self, obs: TaskObservation) -> np.ndarray:
+    def _look_at_source(self, t: float, obs: TaskObservation) -> np.ndarray:
         """A frame of this SEEK showed no box: turn in place toward the source centre while it is more than
         ``heading_tolerance`` off the heading (the head camera sees +-30 deg sideways; after a cycle on the deep rack
         the waist swings leave the robot 10-12 deg off, and the next box, 0.8 m ahead, is cut by the image border),
@@ -623,6 +636,7 @@ class BoxTaskMachine:
         cmd = self._stand(self.z_target)
         if self._seek_missed_at >= self.phase_start and abs(err) > self.cfg.heading_tolerance:
             cmd[2] = math.copysign(self.cfg.turn_rate, err)
+            self._seek_turned_at = t
         return cmd
 
     def _squat(self, t: float, obs: TaskObservation) -> None:
@@ -657,26 +671,28 @@ class BoxTaskMachine:
         """Carry by the waist: turn the box over a free place slot at the current height (the squat comes after:
         swinging a box while squatting made the robot fall), planned for the pelvis the squat will give; the
         first free slot the arms can reach is taken."""
-        plan = self._plan_place(t, obs, predict_squat=True)
+        plan = self._plan_place(t, obs, for_swing=True)
         if plan is None:
             return
-        self.arm.go_to(t, plan.preplace)
-        self._go(t, Phase.SWING, f"turn the box over the place target with the waist ({plan.preplace[0]:+.2f} rad)")
+        for q in plan.swing_waypoints():
+            self.arm.go_to(t, q)
+        self._go(t, Phase.SWING, swing_reason(plan))
 
-    def _plan_place(self, t: float, obs: TaskObservation, predict_squat: bool):
+    def _plan_place(self, t: float, obs: TaskObservation, for_swing: bool):
         """Place plan for the chosen target, else for the free slots in order, each at its centre and then shifted
         toward the robot (:func:`place_candidates`; pelvis at the squat height it will have if
-        ``predict_squat``); None (and FAILED, naming every slot's reason) if the arms reach none."""
+        ``for_swing``, which also plans the transfer at the carry height: ``ArmPlanner.plan_place``); None (and FAILED,
+        naming every slot's reason) if the arms reach none."""
         chosen = [] if self._place_T is None else [(self.slot, self._place_T, 0.0)]
         errors = []
         for i, target, shift in chosen + place_candidates(self.goal.place_targets, self.free_slots, obs.base_xy,
                                                           self.cfg):
             T_wp = np.array(obs.T_world_pelvis, dtype=np.float64, copy=True)
-            if predict_squat:
+            if for_swing:
                 T_wp[2, 3] += self._squat_height(target[2, 3]) - obs.base_height
             try:
                 plan = self.planner.plan_place(np.linalg.inv(T_wp) @ target, self.pick, self.cfg.nominal_mass,
-                                               q_now=obs.q_upper)
+                                               q_now=obs.q_upper, swing=for_swing)
             except (UnreachableError, ValueError) as e:  # ValueError: the target is tilted in the pelvis frame
                 errors.append((i, shift, str(e)))
                 continue
@@ -688,7 +704,7 @@ class BoxTaskMachine:
     def _place_squat(self, t: float, obs: TaskObservation) -> None:
         if not self._settled(t, abs(obs.base_height - self.z_target) < self.cfg.height_tolerance):
             return
-        plan = self._plan_place(t, obs, predict_squat=False)
+        plan = self._plan_place(t, obs, for_swing=False)
         if plan is None:
             return
         self._place_plan = plan
