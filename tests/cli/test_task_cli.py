@@ -137,3 +137,157 @@ def test_trials_record_after_every_trial_and_resume_skips_the_done_ones(tmp_path
     (tmp_path / "trials_pallet.json").write_text("{not json")
     with pytest.raises(SystemExit, match="cannot read the trials report"):
         main(args + ["-n", "3", "--resume"])
+
+
+_CHEAP = ["--max-time", "0.3", "--boxes", "1", "--perception", "truth"]
+
+
+@pytest.mark.parametrize("spec, why", [
+    ("0", "trial 0 is out of range: the sampled trials are 1-3"), ("4", "trial 4 is out of range"),
+    ("5-3", "'5-3' is a reversed range"), ("two", "'two' is not a trial number"), ("", "empty trial list"),
+    ("1,,2", "'' is not a trial number"), ("1-2,2", r"trial\(s\) 2 chosen more than once")])
+def test_bad_trials_specs_are_refused(tmp_path, spec, why):
+    with pytest.raises(SystemExit, match=f"--trials '{spec}': {why}"):
+        main(["trials", "pallet", "-n", "3", "--trials", spec, "--out", str(tmp_path)] + _CHEAP)
+    assert not (tmp_path / "trials_pallet.json").exists()
+
+
+def test_bad_jobs_are_refused(tmp_path):
+    with pytest.raises(SystemExit, match="--jobs must be >= 1, got 0"):
+        main(["trials", "pallet", "-n", "2", "--jobs", "0", "--out", str(tmp_path)] + _CHEAP)
+    with pytest.raises(SystemExit, match="--jobs applies to the MuJoCo C runner only"):
+        main(["trials", "pallet", "-n", "2", "--jobs", "2", "--batched", "--out", str(tmp_path)] + _CHEAP)
+
+
+def test_parse_and_format_trial_indices():
+    from lalo.task.trials import format_trial_indices, parse_trial_indices
+
+    assert parse_trial_indices("7,12,30-35", 50) == [7, 12, 30, 31, 32, 33, 34, 35]
+    assert parse_trial_indices(" 12 , 1-2 ", 12) == [1, 2, 12]
+    assert format_trial_indices([35, 7, 30, 31, 12, 32, 33, 34]) == "7,12,30-35"
+    with pytest.raises(ValueError, match="out of range"):
+        parse_trial_indices("1-51", 50)
+
+
+def _record(path):
+    return json.loads(path.read_text())
+
+
+def test_chosen_trials_run_alone_and_resume_fills_in_the_others(tmp_path, capsys, monkeypatch):
+    """``--trials 2,3`` runs (and records, with their indices) only those sampled trials; ``--resume`` after a
+    ``--trials 3`` record runs 1-2 and keeps 3; a kept trial that is not the sampled trial at its index is refused;
+    a record without indices is read as the prefix it is."""
+    import lalo.task.trials as trials_mod
+    from lalo.task.trials import load_report, result_from_json, sample_trials
+
+    sampled = sample_trials("pallet", 3, seed=0, num_boxes=1)
+    a, b = tmp_path / "a", tmp_path / "b"
+    args = ["trials", "pallet", "-n", "3"] + _CHEAP
+    assert main(args + ["--trials", "2,3", "--out", str(a)]) == 0
+    rep = _record(a / "trials_pallet.json")
+    assert [t["index"] for t in rep["trials"]] == [2, 3] and rep["planned"] == 2
+    assert [result_from_json(t).trial for t in rep["trials"]] == sampled[1:]
+    assert rep["summary"]["pallet"]["trials"] == 2
+    assert "trials 2-3 of 3 sampled trials" in (a / "trials_pallet.md").read_text()
+    out = capsys.readouterr().out
+    assert "[1/2] mass" in out and "(trial 2)" in out and "[2/2] mass" in out and "(trial 3)" in out
+
+    assert main(args + ["--trials", "3", "--out", str(b)]) == 0
+    only3_text = (b / "trials_pallet.json").read_text()
+    only3 = json.loads(only3_text)["trials"]
+    assert [t["index"] for t in only3] == [3]
+    capsys.readouterr()
+
+    ran = []
+    real = trials_mod.TaskEpisode
+
+    class Counting(real):
+        def run(self, *a, **k):
+            ran.append(self.trial)
+            return super().run(*a, **k)
+
+    monkeypatch.setattr(trials_mod, "TaskEpisode", Counting)
+    assert main(args + ["--resume", "--out", str(b)]) == 0
+    assert "--resume: 1 of 3 trials already done" in capsys.readouterr().out
+    assert ran == sampled[:2]                                          # 1 and 2 run, 3 kept
+    rep = _record(b / "trials_pallet.json")
+    assert [t["index"] for t in rep["trials"]] == [1, 2, 3] and rep["planned"] == 3
+    assert rep["trials"][2] == only3[0]
+    assert rep["trials"][1] == _record(a / "trials_pallet.json")["trials"][0]   # trial 2, run twice: the same
+    md = (b / "trials_pallet.md").read_text()
+    assert "trial(s) 1-2 run now" in md and "1 trial(s) from an earlier run (--resume): 3." in md
+
+    ran.clear()
+    assert main(args + ["--resume", "--trials", "1", "--out", str(a)]) == 0      # keeps 2-3, runs 1
+    assert ran == sampled[:1]
+    assert [t["index"] for t in _record(a / "trials_pallet.json")["trials"]] == [1, 2, 3]
+
+    legacy = _record(b / "trials_pallet.json")
+    for t in legacy["trials"]:
+        del t["index"]
+    (b / "trials_pallet.json").write_text(json.dumps(legacy))
+    assert load_report(b / "trials_pallet.json")["indices"] == [1, 2, 3]
+    legacy["trials"] = legacy["trials"][1:]                           # indices 1, 2 now: not the sampled 1, 2
+    (b / "trials_pallet.json").write_text(json.dumps(legacy))
+    with pytest.raises(SystemExit, match="trial 1 of .* is not trial 1 of seed 0"):
+        main(args + ["--resume", "--out", str(b)])
+    c = tmp_path / "c"
+    c.mkdir()
+    (c / "trials_pallet.json").write_text(only3_text)
+    with pytest.raises(SystemExit, match=r"holds trial\(s\) 3, beyond -n 2"):
+        main(["trials", "pallet", "-n", "2", "--resume", "--out", str(c)] + _CHEAP)
+
+
+def test_jobs_2_gives_the_trials_of_jobs_1_in_index_order(tmp_path, capsys):
+    """``--jobs 2``: the trials run in 2 spawned worker processes; the record holds the same per-trial results as
+    a ``--jobs 1`` run (the episodes are deterministic per trial seed), in index order, written after every trial."""
+    args = ["trials", "pallet", "-n", "3"] + _CHEAP
+    assert main(args + ["--out", str(tmp_path / "one")]) == 0
+    capsys.readouterr()
+    assert main(args + ["--jobs", "2", "--out", str(tmp_path / "two")]) == 0
+    out = capsys.readouterr().out
+    assert all(f"[{k}/3] mass" in out for k in (1, 2, 3)) and all(f"(trial {k})" in out for k in (1, 2, 3))
+    one, two = _record(tmp_path / "one" / "trials_pallet.json"), _record(tmp_path / "two" / "trials_pallet.json")
+    assert [t["index"] for t in two["trials"]] == [1, 2, 3] and two["planned"] == 3
+    assert two["trials"] == one["trials"] and two["summary"] == one["summary"]   # no wall-clock fields in a trial
+    assert all(t["duration"] == pytest.approx(0.3, abs=0.02) for t in two["trials"])
+    assert "MuJoCo C in 2 worker processes" in (tmp_path / "two" / "trials_pallet.md").read_text()
+
+
+def test_a_failing_worker_ends_the_run_and_keeps_the_finished_trials(tmp_path, monkeypatch):
+    """A trial that raises in a worker process ends the run with its error (the other workers are ended, no hang);
+    the record keeps the trials that finished before it."""
+    import dataclasses
+
+    import lalo.task.trials as trials_mod
+
+    real = trials_mod.sample_trials
+
+    def with_a_broken_third(*a, **k):   # trial 3 with a negative box mass: MuJoCo refuses it in the worker
+        trials = real(*a, **k)
+        broken = dataclasses.replace(trials[2])
+        object.__setattr__(broken, "box_mass", -1.0)   # past TrialConfig's check, as a bug in a worker would be
+        return trials[:2] + [broken]
+
+    monkeypatch.setattr(trials_mod, "sample_trials", with_a_broken_third)
+    with pytest.raises(SystemExit, match=r"(?s)trial 3 failed in a worker process.*mass and inertia of moving bodies"):
+        main(["trials", "pallet", "-n", "3", "--jobs", "2", "--out", str(tmp_path)] + _CHEAP)
+    rep = _record(tmp_path / "trials_pallet.json")
+    assert rep["trials"] and {t["index"] for t in rep["trials"]} <= {1, 2}
+
+
+def _exit_at_once(trial):   # an estimator factory whose worker process dies (as a crash in MuJoCo's C code would)
+    import os
+
+    os._exit(3)
+
+
+def test_a_dying_worker_process_ends_the_run():
+    """A worker process that dies (no Python exception) ends :func:`run_trials` with TrialFailed, no hang."""
+    from lalo.policies import default_policy
+    from lalo.task.trials import TrialFailed, run_trials, sample_trials
+
+    with pytest.raises(TrialFailed, match="a worker process ended abruptly"):
+        run_trials(default_policy(), sample_trials("pallet", 2, num_boxes=1), _exit_at_once, max_time=0.3, jobs=2)
+    with pytest.raises(ValueError, match="jobs must be >= 1, got 0"):
+        run_trials(default_policy(), [], _exit_at_once, jobs=0)

@@ -56,3 +56,26 @@ def test_success_by_mass_and_markdown_report(tmp_path):
     md = (tmp_path / "r.md").read_text()
     assert "| pallet | 4 | 75 % | 1.00 | 30.0 | 0 | 0 | 5.0 | 1.0 / 1.0 | 0.5 / 0.5 | 0.2 / 0.4 / - |" in md
     assert "| 8-10 kg | 2 | 50 % |" in md and "| pick refused | 1 |" in md and md.startswith("# Box-handling trials")
+
+
+def test_report_indices_are_written_in_index_order_and_read_back(tmp_path):
+    """``write_report(..., indices=)``: each trial carries its 1-based ``index``, the trials in index order; a
+    report without indices reads as the prefix 1, 2, ...; repeated indices are refused."""
+    import json
+
+    from lalo.task.trials import load_report
+
+    rs = [_result(True, reason="a"), _result(False, reason="b"), _result(True, reason="c")]
+    write_report(rs, tmp_path / "r.json", planned=3, indices=[7, 2, 30])
+    rec = load_report(tmp_path / "r.json")
+    assert rec["indices"] == [2, 7, 30] and [r.reason for r in rec["results"]] == ["b", "a", "c"]
+    assert [t["index"] for t in json.loads((tmp_path / "r.json").read_text())["trials"]] == [2, 7, 30]
+    write_report(rs, tmp_path / "old.json")
+    assert load_report(tmp_path / "old.json")["indices"] == [1, 2, 3]
+    with pytest.raises(ValueError, match="repeated trial indices"):
+        write_report(rs, tmp_path / "bad.json", indices=[1, 1, 2])
+    rec = json.loads((tmp_path / "r.json").read_text())
+    rec["trials"][1]["index"] = 2
+    (tmp_path / "r.json").write_text(json.dumps(rec))
+    with pytest.raises(ValueError, match="not distinct 1-based integers"):
+        load_report(tmp_path / "r.json")

@@ -5,6 +5,7 @@
     lalo-task rack --boxes 2              # scenario (a): rack -> low platform (squat to place)
     lalo-task trials pallet -n 100        # randomized trials one after the other (CPU), JSON + Markdown report
     lalo-task trials pallet -n 100 --resume   # continue an interrupted run (its record is written after every trial)
+    lalo-task trials rack -n 100 --trials 7,12,30-35 --jobs 2   # chosen trials of the 100, in 2 worker processes
     lalo-task trials pallet -n 100 --batched --device cuda:0   # the same trials at once in MuJoCo Warp worlds
 
 Perception (``--perception``): the box poses reach the phase machine only through a ``BoxPoseEstimator``.
@@ -16,6 +17,7 @@ poses with ``--pos-noise`` / ``--rot-noise`` / ``--latency`` / ``--dropout`` (ra
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import sys
@@ -102,14 +104,14 @@ def _trial_settings(args: argparse.Namespace, policy) -> dict:
             "runner": f"batched {args.device}" if args.batched else "mujoco_c"}
 
 
-def _resumed(path: Path, settings: dict, trials: list) -> list:
-    """The finished trials of the record at ``path`` that a ``--resume`` keeps; exits naming what differs if the
-    record is of other trials."""
-    from lalo.task.trials import load_report
+def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> dict:
+    """The finished trials of the record at ``path`` that a ``--resume`` keeps (1-based index -> result: every
+    trial of the record, whether selected or not); exits naming what differs if the record is of other trials."""
+    from lalo.task.trials import format_trial_indices, load_report
 
     if not path.is_file():
-        print(f"--resume: no record at {path}, starting from the first trial", flush=True)
-        return []
+        print(f"--resume: no record at {path}, running every selected trial", flush=True)
+        return {}
     try:
         record = load_report(path)
     except ValueError as e:
@@ -121,74 +123,117 @@ def _resumed(path: Path, settings: dict, trials: list) -> list:
     diff = [f"{k} {old.get(k)!r} (record) vs {settings[k]!r} (now)" for k in settings if old.get(k) != settings[k]]
     if diff:
         raise SystemExit(f"lalo-task: --resume: {path} is a record of other trials: " + "; ".join(diff))
-    done = record["results"]
+    done = dict(zip(record["indices"], record["results"]))
     if len(done) > len(trials):
         raise SystemExit(f"lalo-task: --resume: {path} already holds {len(done)} trials, more than -n {len(trials)}")
-    for i, r in enumerate(done):
-        if r.trial != trials[i]:
-            raise SystemExit(f"lalo-task: --resume: trial {i + 1} of {path} is not trial {i + 1} of seed "
+    beyond = sorted(k for k in done if k > len(trials))
+    if beyond:
+        raise SystemExit(f"lalo-task: --resume: {path} holds trial(s) {format_trial_indices(beyond)}, beyond "
+                         f"-n {len(trials)}")
+    for k, r in sorted(done.items()):
+        if r.trial != trials[k - 1]:
+            raise SystemExit(f"lalo-task: --resume: trial {k} of {path} is not trial {k} of seed "
                              f"{settings['seed']} (the trial sampler changed since the record was written)")
-    print(f"--resume: {len(done)} of {len(trials)} trials already done in {path}", flush=True)
+    planned = len(set(done) | set(selected))
+    print(f"--resume: {len(done)} of {planned} trials already done in {path}"
+          + (f" (trials {format_trial_indices(list(done))})" if done else ""), flush=True)
     return done
+
+
+def _selected(args: argparse.Namespace) -> list[int]:
+    """The 1-based indices of the sampled trials that ``--trials`` chooses (all ``-n`` without it)."""
+    from lalo.task.trials import parse_trial_indices
+
+    if args.trials is None:
+        return list(range(1, args.n + 1))
+    try:
+        return parse_trial_indices(args.trials, args.n)
+    except ValueError as e:
+        raise SystemExit(f"lalo-task: --trials {args.trials!r}: {e}")
 
 
 def _trials(args: argparse.Namespace) -> int:
     import time
 
     from lalo.policies import resolve_policy_arg
-    from lalo.task.trials import run_trials, sample_trials, write_markdown, write_report
+    from lalo.task.trials import (TrialFailed, format_trial_indices, run_trials, sample_trials, write_markdown,
+                                  write_report)
 
     if args.n < 1:
         raise SystemExit(f"lalo-task: -n must be >= 1, got {args.n}")
+    if args.jobs < 1:
+        raise SystemExit(f"lalo-task: --jobs must be >= 1, got {args.jobs}")
+    if args.batched and args.jobs != 1:
+        raise SystemExit("lalo-task: --jobs applies to the MuJoCo C runner only (--batched runs its worlds in one "
+                         "process)")
+    selected = _selected(args)
     trials = sample_trials(args.scenario, args.n, seed=args.seed, mass=(args.mass_min, args.mass_max),
                            num_boxes=args.boxes, carry=args.carry)
     policy = resolve_policy_arg(args.policy)
     out = Path(args.out)
     report = out / f"trials_{args.scenario}.json"
     settings = _trial_settings(args, policy)
-    results = _resumed(report, settings, trials) if args.resume else []
+    done = _resumed(report, settings, trials, selected) if args.resume else {}   # 1-based index -> result
     if not args.resume and report.is_file():
-        print(f"note: {report} is overwritten (--resume continues it instead)", flush=True)
+        print(f"note: {report} is overwritten (--resume keeps its trials and adds these instead)", flush=True)
+    kept = sorted(done)
+    todo = [k for k in selected if k not in done]
+    planned = len(set(kept) | set(selected))   # the trials the record holds when this run is done
 
-    def record(done: list) -> None:  # the record after every trial: an interrupted run keeps what it did
-        write_report(done, report, planned=len(trials), settings=settings)
+    def record():  # the record after every trial: an interrupted run keeps what it did
+        return write_report(list(done.values()), report, planned=planned, settings=settings, indices=list(done))
+
+    def finished(k: int, r) -> None:
+        done[k] = r
+        print(f"[{len(done)}/{planned}] mass {r.trial.box_mass:.1f} kg (trial {k}): {r.metrics_line()}", flush=True)
 
     t0 = time.time()
-    todo = trials[len(results):]
     if not todo:
         how = "resumed: every trial already done"
     elif args.batched:
-        results, how = _batched_trials(args, policy, todo, results, record)
+        how = _batched_trials(args, policy, todo, trials, finished, record)
     else:
         if args.device != "cpu":
             raise SystemExit("lalo-task: --device applies to --batched only (the MuJoCo C runner is CPU)")
 
         def progress(i, r):
-            results.append(r)
-            record(results)
-            print(f"[{len(results)}/{len(trials)}] mass {r.trial.box_mass:.1f} kg: {r.metrics_line()}", flush=True)
+            finished(todo[i], r)
+            record()
 
-        run_trials(policy, todo, lambda tr: make_estimator(tr, args.perception, args.latency, args.dropout),
-                   max_time=args.max_time, progress=progress, **_episode_kwargs(args))
-        how = f"MuJoCo C, one trial after the other, perception {args.perception}"
+        estimator = functools.partial(make_estimator, perception=args.perception, latency=args.latency,
+                                      dropout=args.dropout)   # pickles, for the worker processes
+        try:
+            run_trials(policy, [trials[k - 1] for k in todo], estimator, max_time=args.max_time, progress=progress,
+                       jobs=args.jobs, **_episode_kwargs(args))
+        except TrialFailed as e:
+            which = "a trial" if e.index is None else f"trial {todo[e.index]}"
+            raise SystemExit(f"lalo-task: {which} failed in a worker process; {report} keeps the {len(done)} "
+                             f"finished trial(s) (--resume runs the rest):\n{e.detail}") from e
+        how = ("MuJoCo C, one trial after the other" if args.jobs == 1 else
+               f"MuJoCo C in {args.jobs} worker processes") + f", perception {args.perception}"
     wall = time.time() - t0
-    summary = write_report(results, report, planned=len(trials), settings=settings)
-    resumed = len(trials) - len(todo)
-    notes = [f"`lalo-task {' '.join(args.argv)}`: {len(trials)} trials of scenario {args.scenario} "
+    summary = record()
+    which = (f"{args.n} trials" if args.trials is None else
+             f"trials {format_trial_indices(selected)} of {args.n} sampled trials")
+    notes = [f"`lalo-task {' '.join(args.argv)}`: {which} of scenario {args.scenario} "
              f"(seed {args.seed}, box mass U[{args.mass_min:g}, {args.mass_max:g}] kg, {args.boxes} box(es), carry "
              f"{args.carry}, {args.max_time:g} s per episode at most), policy {policy.name}.",
-             f"{how}; wall time {wall:.0f} s ({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC)"
-             + (f"; {resumed} trial(s) from an earlier run (--resume)." if resumed else ".")]
+             f"{how}" + (f", trial(s) {format_trial_indices(todo)} run now" if todo else "")
+             + f"; wall time {wall:.0f} s ({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC)"
+             + (f"; {len(kept)} trial(s) from an earlier run (--resume): {format_trial_indices(kept)}."
+                if kept else ".")]
     write_markdown(summary, out / f"trials_{args.scenario}.md", notes=notes)
     print(json.dumps(summary, indent=1))
     print(f"report: {report} and .md (wall time {wall:.0f} s)")
     return 0
 
 
-def _batched_trials(args: argparse.Namespace, policy, trials, results: list, record):
-    """The trials in batches of ``--batch-size`` MuJoCo Warp worlds (:class:`lalo.task.batched.BatchedTrials`),
-    appended to ``results`` (the trials done before) and recorded after every batch."""
+def _batched_trials(args: argparse.Namespace, policy, todo: list[int], trials: list, finished, record) -> str:
+    """The trials ``todo`` (1-based indices into ``trials``) in batches of ``--batch-size`` MuJoCo Warp worlds
+    (:class:`lalo.task.batched.BatchedTrials`), each result given to ``finished(index, result)``, recorded after
+    every batch; returns how they ran."""
     from lalo.task.batched import BatchedTrials
+    from lalo.task.trials import format_trial_indices
 
     if args.perception == "depth":
         raise SystemExit("lalo-task: --batched runs the ground-truth estimator (--perception truth, the trial's "
@@ -198,25 +243,22 @@ def _batched_trials(args: argparse.Namespace, policy, trials, results: list, rec
     hz = PERCEPTION_HZ["truth"] if args.perception_hz is None else args.perception_hz
     if not hz > 0:
         raise SystemExit(f"lalo-task: --perception-hz must be > 0, got {hz}")
-    size = args.batch_size or len(trials)
+    size = args.batch_size or len(todo)
     if size < 1:
         raise SystemExit(f"lalo-task: --batch-size must be >= 1, got {size}")
-    first = len(results)
-    for start in range(0, len(trials), size):
-        part = trials[start:start + size]
-        runner = BatchedTrials(policy, part, device=args.device, perception_period=1.0 / hz,
+    for start in range(0, len(todo), size):
+        part = todo[start:start + size]
+        runner = BatchedTrials(policy, [trials[k - 1] for k in part], device=args.device, perception_period=1.0 / hz,
                                perception_latency=args.latency, dropout=args.dropout)
-        print(f"batch {start // size + 1}: trials {first + start + 1}-{first + start + len(part)} in {len(part)} MuJoCo Warp worlds "
+        print(f"batch {start // size + 1}: trials {format_trial_indices(part)} in {len(part)} MuJoCo Warp worlds "
               f"on {args.device}", flush=True)
         res = runner.run(max_time=args.max_time, progress=lambda t, n: print(f"  t = {t:6.1f} s, {n} ended",
                                                                              flush=True) if int(t) % 10 == 0 else None)
-        for i, r in enumerate(res):
-            print(f"[{first + start + i + 1}/{first + len(trials)}] mass {r.trial.box_mass:.1f} kg: "
-                  f"{r.metrics_line()}", flush=True)
-        results += res
-        record(results)
-    return results, (f"MuJoCo Warp on {args.device}, batches of {size} worlds, ground-truth perception "
-                     f"(the trial's noise, latency {args.latency:g} s, dropout {args.dropout:g}, {hz:g} Hz)")
+        for k, r in zip(part, res):
+            finished(k, r)
+        record()
+    return (f"MuJoCo Warp on {args.device}, batches of {size} worlds, ground-truth perception "
+            f"(the trial's noise, latency {args.latency:g} s, dropout {args.dropout:g}, {hz:g} Hz)")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -236,10 +278,15 @@ def main(argv: list[str] | None = None) -> int:
                        help="--perception truth: rotation noise, deg (std per axis of a rotation vector)")
         q.add_argument("--no-video", action="store_true")
         q.add_argument("--video-size", type=int, nargs=2, default=(320, 240), metavar=("W", "H"))
-    t = sub.add_parser("trials", help="randomized trials of a scenario (CPU, sequential) with a JSON report")
+    t = sub.add_parser("trials", help="randomized trials of a scenario (CPU, sequential or --jobs processes) with a "
+                                      "JSON report")
     t.set_defaults(func=_trials)
     t.add_argument("scenario", choices=("rack", "pallet"))
-    t.add_argument("-n", type=int, default=100, help="number of trials (default 100)")
+    t.add_argument("-n", type=int, default=100, help="number of trials sampled from --seed (default 100)")
+    t.add_argument("--trials", default=None, metavar="SPEC",
+                   help="run only these of the -n sampled trials, 1-based: e.g. 1-50 or 7,12,30-35 (default: all)")
+    t.add_argument("--jobs", type=int, default=1,
+                   help="MuJoCo C: run the trials in this many worker processes (default 1: one after the other)")
     t.add_argument("--boxes", type=int, default=2)
     t.add_argument("--mass-min", type=float, default=2.0)
     t.add_argument("--mass-max", type=float, default=10.0)
@@ -248,8 +295,9 @@ def main(argv: list[str] | None = None) -> int:
     t.add_argument("--device", default="cpu", help="--batched: Warp/torch device, e.g. cuda:0 (default cpu)")
     t.add_argument("--batch-size", type=int, default=None, help="--batched: worlds per batch (default: all trials)")
     t.add_argument("--resume", action="store_true",
-                   help="continue the record in --out (written after every trial): run only the trials it lacks; "
-                        "refused if it holds other trials (seed, masses, perception, policy ...)")
+                   help="continue the record in --out (written after every trial): keep its trials and run only the "
+                        "selected ones it lacks; refused if it holds other trials (seed, masses, perception, "
+                        "policy ...)")
     for q in [*sub.choices.values()]:
         q.add_argument("--perception", choices=("depth", "truth"), default=None,
                        help="depth: the rendered head depth camera and DepthBoxEstimator (default; --batched: truth); "
