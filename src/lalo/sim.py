@@ -15,7 +15,6 @@ import logging
 from contextlib import nullcontext as _nullcontext
 
 import mujoco
-import numpy as np
 import torch
 import warp as wp
 

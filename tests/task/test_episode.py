@@ -71,11 +71,10 @@ def test_box_mass_loads_the_hands():
     ep = TaskEpisode(lalo.default_policy(), trial, GroundTruthBoxEstimator(GroundTruthEstimatorConfig(target="topmost")))
     res = ep.run(max_time=12.0)  # up to the lift
     assert any(b == "lift" for _, _, b, _ in res.transitions), res.transitions
-    d, m = ep._data, ep.model
+    d = ep._data
     assert ep.grasp.held == "box_0"
     # weld constraint force on the box (world z) carries its weight
     import mujoco
-    f = np.zeros(6)
     total = 0.0
     for eq in ep.grasp.boxes["box_0"][1]:
         rows = [i for i in range(d.nefc) if d.efc_type[i] == mujoco.mjtConstraint.mjCNSTR_EQUALITY and d.efc_id[i] == eq]

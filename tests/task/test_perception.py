@@ -7,7 +7,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from lalo.task.boxes import (BOX_SIZE, BoxConfig, PalletConfig, RackConfig, box_names, box_poses, box_symmetries,
+from lalo.task.boxes import (BOX_SIZE, PalletConfig, RackConfig, box_names, box_poses, box_symmetries,
                              build_box_scene, canonical_box_pose, pallet_stack, pose_from_xyz_yaw, rack_row)
 from lalo.task.camera import HeadCamera, HeadCameraConfig, select_gl_backend
 from lalo.task.depth_perception import DepthBoxEstimator, DepthBoxEstimatorConfig

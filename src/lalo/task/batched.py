@@ -559,7 +559,6 @@ class BatchedTrials:
     def _results(self, mach, worlds, final_box, end_time, fell, drops, frames, h_mean, h_cnt, groups, max_time
                  ) -> list[EpisodeResult]:
         out = []
-        L = self.layout
         phase = mach.phase.cpu().numpy()
         from lalo.task.batched_machine import PHASES
 
