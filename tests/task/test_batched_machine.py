@@ -189,6 +189,15 @@ def test_batched_machine_mirrors_the_realignment_and_the_place_shift(planner):
     assert singles[0].phase == Phase.FAILED and singles[0].reason.startswith("place refused: slot 0")
 
 
+def test_batched_machine_mirrors_the_pick_heading(planner):
+    """A box turned 9 deg: with ``pick_heading="source"`` both machines stand facing the source, in line with the box,
+    and run the cycle alike (``"box"``, facing the box, is the other tests' default)."""
+    trials = [TrialConfig(scenario="pallet", num_boxes=1, box_yaw_deg=9.0, box_offset=(0.0, 0.04))]
+    singles, batched = _run_both(planner, trials, t_max=40.0, cycles=1, cfg=MachineConfig(pick_heading="source"))
+    assert singles[0].phase == Phase.DONE, singles[0].reason
+    assert float(batched.nav_yaw[0]) == pytest.approx(0.0, abs=1e-9) and singles[0].nav_goal[1] == 0.0
+
+
 def test_batched_machine_refuses_carry_walk(planner):
     goal = TaskGoal(np.zeros(3), 0.0, [np.eye(4)], 0.0, cycles=1, carry="walk")
     with pytest.raises(ValueError, match="carry='waist'"):

@@ -199,3 +199,26 @@ def test_retract_turns_the_waist_back_above_the_placed_box(planner):
             clearance[first] = worst
         assert clearance[True] > 0.05, clearance
         assert clearance[False] < 0.0, clearance   # the old retract enters the box
+
+
+@pytest.mark.parametrize("pick_heading", ["box", "source"])
+def test_pick_stand_pose_faces_the_box_or_the_source(planner, pick_heading):
+    """A box turned 9 deg on the pallet: ``pick_heading="box"`` stands on the box's face normal (9 deg turned, 7 cm to
+    the side of the box centre), ``"source"`` faces the source heading in line with the box centre, and the waist and
+    arms take the box's yaw: the pick is planned either way."""
+    box = _T(1.5, 0.04, 0.75, math.radians(9.0))
+    robot = LaggyRobot()
+    goal = _pallet_goal(box, [_T(1.06, 0.56, 0.93, math.pi / 2)])
+    mach = BoxTaskMachine(goal, planner, MachineConfig(pick_heading=pick_heading))
+    _run(mach, robot, box, lambda m: m.phase == Phase.REACH)
+    assert mach.phase == Phase.REACH, mach.history[-3:]
+    xy, heading = mach.nav_goal
+    want = math.radians(9.0) if pick_heading == "box" else 0.0
+    assert heading == pytest.approx(want, abs=1e-9)
+    assert np.allclose(xy, box[:2, 3] - 0.44 * np.array([math.cos(want), math.sin(want)]))
+    assert abs(robot.yaw - want) < math.radians(10.0)
+
+
+def test_pick_heading_is_checked():
+    with pytest.raises(ValueError, match="pick_heading must be 'box' or 'source'"):
+        MachineConfig(pick_heading="rack")

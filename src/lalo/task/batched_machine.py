@@ -230,8 +230,8 @@ class BatchedTaskMachine:
         c = torch.cos(_wrap(yaw - self.goal.source_yaw))
         c = torch.where(a[:, 2].abs() > 0.5, -math.inf, c)
         k = torch.argmax(c, dim=1)
-        heading = torch.where(torch.isfinite(c).any(1), yaw.gather(1, k[:, None])[:, 0],
-                              torch.full_like(yaw[:, 0], self.goal.source_yaw))
+        facing_box = torch.isfinite(c).any(1) & (self.cfg.pick_heading == "box")
+        heading = torch.where(facing_box, yaw.gather(1, k[:, None])[:, 0], torch.full_like(yaw[:, 0], self.goal.source_yaw))
         u = torch.stack([torch.cos(heading), torch.sin(heading)], -1)
         return self.tracked[:, :2, 3] - self.cfg.standoff * u, heading
 

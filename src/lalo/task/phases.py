@@ -80,6 +80,10 @@ class MachineConfig:
     min_turn_rate: float = 0.6         # rad/s: smaller ones the policy ignores
     cross_track_gain: float = 2.0      # wz per m of lateral error on the final line
     standoff: float = 0.44             # m, pelvis to box centre along the heading when grasping
+    pick_heading: str = "box"
+    """the heading of the pick stand pose: ``"box"``, along the box's horizontal axis nearest the source heading
+    (the robot faces the box's face), or ``"source"``, the source's heading (the rack's or pallet's front; the waist
+    and arms take the box's yaw, +-10 deg in the trials), ``standoff`` from the box centre either way."""
     approach_distance: float = 0.9     # m, length of the final straight line
     coast_distance: float = 0.06       # m the robot walks on after a stop command
     waypoint_tolerance: float = 0.35   # m (the robot drifts ~0.1 m/s forward while it turns in place)
@@ -141,6 +145,10 @@ class MachineConfig:
     """after a release, turn the waist back to the front with the arms still in the clear pose (paddles above the
     placed box's top) before lowering them to the ready pose: the direct clear -> ready segment lowers the paddles
     while the waist turns back, and they dragged the placed box 13-48 cm off its table (2026-12-18 trials)."""
+
+    def __post_init__(self):
+        if self.pick_heading not in ("box", "source"):
+            raise ValueError(f"MachineConfig.pick_heading must be 'box' or 'source', got {self.pick_heading!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -347,11 +355,12 @@ class BoxTaskMachine:
 
     def _pick_pose(self) -> tuple[np.ndarray, float]:
         """Stand pose facing the tracked box: ``standoff`` in front of it along the box axis nearest the
-        source heading (the robot squeezes the box's other horizontal axis)."""
+        source heading (the robot squeezes the box's other horizontal axis), or along the source heading
+        (``MachineConfig.pick_heading``)."""
         T = self.tracked
         R = T[:3, :3]
         best, heading = -2.0, self.goal.source_yaw
-        for k in range(3):
+        for k in range(3 if self.cfg.pick_heading == "box" else 0):
             a = R[:, k]
             if abs(a[2]) > 0.5:
                 continue
