@@ -190,12 +190,15 @@ def test_batched_machine_mirrors_the_realignment_and_the_place_shift(planner):
 
 
 def test_batched_machine_mirrors_the_pick_heading(planner):
-    """A box turned 9 deg: with ``pick_heading="source"`` both machines stand facing the source, in line with the box,
-    and run the cycle alike (``"box"``, facing the box, is the other tests' default)."""
-    trials = [TrialConfig(scenario="pallet", num_boxes=1, box_yaw_deg=9.0, box_offset=(0.0, 0.04))]
+    """A rack box turned 9 deg: with ``pick_heading="source"`` both machines stand facing the source, in line with the
+    box, and run the cycle alike, the swing through the transfer at the carry height (the shelf box is picked above
+    it). ``"box"``, facing the box, is the other tests' default."""
+    trials = [TrialConfig(scenario="rack", num_boxes=1, box_yaw_deg=9.0, box_offset=(0.0, 0.04))]
     singles, batched = _run_both(planner, trials, t_max=40.0, cycles=1, cfg=MachineConfig(pick_heading="source"))
     assert singles[0].phase == Phase.DONE, singles[0].reason
     assert float(batched.nav_yaw[0]) == pytest.approx(0.0, abs=1e-9) and singles[0].nav_goal[1] == 0.0
+    swing = [h[3] for h in singles[0].history if h[2] == "swing"]
+    assert len(swing) == 1 and "at the carry height" in swing[0]   # the batched history equals it (_run_both)
 
 
 def test_batched_machine_refuses_carry_walk(planner):

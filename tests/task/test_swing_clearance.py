@@ -73,3 +73,13 @@ def test_the_old_carry_and_swing_drag_the_box_over_the_shelf(planner):
     # the new carry alone, swung straight to the pre-place, still sweeps the box down the shelf's side
     pick = planner.plan_pick(PICK, 5.0)
     assert _shelf_clearance(planner, pick, [planner.plan_place(PLACE, pick, 5.0).preplace]) < 0.0
+
+
+def test_a_swing_out_of_reach_names_the_transfer_and_the_pre_place(planner):
+    """A target the arms cannot reach at the carry height: the refusal names the transfer and says whether the
+    pre-place alone was reachable (the transfer is solved first)."""
+    from lalo.task.ik import UnreachableError
+
+    pick = planner.plan_pick(PICK, 5.0)
+    with pytest.raises(UnreachableError, match=r"transfer: .*mm from its target.*; the pre-place alone: "):
+        planner.plan_place(_T(-0.30, 0.72, 0.05, math.pi / 2), pick, 5.0, swing=True)

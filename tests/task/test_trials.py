@@ -79,3 +79,10 @@ def test_report_indices_are_written_in_index_order_and_read_back(tmp_path):
     (tmp_path / "r.json").write_text(json.dumps(rec))
     with pytest.raises(ValueError, match="not distinct 1-based integers"):
         load_report(tmp_path / "r.json")
+
+
+def test_parallel_trials_refuse_an_estimator_that_cannot_reach_the_workers():
+    from lalo.task.trials import run_trials
+
+    with pytest.raises(ValueError, match="must pickle to reach the worker processes"):
+        run_trials("unused", [TrialConfig(scenario="pallet")], lambda trial: None, jobs=2)

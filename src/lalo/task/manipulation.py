@@ -152,8 +152,8 @@ class PlacePlan:
     clear: np.ndarray
     results: dict[str, IKResult]
     transfer: np.ndarray | None = None
-    """the held box over the target at its carry height (``plan_place(..., swing=True)``, when that is above the
-    pre-place), else None"""
+    """the held box over the target at its carry height (``plan_place(..., swing=True)``, when that is more than
+    ``GraspConfig.swing_clearance`` above the pre-place), else None"""
 
     def swing_waypoints(self) -> list[np.ndarray]:
         """The waist swing's waypoints from the carry pose: over the target at the carry height, then down to the
@@ -352,7 +352,13 @@ class ArmPlanner:
                 res = self.open_above(T_t, pick.pitch_deg, cfg.release_open, seed, pick.grasp_offset)
             results[name] = res
             if not res.ok:
-                raise UnreachableError(f"place at {np.round(T_t[:3, 3], 3).tolist()} (pelvis frame), {name}", res)
+                where = f"place at {np.round(T_t[:3, 3], 3).tolist()} (pelvis frame), {name}"
+                if name == "transfer":  # say whether the pre-place alone is reachable (the transfer is solved first)
+                    (TLp, TRp), mp, fp, Tp = stages[1][1:]
+                    alone = ik.solve(TLp, TRp, q_seed=seed, payload_kg=mp, squeeze_n=fp, box_com=Tp[:3, 3])
+                    res = dataclasses.replace(res, reason=f"{res.reason}; the pre-place alone: "
+                                                          + ("reachable" if alone.ok else alone.reason))
+                raise UnreachableError(where, res)
             seed = res.q
         return PlacePlan(results["pre-place"].q, results["place"].q, results["release"].q, results["clear"].q,
                          results, transfer=results["transfer"].q if "transfer" in results else None)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import math
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 
@@ -80,7 +80,7 @@ class MachineConfig:
     min_turn_rate: float = 0.6         # rad/s: smaller ones the policy ignores
     cross_track_gain: float = 2.0      # wz per m of lateral error on the final line
     standoff: float = 0.44             # m, pelvis to box centre along the heading when grasping
-    pick_heading: str = "box"
+    pick_heading: Literal["box", "source"] = "box"
     """the heading of the pick stand pose: ``"box"``, along the box's horizontal axis nearest the source heading
     (the robot faces the box's face), or ``"source"``, the source's heading (the rack's or pallet's front; the waist
     and arms take the box's yaw, +-10 deg in the trials), ``standoff`` from the box centre either way."""
@@ -360,7 +360,10 @@ class BoxTaskMachine:
         T = self.tracked
         R = T[:3, :3]
         best, heading = -2.0, self.goal.source_yaw
-        for k in range(3 if self.cfg.pick_heading == "box" else 0):
+        if self.cfg.pick_heading == "source":
+            xy = T[:2, 3] - self.cfg.standoff * np.array([math.cos(heading), math.sin(heading)])
+            return xy, heading
+        for k in range(3):
             a = R[:, k]
             if abs(a[2]) > 0.5:
                 continue

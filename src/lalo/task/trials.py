@@ -14,7 +14,9 @@ import dataclasses
 import json
 import multiprocessing
 import os
+import pickle
 import traceback
+from collections import Counter
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
@@ -59,7 +61,7 @@ def parse_trial_indices(spec: str, n: int) -> list[int]:
             if not 1 <= k <= n:
                 raise ValueError(f"trial {k} is out of range: the sampled trials are 1-{n} (1-based, -n {n})")
         out += range(a, b + 1)
-    twice = sorted({k for k in out if out.count(k) > 1})
+    twice = sorted(k for k, c in Counter(out).items() if c > 1)
     if twice:
         raise ValueError(f"trial(s) {format_trial_indices(twice)} chosen more than once")
     return sorted(out)
@@ -119,6 +121,11 @@ def run_trials(policy_dir: str | os.PathLike, trials: Sequence[TrialConfig],
         return out
     if not trials:
         return []
+    try:
+        pickle.dumps((policy_dir, estimator_for, episode_kwargs))
+    except Exception as e:  # a lambda, a local function, an open handle ...
+        raise ValueError(f"jobs={jobs}: estimator_for and the episode arguments must pickle to reach the worker "
+                         f"processes (a module-level function or a functools.partial of one, not a lambda): {e}") from e
     done: dict[int, EpisodeResult] = {}
     pool = ProcessPoolExecutor(max_workers=min(jobs, len(trials)), mp_context=multiprocessing.get_context("spawn"),
                                initializer=_worker_init)
