@@ -8,10 +8,13 @@ from lalo.task.batched import BatchedTrials, canonical_box_rotations
 from lalo.task.boxes import canonical_box_pose
 from lalo.task.episode import TaskEpisode
 from lalo.task.perception import GroundTruthBoxEstimator, GroundTruthEstimatorConfig
+from lalo.task.phases import MachineConfig
 from lalo.task.scene import TrialConfig
 from lalo.task.trials import summarize
 
-# world 0 is replayed in MuJoCo C: its box is off and turned, so the robot turns first, then walks
+# world 0 is replayed in MuJoCo C: its box is off and turned and the robot faces the box (pick_heading="box"), so it
+# turns first, then walks
+MACHINE = MachineConfig(pick_heading="box")
 TRIALS = [TrialConfig(scenario="pallet", seed=4, pallet_height=0.42, box_mass=8.0, box_offset=(0.03, -0.02),
                       box_yaw_deg=7.0, box_friction=0.9),
           TrialConfig(scenario="pallet", seed=5, pallet_height=0.50, box_mass=2.0, box_offset=(-0.04, 0.05),
@@ -23,10 +26,10 @@ T_MAX = 1.0
 
 @pytest.fixture(scope="module")
 def runs():
-    batched = BatchedTrials(lalo.default_policy(), TRIALS)
+    batched = BatchedTrials(lalo.default_policy(), TRIALS, machine=MACHINE)
     results = batched.run(max_time=T_MAX)
     ep = TaskEpisode(lalo.default_policy(), TRIALS[0], GroundTruthBoxEstimator(GroundTruthEstimatorConfig(
-        target="topmost", box_size=TRIALS[0].box_size)), perception_period=0.1)
+        target="topmost", box_size=TRIALS[0].box_size)), perception_period=0.1, machine=MACHINE)
     c = ep.run(max_time=T_MAX)
     return batched, results, ep, c
 

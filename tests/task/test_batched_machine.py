@@ -179,7 +179,8 @@ def test_batched_machine_mirrors_the_realignment_and_the_place_shift(planner):
     trials = [TrialConfig(scenario="pallet", num_boxes=1), TrialConfig(scenario="pallet", num_boxes=1,
                                                                       box_offset=(0.0, -0.10))]
     starts = [(2.0 - 0.44, 0.0, math.radians(7.0)), (2.0 - 0.44, -0.10, 0.0)]
-    singles, batched = _run_both(planner, trials, starts, t_max=40.0, cycles=1, cfg=MachineConfig(max_realigns=3))
+    singles, batched = _run_both(planner, trials, starts, t_max=40.0, cycles=1,
+                                 cfg=MachineConfig(max_realigns=3, pick_heading="box"))   # "box": the other default
     assert any("before the squat: turn again" in h[3] for h in batched.history[0])
     assert all(m.phase == Phase.DONE for m in singles), [m.reason for m in singles]
     # one slot only (num_boxes=1): the left one, 0.66 m from the second robot
@@ -192,7 +193,7 @@ def test_batched_machine_mirrors_the_realignment_and_the_place_shift(planner):
 def test_batched_machine_mirrors_the_pick_heading(planner):
     """A rack box turned 9 deg: with ``pick_heading="source"`` both machines stand facing the source, in line with the
     box, and run the cycle alike, the swing through the transfer at the carry height (the shelf box is picked above
-    it). ``"box"``, facing the box, is the other tests' default."""
+    it)."""
     trials = [TrialConfig(scenario="rack", num_boxes=1, box_yaw_deg=9.0, box_offset=(0.0, 0.04))]
     singles, batched = _run_both(planner, trials, t_max=40.0, cycles=1, cfg=MachineConfig(pick_heading="source"))
     assert singles[0].phase == Phase.DONE, singles[0].reason

@@ -80,10 +80,13 @@ class MachineConfig:
     min_turn_rate: float = 0.6         # rad/s: smaller ones the policy ignores
     cross_track_gain: float = 2.0      # wz per m of lateral error on the final line
     standoff: float = 0.44             # m, pelvis to box centre along the heading when grasping
-    pick_heading: Literal["box", "source"] = "box"
-    """the heading of the pick stand pose: ``"box"``, along the box's horizontal axis nearest the source heading
-    (the robot faces the box's face), or ``"source"``, the source's heading (the rack's or pallet's front; the waist
-    and arms take the box's yaw, +-10 deg in the trials), ``standoff`` from the box centre either way."""
+    pick_heading: Literal["box", "source"] = "source"
+    """the heading of the pick stand pose, ``standoff`` from the box centre either way: ``"source"``, the source's
+    heading (the rack's or pallet's front; the waist and arms take the box's yaw, +-10 deg in the trials), or
+    ``"box"``, along the box's horizontal axis nearest the source heading (the robot faces the box's face). Facing a
+    box turned 9 deg put the robot 7 cm to the side and turned 9 deg (more with the policy's stop), and the place
+    slots, which stand square to the source, beyond the arms' reach: the held-out rack trials went from 94/100
+    ("box") to 100/100 ("source"), 2026-12-18 (docs/task.md)."""
     approach_distance: float = 0.9     # m, length of the final straight line
     coast_distance: float = 0.06       # m the robot walks on after a stop command
     waypoint_tolerance: float = 0.35   # m (the robot drifts ~0.1 m/s forward while it turns in place)
