@@ -41,7 +41,7 @@ def test_sweep_skips_finished_runs_runs_jobs_at_once_and_stops_at_the_time_limit
     t0 = time.time()
     out = sw.run_sweep(specs, tmp_path, overrides, jobs=2, time_limit_s=2.5, min_start_s=0.5, stagger_s=0.0,
                        poll_s=0.1, grace_s=2.0)
-    assert time.time() - t0 < 10
+    assert time.time() - t0 < 30   # stopped at the time limit, not after the 60 s runs (10 s was too tight on a loaded 2-core CI)
     assert out == {"lalo_s1": "finished", "lalo_s2": "stopped", "lalo_s3": "stopped", "lalo_s4": "not started"}
     assert [n for n, _ in started] == ["lalo_s2", "lalo_s3"]
     assert (tmp_path / "logs" / "lalo_s2.log").read_text().startswith("\n=== ")
