@@ -91,6 +91,22 @@ def test_batched_trials_refuse_the_depth_camera_and_walk_carry(tmp_path):
         main(["trials", "pallet", "-n", "1", "--device", "cuda:0", "--out", str(tmp_path)])
 
 
+
+def _count_episodes(monkeypatch) -> list:
+    """Make lalo.task.trials record the trial of every episode it runs (in this process); the list it fills."""
+    import lalo.task.trials as trials_mod
+
+    ran = []
+    real = trials_mod.TaskEpisode
+
+    class Counting(real):
+        def run(self, *a, **k):
+            ran.append(self.trial)
+            return super().run(*a, **k)
+
+    monkeypatch.setattr(trials_mod, "TaskEpisode", Counting)
+    return ran
+
 def test_trials_record_after_every_trial_and_resume_skips_the_done_ones(tmp_path, capsys, monkeypatch):
     """The C runner writes its record after each trial; ``--resume`` runs only the missing trials and keeps the
     finished ones as they were; a record of other trials is refused, naming what differs."""
@@ -102,15 +118,7 @@ def test_trials_record_after_every_trial_and_resume_skips_the_done_ones(tmp_path
     assert first["planned"] == 1 and len(first["trials"]) == 1 and first["settings"]["seed"] == 0
     capsys.readouterr()
 
-    ran = []
-    real = trials_mod.TaskEpisode
-
-    class Counting(real):
-        def run(self, *a, **k):
-            ran.append(self.trial)
-            return super().run(*a, **k)
-
-    monkeypatch.setattr(trials_mod, "TaskEpisode", Counting)
+    ran = _count_episodes(monkeypatch)
     seen = []  # the record on disk after each trial of the resumed run
     write = trials_mod.write_report
 
@@ -177,7 +185,6 @@ def test_chosen_trials_run_alone_and_resume_fills_in_the_others(tmp_path, capsys
     """``--trials 2,3`` runs (and records, with their indices) only those sampled trials; ``--resume`` after a
     ``--trials 3`` record runs 1-2 and keeps 3; a kept trial that is not the sampled trial at its index is refused;
     a record without indices is read as the prefix it is."""
-    import lalo.task.trials as trials_mod
     from lalo.task.trials import load_report, result_from_json, sample_trials
 
     sampled = sample_trials("pallet", 3, seed=0, num_boxes=1)
@@ -198,15 +205,7 @@ def test_chosen_trials_run_alone_and_resume_fills_in_the_others(tmp_path, capsys
     assert [t["index"] for t in only3] == [3]
     capsys.readouterr()
 
-    ran = []
-    real = trials_mod.TaskEpisode
-
-    class Counting(real):
-        def run(self, *a, **k):
-            ran.append(self.trial)
-            return super().run(*a, **k)
-
-    monkeypatch.setattr(trials_mod, "TaskEpisode", Counting)
+    ran = _count_episodes(monkeypatch)
     assert main(args + ["--resume", "--out", str(b)]) == 0
     assert "--resume: 1 of 3 trials already done" in capsys.readouterr().out
     assert ran == sampled[:2]                                          # 1 and 2 run, 3 kept

@@ -114,7 +114,7 @@ def run_trials(policy_dir: str | os.PathLike, trials: Sequence[TrialConfig],
     if jobs == 1:
         out = []
         for i, trial in enumerate(trials):
-            res = TaskEpisode(policy_dir, trial, estimator_for(trial), **episode_kwargs).run(max_time=max_time)
+            res = _episode(policy_dir, trial, estimator_for, max_time, episode_kwargs)
             out.append(res)
             if progress is not None:
                 progress(i, res)
@@ -167,11 +167,16 @@ def _worker_init() -> None:
     torch.set_num_threads(1)   # TaskEpisode.run sets it for the episode; this covers loading the policy too
 
 
+def _episode(policy_dir, trial: TrialConfig, estimator_for, max_time: float, episode_kwargs: dict) -> EpisodeResult:
+    """One trial as a MuJoCo C episode with its own estimator."""
+    return TaskEpisode(policy_dir, trial, estimator_for(trial), **episode_kwargs).run(max_time=max_time)
+
+
 def _run_one(policy_dir, trial: TrialConfig, estimator_for, max_time: float,
              episode_kwargs: dict) -> tuple[EpisodeResult | None, str | None]:
     """One trial in a worker process: ``(result, None)``, or ``(None, traceback)`` if it raised."""
     try:
-        res = TaskEpisode(policy_dir, trial, estimator_for(trial), **episode_kwargs).run(max_time=max_time)
+        res = _episode(policy_dir, trial, estimator_for, max_time, episode_kwargs)
     except Exception:
         return None, traceback.format_exc()
     return res, None
