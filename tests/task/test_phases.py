@@ -162,3 +162,36 @@ def test_bad_goal_is_rejected(planner):
         BoxTaskMachine(TaskGoal(np.zeros(3), 0.0, [_T(0, 0, 0)], 0.0, cycles=2), planner)
     with pytest.raises(ValueError, match="pick_rule"):
         BoxTaskMachine(TaskGoal(np.zeros(3), 0.0, [_T(0, 0, 0)], 0.0, cycles=1, pick_rule="left"), planner)
+
+
+def test_a_frame_without_the_tracked_box_does_not_hand_the_track_to_its_neighbour(planner):
+    """The stack's lower box sits 0.30 m under the top one; a frame that sees only the lower box keeps the track on
+    the top box (association radius 0.15 m), in the Python and in the batched machine. At 0.35 m the track jumped
+    and the pick was planned 0.30 m too low (fresh pallet trial 13, seed 11)."""
+    import dataclasses
+
+    import torch
+
+    from lalo.task.batched_machine import BatchedTaskMachine
+
+    top, low = _T(1.5, 0, 0.9), _T(1.5, 0, 0.6)
+    goal = _goal(top, rule="highest")
+    mach = BoxTaskMachine(goal, planner, MachineConfig())
+    robot = KinematicRobot()
+    t, _ = _run_until(mach, robot, top, Phase.SQUAT)
+    mach.step(robot.obs(t + DT, [BoxDetection(low, 1.0)]))
+    assert mach.tracked[2, 3] == pytest.approx(0.9)
+    moved = _T(1.52, 0.01, 0.9)   # the same box re-estimated 2 cm away: still tracked
+    mach.step(robot.obs(t + 2 * DT, [BoxDetection(low, 1.0), BoxDetection(moved, 1.0)]))
+    assert mach.tracked[0, 3] == pytest.approx(1.52)
+
+    bm = BatchedTaskMachine(dataclasses.replace(goal, carry="waist"), planner, [5.0], MachineConfig())
+    bm.tracked[0] = torch.as_tensor(top)
+    bm.has_tracked[0] = True
+    det = torch.as_tensor(np.stack([low, moved]))[None]
+    ok = bm._track(0.0, torch.tensor([True]), det, torch.tensor([[True, False]]))
+    assert not ok[0] and float(bm.tracked[0, 2, 3]) == pytest.approx(0.9)
+    ok = bm._track(0.0, torch.tensor([True]), det, torch.tensor([[True, True]]))
+    assert ok[0] and float(bm.tracked[0, 0, 3]) == pytest.approx(1.52)
+    with pytest.raises(ValueError, match="association_radius"):
+        MachineConfig(association_radius=0.0)

@@ -199,7 +199,7 @@ class BatchedTaskMachine:
         """[N, B] detections at the source (within ``source_radius``) and not on a place slot."""
         near_src = torch.linalg.norm(det_p[..., :2] - self.source[:, None, :2], dim=-1) <= self.goal.source_radius
         d_slot = torch.linalg.norm(det_p[..., None, :2] - self.places[:, :2, 3], dim=-1)   # [N, B, S]
-        on_slot = (d_slot < self.cfg.association_radius).any(-1)
+        on_slot = (d_slot < self.cfg.placed_radius).any(-1)
         return det_ok & near_src & ~on_slot
 
     def _select(self, det_p: torch.Tensor, cand: torch.Tensor, base_xy: torch.Tensor) -> torch.Tensor:

@@ -101,7 +101,12 @@ class MachineConfig:
     still_speed: float = 0.05          # m/s counted as standing still
     settle_time: float = 0.8           # s standing still before squatting / after the stop
     height_tolerance: float = 0.025    # m, |h - z*| to count a squat as reached
-    association_radius: float = 0.35   # m, a detection within this of the tracked box is the same box
+    association_radius: float = 0.15
+    """m: a detection within this of the tracked box is the same box (the nearest one wins). Below half the centre spacing of neighbouring boxes (0.30 m in a pallet stack), so a
+    frame that misses the tracked box does not hand the track to its neighbour: at 0.35 m, after the squat for the top
+    box, the track took the lower one and the pick was planned 0.30 m too low (fresh pallet trial 13, seed 11,
+    2026-12-18). The estimates of a resting box move by 1-2 cm between frames (docs/task.md, *Perception*)."""
+    placed_radius: float = 0.35        # m: a detection this close (xy) to a place slot is a placed box, never picked
     perception_timeout: float = 3.0
     """s without a usable detection in SEEK -> FAILED, counted from the phase start or from the last step of the turn
     toward the source (``_look_at_source``), whichever is later: the robot fails only after it has looked at the
@@ -152,6 +157,9 @@ class MachineConfig:
     def __post_init__(self):
         if self.pick_heading not in ("box", "source"):
             raise ValueError(f"MachineConfig.pick_heading must be 'box' or 'source', got {self.pick_heading!r}")
+        for name in ("association_radius", "placed_radius"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"MachineConfig.{name} must be > 0 m, got {getattr(self, name)!r}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -329,7 +337,7 @@ class BoxTaskMachine:
             p = d.T_world_box[:3, 3]
             if np.linalg.norm(p[:2] - src[:2]) > self.goal.source_radius:
                 continue
-            if any(np.linalg.norm(p[:2] - s) < self.cfg.association_radius for s in slots):
+            if any(np.linalg.norm(p[:2] - s) < self.cfg.placed_radius for s in slots):
                 continue  # a box on a place slot (already handled)
             out.append(np.asarray(d.T_world_box, dtype=np.float64))
         return out
