@@ -290,3 +290,41 @@ def test_a_dying_worker_process_ends_the_run():
         run_trials(default_policy(), sample_trials("pallet", 2, num_boxes=1), _exit_at_once, max_time=0.3, jobs=2)
     with pytest.raises(ValueError, match="jobs must be >= 1, got 0"):
         run_trials(default_policy(), [], _exit_at_once, jobs=0)
+
+
+def test_machine_overrides_reach_the_episode_and_the_record(tmp_path, capsys, monkeypatch):
+    """``--machine KEY=VALUE`` sets the phase machine's rules of every trial (with the trial's box mass as its
+    nominal mass), is written into the record and its notes, and a ``--resume`` with other rules is refused."""
+    import lalo.task.trials as trials_mod
+
+    seen = []
+    real = trials_mod.TaskEpisode
+
+    class Spy(real):
+        def __init__(self, *a, **k):
+            super().__init__(*a, **k)
+            seen.append(self.machine.cfg)
+
+    monkeypatch.setattr(trials_mod, "TaskEpisode", Spy)
+    args = ["trials", "pallet", "-n", "1", "--mass-min", "7", "--mass-max", "7", "--out", str(tmp_path)] + _CHEAP
+    assert main(args + ["--machine", "pick_heading=box", "--machine", "association_radius=0.2"]) == 0
+    assert [(c.pick_heading, c.association_radius, c.nominal_mass) for c in seen] == [("box", 0.2, 7.0)]
+    rec = json.loads((tmp_path / "trials_pallet.json").read_text())
+    assert rec["settings"]["machine"] == {"pick_heading": "box", "association_radius": 0.2}
+    assert "pick_heading=box, association_radius=0.2" in (tmp_path / "trials_pallet.md").read_text()
+    with pytest.raises(SystemExit, match=r"machine \{'pick_heading': 'box', 'association_radius': 0.2\} \(record\) "
+                                         r"vs \{\} \(now\)"):
+        main(args + ["--resume"])
+
+
+@pytest.mark.parametrize("item, why", [
+    ("pick_heading=sideways", r"pick_heading='sideways': expected .*'box', 'source'"),
+    ("association_radus=0.2", r"no field 'association_radus' \(did you mean association_radius"),
+    ("association_radius=-1", "association_radius must be > 0 m"),
+    ("max_realigns=1.5", "max_realigns='1.5': expected int"),
+    ("nominal_mass=7", "nominal_mass is not an override"),
+    ("walk_speed", "is not KEY=VALUE"),
+])
+def test_bad_machine_overrides_are_refused(tmp_path, item, why):
+    with pytest.raises(SystemExit, match=f"--machine: .*{why}"):
+        main(["trials", "pallet", "-n", "1", "--machine", item, "--out", str(tmp_path)] + _CHEAP)

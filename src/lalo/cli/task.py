@@ -42,13 +42,35 @@ def make_estimator(trial, perception: str, latency: float = 0.0, dropout: float 
     raise ValueError(f"--perception must be 'depth' or 'truth', got {perception!r}")
 
 
+def _machine_config(overrides: list[str]):
+    """The phase machine's rules with the ``--machine KEY=VALUE`` overrides; exits naming a bad one."""
+    from lalo.task.phases import machine_config
+
+    try:
+        return machine_config(overrides)
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"lalo-task: --machine: {e}")
+
+
+def _machine_changes(args: argparse.Namespace) -> dict:
+    """The ``--machine`` fields that differ from the defaults (key -> value), for the record and its notes."""
+    import dataclasses
+
+    from lalo.task.phases import MachineConfig
+
+    base = MachineConfig()
+    return {f.name: getattr(args.machine_cfg, f.name) for f in dataclasses.fields(base)
+            if getattr(args.machine_cfg, f.name) != getattr(base, f.name)}
+
+
 def _episode_kwargs(args: argparse.Namespace) -> dict:
     from lalo.task.episode import TASK_HEAD_CAMERA
 
     hz = PERCEPTION_HZ[args.perception] if args.perception_hz is None else args.perception_hz
     if not hz > 0:
         raise SystemExit(f"lalo-task: --perception-hz must be > 0, got {hz}")
-    return dict(camera=TASK_HEAD_CAMERA if args.perception == "depth" else None, perception_period=1.0 / hz)
+    return dict(camera=TASK_HEAD_CAMERA if args.perception == "depth" else None, perception_period=1.0 / hz,
+                machine=args.machine_cfg)
 
 
 def _episode(args: argparse.Namespace) -> int:
@@ -72,7 +94,8 @@ def _episode(args: argparse.Namespace) -> int:
              f"{1.0 / kw['perception_period']:g} Hz while looking for the box)"
              if args.perception == "depth" else
              f"(GroundTruthBoxEstimator: {trial.perception_pos_std * 100:.1f} cm, "
-             f"{trial.perception_yaw_std_deg:.1f} deg, latency {args.latency:g} s, dropout {args.dropout:g})"),
+             f"{trial.perception_yaw_std_deg:.1f} deg, latency {args.latency:g} s, dropout {args.dropout:g})")
+          + "".join(f", {k}={v}" for k, v in _machine_changes(args).items()),
           flush=True)
     estimator = lambda: make_estimator(trial, args.perception, args.latency, args.dropout)
     ep = TaskEpisode(policy, trial, estimator(), **kw)
@@ -101,7 +124,7 @@ def _trial_settings(args: argparse.Namespace, policy) -> dict:
     return {"scenario": args.scenario, "seed": args.seed, "mass_min": args.mass_min, "mass_max": args.mass_max,
             "boxes": args.boxes, "carry": args.carry, "perception": args.perception, "perception_hz": args.perception_hz,
             "latency": args.latency, "dropout": args.dropout, "max_time": args.max_time, "policy": str(policy.name),
-            "runner": f"batched {args.device}" if args.batched else "mujoco_c"}
+            "runner": f"batched {args.device}" if args.batched else "mujoco_c", "machine": _machine_changes(args)}
 
 
 def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> dict:
@@ -120,6 +143,7 @@ def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> d
     if old is None:
         raise SystemExit(f"lalo-task: --resume: {path} has no settings (written by an older lalo-task); "
                          "use another --out")
+    old = {"machine": {}, **old}   # records written before --machine ran the default rules
     diff = [f"{k} {old.get(k)!r} (record) vs {settings[k]!r} (now)" for k in settings if old.get(k) != settings[k]]
     if diff:
         raise SystemExit(f"lalo-task: --resume: {path} is a record of other trials: " + "; ".join(diff))
@@ -217,7 +241,8 @@ def _trials(args: argparse.Namespace) -> int:
              f"trials {format_trial_indices(selected)} of {args.n} sampled trials")
     notes = [f"`lalo-task {' '.join(args.argv)}`: {which} of scenario {args.scenario} "
              f"(seed {args.seed}, box mass U[{args.mass_min:g}, {args.mass_max:g}] kg, {args.boxes} box(es), carry "
-             f"{args.carry}, {args.max_time:g} s per episode at most), policy {policy.name}.",
+             f"{args.carry}, {args.max_time:g} s per episode at most), policy {policy.name}"
+             + "".join(f", {k}={v}" for k, v in settings["machine"].items()) + ".",
              f"{how}" + (f", trial(s) {format_trial_indices(todo)} run now" if todo else "")
              + f"; wall time {wall:.0f} s ({time.strftime('%Y-%m-%d %H:%M', time.gmtime())} UTC)"
              + (f"; {len(kept)} trial(s) from an earlier run (--resume): {format_trial_indices(kept)}."
@@ -249,7 +274,7 @@ def _batched_trials(args: argparse.Namespace, policy, todo: list[int], trials: l
     for start in range(0, len(todo), size):
         part = todo[start:start + size]
         runner = BatchedTrials(policy, [trials[k - 1] for k in part], device=args.device, perception_period=1.0 / hz,
-                               perception_latency=args.latency, dropout=args.dropout)
+                               perception_latency=args.latency, dropout=args.dropout, machine=args.machine_cfg)
         print(f"batch {start // size + 1}: trials {format_trial_indices(part)} in {len(part)} MuJoCo Warp worlds "
               f"on {args.device}", flush=True)
         res = runner.run(max_time=args.max_time, progress=lambda t, n: print(f"  t = {t:6.1f} s, {n} ended",
@@ -313,10 +338,14 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--carry", choices=("waist", "walk"), default="waist",
                        help="waist: place behind the pick pose by turning the waist (default); walk: carry the box to "
                             "a station 3 m away (fails with the shipped policy: it does not stop with a box)")
+        q.add_argument("--machine", action="append", default=[], metavar="KEY=VALUE",
+                       help="set a phase-machine rule (a field of lalo.task.phases.MachineConfig), e.g. "
+                            "--machine pick_heading=box --machine association_radius=0.35; repeatable")
     args = p.parse_args(argv)
     args.argv = list(sys.argv[1:] if argv is None else argv)
     if args.perception is None:
         args.perception = "truth" if getattr(args, "batched", False) else "depth"
+    args.machine_cfg = _machine_config(args.machine)
     return args.func(args)
 
 

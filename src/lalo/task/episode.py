@@ -163,6 +163,8 @@ class TaskEpisode:
             ``None``: no camera (ground-truth estimators only).
         latency_ms: action and observation latency of the deployment loop.
         perception_period: seconds between camera frames (only while the machine needs the box pose).
+        machine: the phase machine's rules (default :class:`MachineConfig`); its ``nominal_mass`` is replaced by
+            the trial's box mass, as :class:`lalo.task.batched_machine.BatchedTaskMachine` does.
     """
 
     def __init__(self, policy_dir: str | os.PathLike, trial: TrialConfig, estimator: BoxPoseEstimator,
@@ -197,7 +199,7 @@ class TaskEpisode:
         self.observe = observe
         self.latency_ms = float(latency_ms)
         self.perception_period = float(perception_period)
-        mcfg = machine or MachineConfig(nominal_mass=trial.box_mass)
+        mcfg = dataclasses.replace(machine or MachineConfig(), nominal_mass=trial.box_mass)   # plans for this box
         self.planner = planner or ArmPlanner(self.robot, box_size=trial.box_size, cfg=grasp)
         L: TaskLayout = self.layout
         goal = TaskGoal(source_center=L.source_center, source_yaw=L.source_yaw, place_targets=L.place_targets,

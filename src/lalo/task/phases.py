@@ -162,6 +162,47 @@ class MachineConfig:
                 raise ValueError(f"MachineConfig.{name} must be > 0 m, got {getattr(self, name)!r}")
 
 
+def machine_config(overrides: Sequence[str] = (), base: MachineConfig | None = None) -> MachineConfig:
+    """``base`` (default :class:`MachineConfig`) with ``KEY=VALUE`` overrides of its fields, each value parsed as the
+    field's type (``lalo-task --machine pick_heading=box``). Unknown keys, values of the wrong type and
+    ``nominal_mass`` (the runners plan for the trial's box mass) are refused with a :class:`ValueError` naming them."""
+    import difflib
+    import typing
+
+    types = typing.get_type_hints(MachineConfig)
+    changes: dict[str, object] = {}
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        key, text = key.strip(), text.strip()
+        if not sep or not key or not text:
+            raise ValueError(f"machine override {item!r} is not KEY=VALUE")
+        if key not in types:
+            near = difflib.get_close_matches(key, types, n=3)
+            raise ValueError(f"MachineConfig has no field {key!r}" + (f" (did you mean {', '.join(near)}?)" if near
+                                                                         else f"; fields: {', '.join(types)}"))
+        if key == "nominal_mass":
+            raise ValueError("nominal_mass is not an override: the machine plans for the trial's box mass")
+        kind = types[key]
+        try:
+            if typing.get_origin(kind) is Literal:
+                if text not in typing.get_args(kind):
+                    raise ValueError(f"one of {', '.join(map(repr, typing.get_args(kind)))}")
+                value: object = text
+            elif kind is bool:
+                if text.lower() not in ("true", "false", "1", "0"):
+                    raise ValueError("true or false")
+                value = text.lower() in ("true", "1")
+            elif kind is int:
+                value = int(text)
+            else:
+                value = float(text)
+        except ValueError as e:
+            raise ValueError(f"machine override {key}={text!r}: expected {getattr(kind, '__name__', kind)}"
+                             f" ({e})") from None
+        changes[key] = value
+    return dataclasses.replace(base or MachineConfig(), **changes)   # __post_init__ checks the values
+
+
 @dataclasses.dataclass(frozen=True)
 class TaskGoal:
     """What the machine is asked to do: where the boxes come from and where they go."""
