@@ -86,3 +86,16 @@ def test_parallel_trials_refuse_an_estimator_that_cannot_reach_the_workers():
 
     with pytest.raises(ValueError, match="must pickle to reach the worker processes"):
         run_trials("unused", [TrialConfig(scenario="pallet")], lambda trial: None, jobs=2)
+
+
+def test_metrics_line_shortens_a_long_refusal_and_the_record_keeps_it():
+    cands = [f"pitch {p} deg, grasp: left_wrist_pitch needs {6 + p / 100:.1f} Nm" for p in range(0, 90, 5)]
+    reason = "pick refused: pick of the box at [0.41, -0.05, -0.01] (pelvis frame): " + " | ".join(cands)
+    r = _result(False, reason=reason)
+    line = r.metrics_line(max_reason=200)
+    shown = line.split('reason="')[1].rstrip('"')
+    assert len(shown) < 200 + 60 and shown.startswith(reason[:150])
+    kept = shown.split(" | ... ")[0].split(" | ")
+    assert f"| ... {len(cands) - len(kept)} more (the JSON record has the whole reason)" in shown
+    assert r.to_json()["reason"] == reason
+    assert _result(False, reason="robot fell").metrics_line().endswith('reason="robot fell"')

@@ -126,7 +126,9 @@ class EpisodeResult:
     trial: TrialConfig
     video: str | None = None
 
-    def metrics_line(self) -> str:
+    def metrics_line(self, max_reason: int = 400) -> str:
+        """One line of metrics; a failure reason longer than ``max_reason`` characters (a refused plan lists every
+        candidate grasp) keeps its first candidates and says how many it leaves out (the record has them all)."""
         ct = f"{np.mean(self.cycle_times):.1f}" if self.cycle_times else "n/a"
         pe = f"{100 * np.mean(self.placement_error):.1f}" if self.placement_error else "n/a"
         po = f"{100 * np.mean(self.pose_error):.1f}" if self.pose_error else "n/a"
@@ -137,12 +139,27 @@ class EpisodeResult:
                 f"cycle_time_s={ct} drops={self.drops} falls={int(self.fell)} placement_err_cm={pe} "
                 f"pose_err_cm={po} est_err_cm/deg={ee} frames={self.frames} height_err_cm[{he}] "
                 f"t={self.duration:.1f}s"
-                + ("" if self.success else f" reason=\"{self.reason}\""))
+                + ("" if self.success else f" reason=\"{_shorten_reason(self.reason, max_reason)}\""))
 
     def to_json(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["trial"] = dataclasses.asdict(self.trial)
         return d
+
+
+def _shorten_reason(reason: str, limit: int) -> str:
+    """``reason`` cut after the last whole ``" | "``-separated candidate that fits ``limit`` characters."""
+    if len(reason) <= limit:
+        return reason
+    parts = reason.split(" | ")
+    kept, size = [], 0
+    for p in parts:
+        if kept and size + len(p) + 3 > limit:
+            break
+        kept.append(p)
+        size += len(p) + 3
+    left = len(parts) - len(kept)
+    return " | ".join(kept) + (f" | ... {left} more (the JSON record has the whole reason)" if left else "")
 
 
 HEIGHT_GROUPS = {"walk": NAV_PHASES + (Phase.SEEK,), "pick": (Phase.SQUAT, Phase.REACH, Phase.GRASP, Phase.LIFT),
