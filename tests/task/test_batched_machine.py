@@ -73,10 +73,12 @@ def _layout(trial):
     return L, boxes
 
 
-def _run_both(planner, trials, starts=None, t_max=90.0, cfg=None, cycles=2):
+def _run_both(planner, trials, starts=None, t_max=90.0, cfg=None, cycles=2, hide_top_until=None):
     """Step the Python machines and the batched machine on kinematic plants of ``trials`` (the same observations);
-    assert equal transitions, times, reasons, cycle times and plant poses; return both."""
+    assert equal transitions, times, reasons, cycle times and plant poses; return both. ``hide_top_until[i]``: world
+    i's frames miss box 0 (the pallet's top box) before this time (s)."""
     cfg = cfg or MachineConfig()
+    hide = hide_top_until or [0.0] * len(trials)
     starts = starts or [(0.0, 0.0, 0.0)] * len(trials)
     layouts = [_layout(t) for t in trials]
     L = layouts[0][0]
@@ -98,7 +100,8 @@ def _run_both(planner, trials, starts=None, t_max=90.0, cfg=None, cycles=2):
         for i, (m, p) in enumerate(zip(singles, plants_s)):
             if m.finished:
                 continue
-            dets = [BoxDetection(T, 1.0) for T in p.boxes] if (frame and m.needs_box_pose) else None
+            dets = ([BoxDetection(T, 1.0) for j, T in enumerate(p.boxes) if j or t >= hide[i]]
+                    if (frame and m.needs_box_pose) else None)
             tracked = None if m.tracked is None else p.nearest(m.tracked[:3, 3])
             contact = (m.phase == Phase.GRASP, m.phase == Phase.GRASP) if tracked is not None else (False, False)
             act = m.step(TaskObservation(t, np.array([p.x, p.y]), p.yaw, p.h, p.T_pelvis(), p.q, dets, contact,
@@ -114,6 +117,7 @@ def _run_both(planner, trials, starts=None, t_max=90.0, cfg=None, cycles=2):
         det_T = torch.tensor(np.stack([np.stack(p.boxes) for p in plants_b]))
         has_frame = need & frame
         det_ok = has_frame[:, None].expand(N, B).clone()
+        det_ok[:, 0] &= torch.tensor([t >= h for h in hide])
         tracked = [p.nearest(batched.tracked[i, :3, 3].numpy()) if batched.has_tracked[i] else None
                    for i, p in enumerate(plants_b)]
         grasp = batched.phase_is(Phase.GRASP)
@@ -277,3 +281,25 @@ def test_heavy_box_stands_up_slowly_and_stands_back_harder(planner):
         m._rise(10.0)
         assert m.z_target == cfg.walk_height
     assert heavy._stand(0.8)[0] == cfg.heavy_stand_vx and light._stand(0.8)[0] == cfg.loaded_stand_vx
+
+
+def test_a_box_seen_on_top_of_the_tracked_one_takes_the_track_in_both_machines(planner):
+    """The depth estimator can miss the top box of the stack in the first frames: world 0's frames miss it for the
+    first 3 s (the walk), world 1's (starting at the pick pose) until it has squatted for the box below. Both
+    machines switch to the top box when it is seen (``higher_box_margin``), world 1 re-aims its squat at it, and
+    both pick the top box, alike."""
+    trials = [TrialConfig(scenario="pallet", num_boxes=2)] * 2
+    starts = [(0.0, 0.0, 0.0), (2.0 - 0.44, 0.0, 0.0)]
+    singles, batched = _run_both(planner, trials, starts, t_max=40.0, cycles=1, hide_top_until=[3.0, 2.0])
+    top_z = _layout(trials[0])[1][0][2, 3]
+    for i, m in enumerate(singles):
+        assert m.phase == Phase.DONE, (i, m.reason)
+        assert m.tracked_at_pick[2, 3] == pytest.approx(top_z, abs=1e-6), i      # the top box was picked
+    squat = [h[3] for h in singles[0].history if h[2] == "squat"]
+    assert f"squat to {top_z - 0.08:.2f} m" in squat[0], squat
+    squat = [h[3] for h in singles[1].history if h[2] == "squat"]
+    assert "squat to 0.60 m" in squat[0], squat          # squatted for the lower box, then re-aimed at the top one
+    # without the rule (a margin no box clears), both worlds pick the box under the top one
+    singles, _ = _run_both(planner, trials, starts, t_max=40.0, cycles=1, hide_top_until=[3.0, 2.0],
+                           cfg=MachineConfig(higher_box_margin=10.0))
+    assert [m.tracked_at_pick[2, 3] for m in singles] == pytest.approx([top_z - 0.30] * 2, abs=1e-6)

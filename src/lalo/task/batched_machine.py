@@ -210,6 +210,20 @@ class BatchedTaskMachine:
             key = torch.where(cand, -torch.linalg.norm(det_p[..., :2] - base_xy[:, None], dim=-1), -math.inf)
         return torch.argmax(key, dim=1)
 
+    def _retarget_higher(self, mask: torch.Tensor, det_T: torch.Tensor, det_ok: torch.Tensor) -> torch.Tensor:
+        """[N] ``highest`` rule: a candidate more than ``higher_box_margin`` above the tracked box took the track of
+        ``mask`` (``BoxTaskMachine._retarget_higher``)."""
+        if self.goal.pick_rule != "highest":
+            return torch.zeros_like(mask)
+        p = det_T[..., :3, 3]
+        higher = self._candidates(p, det_ok) & (p[..., 2] > self.tracked[:, None, 2, 3] + self.cfg.higher_box_margin)
+        ok = mask & self.has_tracked & higher.any(1)
+        k = torch.argmax(torch.where(higher, p[..., 2], -math.inf), dim=1)
+        sel = det_T[torch.arange(self.num_worlds, device=self.device), k]
+        self.tracked = torch.where(ok[:, None, None], sel, self.tracked)
+        self.took_estimate |= ok
+        return ok
+
     def _track(self, t: float, mask: torch.Tensor, det_T: torch.Tensor, det_ok: torch.Tensor) -> torch.Tensor:
         """Update the tracked box of ``mask`` from this step's detections (nearest within the association radius)."""
         dist = torch.linalg.norm(det_T[..., :3, 3] - self.tracked[:, None, :3, 3], dim=-1)
@@ -309,7 +323,8 @@ class BatchedTaskMachine:
         c = self.cfg
         z = self.z_target.clone()
         stand = self._stand(z)
-        upd = self._track(t, m, det_T, det_ok)
+        upd = self._retarget_higher(m, det_T, det_ok)
+        upd = upd | self._track(t, m & ~upd, det_T, det_ok)
         xy, yaw = self._pick_pose()
         self.nav_xy = torch.where(upd[:, None], xy, self.nav_xy)
         self.nav_yaw = torch.where(upd, yaw, self.nav_yaw)
@@ -441,7 +456,10 @@ class BatchedTaskMachine:
             cmd = torch.where(m[:, None], self._nav_step(t, m, base_xy, base_yaw, det_T, det_ok), cmd)
         # SQUAT: plan the pick from a fresh frame once the height is reached (event)
         m = ph == P[Phase.SQUAT]
-        self._track(t, m, det_T, det_ok)
+        up = self._retarget_higher(m, det_T, det_ok)   # a box on top of the one squatted for: squat for it instead
+        self._track(t, m & ~up, det_T, det_ok)
+        self.z_target = torch.where(up, self._squat_height(self.tracked[:, 2, 3]), self.z_target)
+        self.settled_since = torch.where(up, math.nan, self.settled_since)
         plan = self._settled(t, m, (base_height - self.z_target).abs() < c.height_tolerance) & has_frame
         done = self.t_end <= t
         # REACH

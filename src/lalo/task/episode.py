@@ -40,7 +40,7 @@ from lalo.task.grasp import WeldGrasp
 from lalo.task.manipulation import ArmPlanner, GraspConfig
 from lalo.task.perception import BoxPoseEstimator, CameraObservation, box_pose_error
 from lalo.task.phases import NAV_PHASES, BoxTaskMachine, MachineConfig, Phase, TaskGoal, TaskObservation
-from lalo.task.scene import TaskLayout, TrialConfig, build_task_model
+from lalo.task.scene import VIEW_CAMERA, TaskLayout, TrialConfig, build_task_model
 
 __all__ = ["EpisodeResult", "TASK_HEAD_CAMERA", "TaskEpisode", "head_camera_observation", "initial_data"]
 
@@ -281,8 +281,9 @@ class TaskEpisode:
 
     # -- the loop --------------------------------------------------------------------------------
     def run(self, max_time: float = 150.0, video: str | os.PathLike | None = None, fps: int = 25,
-            size: tuple[int, int] = (480, 360), camera: str = "side") -> EpisodeResult:
-        """Run until the machine is done or failed, the robot falls, or ``max_time`` s; optionally film it."""
+            size: tuple[int, int] = (480, 360), camera: str = VIEW_CAMERA) -> EpisodeResult:
+        """Run until the machine is done or failed, the robot falls, or ``max_time`` s; optionally film it with
+        ``camera`` (default: the scene's fixed view of the workspace; ``"side"`` follows the robot)."""
         import torch
 
         from lalo.eval.sim2sim import ObservationBuilder, SampleDelay, TargetDelay, make_renderer, render_frame

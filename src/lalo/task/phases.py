@@ -107,6 +107,11 @@ class MachineConfig:
     box, the track took the lower one and the pick was planned 0.30 m too low (fresh pallet trial 13, seed 11,
     2026-12-18). The estimates of a resting box move by 1-2 cm between frames (docs/task.md, *Perception*)."""
     placed_radius: float = 0.35        # m: a detection this close (xy) to a place slot is a placed box, never picked
+    higher_box_margin: float = 0.10
+    """m: with the ``highest`` pick rule (the pallet), a candidate this far above the tracked box takes the track
+    until the pick is planned, and the squat is re-aimed at it: the depth estimator missed the top box in the first
+    four frames (2 m away) and the machine walked to, squatted for and pulled out the box under it (fresh pallet
+    trial 34, seed 13, 2026-12-18)."""
     perception_timeout: float = 3.0
     """s without a usable detection in SEEK -> FAILED, counted from the phase start or from the last step of the turn
     toward the source (``_look_at_source``), whichever is later: the robot fails only after it has looked at the
@@ -390,6 +395,19 @@ class BoxTaskMachine:
             return max(cands, key=lambda T: T[2, 3])
         return min(cands, key=lambda T: float(np.linalg.norm(T[:2, 3] - obs.base_xy)))
 
+    def _retarget_higher(self, obs: TaskObservation) -> bool:
+        """``highest`` rule: a candidate more than ``higher_box_margin`` above the tracked box takes the track (the
+        highest of them). Whether it did."""
+        if self.goal.pick_rule != "highest" or obs.detections is None or self.tracked is None:
+            return False
+        z = self.tracked[2, 3] + self.cfg.higher_box_margin
+        higher = [T for T in self._candidates(obs.detections) if T[2, 3] > z]
+        if not higher:
+            return False
+        self.tracked = max(higher, key=lambda T: T[2, 3])
+        self._last_seen = obs.time
+        return True
+
     def _track(self, obs: TaskObservation) -> bool:
         """Update the tracked box from this step's detections (nearest within the association radius)."""
         if obs.detections is None or self.tracked is None:
@@ -469,7 +487,7 @@ class BoxTaskMachine:
     def _nav_step(self, t: float, obs: TaskObservation) -> np.ndarray:
         cfg = self.cfg
         z = self.z_target
-        tracked_now = self.nav_kind == "pick" and self._track(obs)
+        tracked_now = self.nav_kind == "pick" and (self._retarget_higher(obs) or self._track(obs))
         if tracked_now:
             self.nav_goal = self._pick_pose()  # re-estimated while walking up to it
         xy, yaw = self.nav_goal
@@ -704,7 +722,11 @@ class BoxTaskMachine:
         return cmd
 
     def _squat(self, t: float, obs: TaskObservation) -> None:
-        self._track(obs)
+        if self._retarget_higher(obs):   # a box on top of the one squatted for: squat for it instead
+            self.z_target = self._squat_height(self.tracked[2, 3])
+            self._settled_since = None
+        else:
+            self._track(obs)
         if not self._settled(t, abs(obs.base_height - self.z_target) < self.cfg.height_tolerance):
             return
         if obs.detections is None:  # plan from a fresh frame

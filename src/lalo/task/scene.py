@@ -130,6 +130,20 @@ def _box_geom(body: mujoco.MjsBody, name: str, half: np.ndarray, pos=(0.0, 0.0, 
     return g
 
 
+VIEW_CAMERA = "task_view"   # the videos' camera: fixed, to the robot's left and ahead, looking down at the workspace
+
+
+def _add_view_camera(spec: mujoco.MjSpec, target: np.ndarray, offset: tuple[float, float, float] = (1.6, 2.4, 2.1)
+                     ) -> None:
+    """A fixed camera ``offset`` m from ``target`` (world), looking at it (:data:`VIEW_CAMERA`)."""
+    pos = target + np.asarray(offset)
+    f = (target - pos) / np.linalg.norm(target - pos)
+    x = np.cross(f, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    y = np.cross(x, f)
+    spec.worldbody.add_camera(name=VIEW_CAMERA, pos=list(pos), xyaxes=[*x, *y])
+
+
 def build_task_model(robot: Robot, trial: TrialConfig, source_x: float = 2.0, place_x: float | None = None,
                      slot_spacing: float = 0.6, standoff: float = 0.44, side_offset: float = 0.56,
                      camera: HeadCameraConfig | None = None) -> tuple[mujoco.MjModel, TaskLayout]:
@@ -230,6 +244,7 @@ def build_task_model(robot: Robot, trial: TrialConfig, source_x: float = 2.0, pl
             pair.append(wname)
         welds[name] = tuple(pair)
         names.append(name)
+    _add_view_camera(spec, target=np.array([source_x - 0.5 * standoff, 0.0, 0.75]))
     if camera is not None:
         add_head_camera(spec, camera)
     model = spec.compile()
