@@ -99,3 +99,20 @@ def test_metrics_line_shortens_a_long_refusal_and_the_record_keeps_it():
     assert f"| ... {len(cands) - len(kept)} more (the JSON record has the whole reason)" in shown
     assert r.to_json()["reason"] == reason
     assert _result(False, reason="robot fell").metrics_line().endswith('reason="robot fell"')
+
+
+def test_a_gz_record_is_written_and_read_gzipped(tmp_path):
+    import gzip
+    import json
+
+    from lalo.task.trials import load_report
+
+    rs = [_result(True), _result(False, reason="robot fell", fell=True, place=())]
+    write_report(rs, tmp_path / "r.json.gz", indices=[4, 9])
+    rec = json.loads(gzip.decompress((tmp_path / "r.json.gz").read_bytes()))
+    assert [t["index"] for t in rec["trials"]] == [4, 9]
+    back = load_report(tmp_path / "r.json.gz")
+    assert back["indices"] == [4, 9] and back["results"][1].reason == "robot fell"
+    (tmp_path / "bad.json.gz").write_bytes(b"not gzip")
+    with pytest.raises(ValueError, match="cannot read the trials report"):
+        load_report(tmp_path / "bad.json.gz")

@@ -11,6 +11,7 @@ trial, so :func:`summarize` and :func:`write_report` serve both.
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import json
 import multiprocessing
 import os
@@ -284,7 +285,11 @@ def write_report(results: Sequence[EpisodeResult], path: str | os.PathLike, plan
     if settings is not None:
         record["settings"] = settings
     tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps(record, indent=1, default=_json_default), encoding="utf-8")
+    text = json.dumps(record, indent=1, default=_json_default)
+    if p.suffix == ".gz":   # an archived record (docs/data): gzip, ~5x smaller
+        tmp.write_bytes(gzip.compress(text.encode("utf-8"), mtime=0))
+    else:
+        tmp.write_text(text, encoding="utf-8")
     os.replace(tmp, p)
     return summary
 
@@ -301,11 +306,13 @@ def result_from_json(d: dict[str, Any]) -> EpisodeResult:
 
 def load_report(path: str | os.PathLike) -> dict[str, Any]:
     """A report written by :func:`write_report`: its JSON with ``results`` (the trials as :class:`EpisodeResult`)
-    and ``indices`` (their 1-based indices in the sampled list; a trial without one is at its position)."""
+    and ``indices`` (their 1-based indices in the sampled list; a trial without one is at its position). A path
+    ending in ``.gz`` is read as gzipped JSON (the archived records in docs/data)."""
     p = Path(path)
     try:
-        record = json.loads(p.read_text(encoding="utf-8"))
-    except (OSError, json.JSONDecodeError) as e:
+        raw = p.read_bytes()
+        record = json.loads(gzip.decompress(raw) if p.suffix == ".gz" else raw)
+    except (OSError, EOFError, gzip.BadGzipFile, json.JSONDecodeError, UnicodeDecodeError) as e:
         raise ValueError(f"cannot read the trials report {p}: {e}") from e
     if not isinstance(record, dict) or not isinstance(record.get("trials"), list):
         raise ValueError(f"{p} is not a trials report (no 'trials' list)")
