@@ -315,6 +315,17 @@ def test_machine_overrides_reach_the_episode_and_the_record(tmp_path, capsys, mo
     with pytest.raises(SystemExit, match=r"machine \{'pick_heading': 'box', 'association_radius': 0.2\} \(record\) "
                                          r"vs \{\} \(now\)"):
         main(args + ["--resume"])
+    # a rule whose default changed since the record was written (the same --machine) is caught, and an older
+    # record that does not say which rules it ran is refused
+    rules = ["--machine", "pick_heading=box", "--machine", "association_radius=0.2"]
+    rec["settings"]["machine_config"]["placed_radius"] = 0.5
+    (tmp_path / "trials_pallet.json").write_text(json.dumps(rec))
+    with pytest.raises(SystemExit, match=r"rules changed since: placed_radius 0.5 \(record\) vs 0.35 \(now\)"):
+        main(args + rules + ["--resume", "-n", "2"])
+    del rec["settings"]["machine_config"]
+    (tmp_path / "trials_pallet.json").write_text(json.dumps(rec))
+    with pytest.raises(SystemExit, match="does not say which phase-machine rules it ran"):
+        main(args + rules + ["--resume", "-n", "2"])
 
 
 @pytest.mark.parametrize("item, why", [

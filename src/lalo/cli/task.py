@@ -121,10 +121,13 @@ def _episode(args: argparse.Namespace) -> int:
 
 def _trial_settings(args: argparse.Namespace, policy) -> dict:
     """What defines a run's trials and their outcome (all but ``-n``): a ``--resume`` must match it."""
+    import dataclasses
+
     return {"scenario": args.scenario, "seed": args.seed, "mass_min": args.mass_min, "mass_max": args.mass_max,
             "boxes": args.boxes, "carry": args.carry, "perception": args.perception, "perception_hz": args.perception_hz,
             "latency": args.latency, "dropout": args.dropout, "max_time": args.max_time, "policy": str(policy.name),
-            "runner": f"batched {args.device}" if args.batched else "mujoco_c", "machine": _machine_changes(args)}
+            "runner": f"batched {args.device}" if args.batched else "mujoco_c", "machine": _machine_changes(args),
+            "machine_config": dataclasses.asdict(args.machine_cfg)}   # every rule: a changed default is caught too
 
 
 def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> dict:
@@ -144,7 +147,17 @@ def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> d
         raise SystemExit(f"lalo-task: --resume: {path} has no settings (written by an older lalo-task); "
                          "use another --out")
     old = {"machine": {}, **old}   # records written before --machine ran the default rules
-    diff = [f"{k} {old.get(k)!r} (record) vs {settings[k]!r} (now)" for k in settings if old.get(k) != settings[k]]
+    diff = [f"{k} {old.get(k)!r} (record) vs {settings[k]!r} (now)" for k in settings
+            if k != "machine_config" and old.get(k) != settings[k]]
+    if not diff and old.get("machine_config") != settings["machine_config"]:
+        was = old.get("machine_config")
+        if was is None:
+            diff = ["the record does not say which phase-machine rules it ran (written before lalo-task recorded them)"]
+        else:
+            now = settings["machine_config"]
+            diff = ["phase-machine rules changed since: " + ", ".join(
+                f"{k} {was.get(k)!r} (record) vs {now.get(k)!r} (now)" for k in sorted(set(was) | set(now))
+                if was.get(k) != now.get(k))]
     if diff:
         raise SystemExit(f"lalo-task: --resume: {path} is a record of other trials: " + "; ".join(diff))
     done = dict(zip(record["indices"], record["results"]))
