@@ -312,16 +312,23 @@ def test_machine_overrides_reach_the_episode_and_the_record(tmp_path, capsys, mo
     rec = json.loads((tmp_path / "trials_pallet.json").read_text())
     assert rec["settings"]["machine"] == {"pick_heading": "box", "association_radius": 0.2}
     assert "pick_heading=box, association_radius=0.2" in (tmp_path / "trials_pallet.md").read_text()
-    with pytest.raises(SystemExit, match=r"machine \{'pick_heading': 'box', 'association_radius': 0.2\} \(record\) "
-                                         r"vs \{\} \(now\)"):
+    with pytest.raises(SystemExit, match=r"other phase-machine rules: association_radius 0.2 \(record\) vs 0.15 "
+                                         r"\(now\), pick_heading 'box' \(record\) vs 'source' \(now\)"):
         main(args + ["--resume"])
+    assert "nominal_mass" not in rec["settings"]["machine_config"]   # the trial's box mass, not a rule
     # a rule whose default changed since the record was written (the same --machine) is caught, and an older
     # record that does not say which rules it ran is refused
     rules = ["--machine", "pick_heading=box", "--machine", "association_radius=0.2"]
     rec["settings"]["machine_config"]["placed_radius"] = 0.5
     (tmp_path / "trials_pallet.json").write_text(json.dumps(rec))
-    with pytest.raises(SystemExit, match=r"rules changed since: placed_radius 0.5 \(record\) vs 0.35 \(now\)"):
+    with pytest.raises(SystemExit, match=r"other phase-machine rules: placed_radius 0.5 \(record\) vs 0.35 \(now\)"):
         main(args + rules + ["--resume", "-n", "2"])
+    # the same rules, named by "machine" against other defaults (here: as if association_radius were 0.2 by default)
+    rec["settings"]["machine_config"]["placed_radius"] = 0.35
+    rec["settings"]["machine"] = {"pick_heading": "box"}
+    (tmp_path / "trials_pallet.json").write_text(json.dumps(rec))
+    assert main(args + rules + ["--resume", "-n", "1"]) == 0
+    rec["settings"]["machine"] = {"pick_heading": "box", "association_radius": 0.2}
     del rec["settings"]["machine_config"]
     (tmp_path / "trials_pallet.json").write_text(json.dumps(rec))
     with pytest.raises(SystemExit, match="does not say which phase-machine rules it ran"):

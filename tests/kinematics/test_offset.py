@@ -23,7 +23,7 @@ def test_range_and_build(robot, table):
     assert table.info["ik_residual"] < 1e-9 and table.info["pin_vs_analytic_rad"] < 1e-9
     t0 = time.perf_counter()
     HeightOffsetTable.from_robot(robot, z_min=0.6, z_max=0.95, spacing=5e-3)  # not memoised yet
-    assert time.perf_counter() - t0 < 1.0
+    assert time.perf_counter() - t0 < 5.0   # ~0.2 s alone; loose: the suite runs 2 workers on 2 busy cores
     with pytest.raises(ValueError):
         HeightOffsetTable.from_robot(robot, z_min=0.45)
 

@@ -299,6 +299,8 @@ def test_a_box_seen_on_top_of_the_tracked_one_takes_the_track_in_both_machines(p
     assert f"squat to {top_z - 0.08:.2f} m" in squat[0], squat
     squat = [h[3] for h in singles[1].history if h[2] == "squat"]
     assert "squat to 0.60 m" in squat[0], squat          # squatted for the lower box, then re-aimed at the top one
+    assert len(squat) == 2 and squat[1].startswith(f"a higher box seen: squat to {top_z - 0.08:.2f} m"), squat
+    assert next(t for t, a, b, _ in singles[1].history if b == "reach") > 2.0   # planned after the top box was seen
     # without the rule (a margin no box clears), both worlds pick the box under the top one
     singles, _ = _run_both(planner, trials, starts, t_max=40.0, cycles=1, hide_top_until=[3.0, 2.0],
                            cfg=MachineConfig(higher_box_margin=10.0))

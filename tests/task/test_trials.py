@@ -116,3 +116,8 @@ def test_a_gz_record_is_written_and_read_gzipped(tmp_path):
     (tmp_path / "bad.json.gz").write_bytes(b"not gzip")
     with pytest.raises(ValueError, match="cannot read the trials report"):
         load_report(tmp_path / "bad.json.gz")
+    raw = bytearray((tmp_path / "r.json.gz").read_bytes())
+    raw[len(raw) // 2] ^= 0xFF   # corrupt deflate data: zlib.error, not OSError
+    (tmp_path / "bad2.json.gz").write_bytes(bytes(raw))
+    with pytest.raises(ValueError, match="cannot read the trials report"):
+        load_report(tmp_path / "bad2.json.gz")

@@ -127,7 +127,8 @@ def _trial_settings(args: argparse.Namespace, policy) -> dict:
             "boxes": args.boxes, "carry": args.carry, "perception": args.perception, "perception_hz": args.perception_hz,
             "latency": args.latency, "dropout": args.dropout, "max_time": args.max_time, "policy": str(policy.name),
             "runner": f"batched {args.device}" if args.batched else "mujoco_c", "machine": _machine_changes(args),
-            "machine_config": dataclasses.asdict(args.machine_cfg)}   # every rule: a changed default is caught too
+            "machine_config": {k: v for k, v in dataclasses.asdict(args.machine_cfg).items()
+                               if k != "nominal_mass"}}   # every rule (a changed default too); mass: the trial's
 
 
 def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> dict:
@@ -147,15 +148,17 @@ def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> d
         raise SystemExit(f"lalo-task: --resume: {path} has no settings (written by an older lalo-task); "
                          "use another --out")
     old = {"machine": {}, **old}   # records written before --machine ran the default rules
+    # with every rule in both, those decide ("machine", the changes from the defaults of the time, only names them)
+    rules = ("machine", "machine_config") if "machine_config" in old else ("machine_config",)
     diff = [f"{k} {old.get(k)!r} (record) vs {settings[k]!r} (now)" for k in settings
-            if k != "machine_config" and old.get(k) != settings[k]]
+            if k not in rules and old.get(k) != settings[k]]
     if not diff and old.get("machine_config") != settings["machine_config"]:
         was = old.get("machine_config")
         if was is None:
             diff = ["the record does not say which phase-machine rules it ran (written before lalo-task recorded them)"]
         else:
             now = settings["machine_config"]
-            diff = ["phase-machine rules changed since: " + ", ".join(
+            diff = ["other phase-machine rules: " + ", ".join(
                 f"{k} {was.get(k)!r} (record) vs {now.get(k)!r} (now)" for k in sorted(set(was) | set(now))
                 if was.get(k) != now.get(k))]
     if diff:

@@ -459,7 +459,7 @@ class BatchedTaskMachine:
         up = self._retarget_higher(m, det_T, det_ok)   # a box on top of the one squatted for: squat for it instead
         self._track(t, m & ~up, det_T, det_ok)
         self.z_target = torch.where(up, self._squat_height(self.tracked[:, 2, 3]), self.z_target)
-        self.settled_since = torch.where(up, math.nan, self.settled_since)
+        self._go(t, up, Phase.SQUAT, "a higher box seen: squat to {v:.2f} m", self.z_target)
         plan = self._settled(t, m, (base_height - self.z_target).abs() < c.height_tolerance) & has_frame
         done = self.t_end <= t
         # REACH

@@ -165,6 +165,8 @@ class MachineConfig:
         for name in ("association_radius", "placed_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"MachineConfig.{name} must be > 0 m, got {getattr(self, name)!r}")
+        if not self.higher_box_margin >= 0:   # NaN too
+            raise ValueError(f"MachineConfig.higher_box_margin must be >= 0 m, got {self.higher_box_margin!r}")
 
 
 def machine_config(overrides: Sequence[str] = (), base: MachineConfig | None = None) -> MachineConfig:
@@ -724,7 +726,7 @@ class BoxTaskMachine:
     def _squat(self, t: float, obs: TaskObservation) -> None:
         if self._retarget_higher(obs):   # a box on top of the one squatted for: squat for it instead
             self.z_target = self._squat_height(self.tracked[2, 3])
-            self._settled_since = None
+            self._go(t, Phase.SQUAT, f"a higher box seen: squat to {self.z_target:.2f} m")
         else:
             self._track(obs)
         if not self._settled(t, abs(obs.base_height - self.z_target) < self.cfg.height_tolerance):

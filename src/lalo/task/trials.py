@@ -17,6 +17,7 @@ import multiprocessing
 import os
 import pickle
 import traceback
+import zlib
 from collections import Counter
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -312,7 +313,7 @@ def load_report(path: str | os.PathLike) -> dict[str, Any]:
     try:
         raw = p.read_bytes()
         record = json.loads(gzip.decompress(raw) if p.suffix == ".gz" else raw)
-    except (OSError, EOFError, gzip.BadGzipFile, json.JSONDecodeError, UnicodeDecodeError) as e:
+    except (OSError, EOFError, zlib.error, json.JSONDecodeError, UnicodeDecodeError) as e:   # BadGzipFile: OSError
         raise ValueError(f"cannot read the trials report {p}: {e}") from e
     if not isinstance(record, dict) or not isinstance(record.get("trials"), list):
         raise ValueError(f"{p} is not a trials report (no 'trials' list)")
