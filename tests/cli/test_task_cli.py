@@ -346,3 +346,15 @@ def test_machine_overrides_reach_the_episode_and_the_record(tmp_path, capsys, mo
 def test_bad_machine_overrides_are_refused(tmp_path, item, why):
     with pytest.raises(SystemExit, match=f"--machine: .*{why}"):
         main(["trials", "pallet", "-n", "1", "--machine", item, "--out", str(tmp_path)] + _CHEAP)
+
+
+def test_rack_layout_reaches_the_trials_and_is_refused_for_the_pallet(tmp_path):
+    args = ["trials", "rack", "-n", "2", "--out", str(tmp_path)] + _CHEAP
+    assert main(args + ["--rack-layout", "row"]) == 0
+    rec = json.loads((tmp_path / "trials_rack.json").read_text())
+    assert [t["trial"]["rack_layout"] for t in rec["trials"]] == ["row", "row"]
+    assert rec["settings"]["rack_layout"] == "row" and "row rack" in (tmp_path / "trials_rack.md").read_text()
+    with pytest.raises(SystemExit, match=r"rack_layout 'row' \(record\) vs 'deep' \(now\)"):
+        main(args + ["--resume"])
+    with pytest.raises(SystemExit, match="--rack-layout applies to the rack scenario, not pallet"):
+        main(["pallet", "--rack-layout", "row", "--out", str(tmp_path)])

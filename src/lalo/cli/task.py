@@ -79,6 +79,7 @@ def _episode(args: argparse.Namespace) -> int:
     from lalo.task.scene import TrialConfig
 
     trial = TrialConfig(scenario=args.scenario, num_boxes=args.boxes, box_mass=args.mass, carry=args.carry,
+                        rack_layout=args.rack_layout,
                         perception_pos_std=args.pos_noise, perception_yaw_std_deg=args.yaw_noise, seed=args.seed,
                         **({"rack_height": args.rack_height} if args.rack_height is not None else {}),
                         **({"pallet_height": args.pallet_height} if args.pallet_height is not None else {}),
@@ -124,7 +125,8 @@ def _trial_settings(args: argparse.Namespace, policy) -> dict:
     import dataclasses
 
     return {"scenario": args.scenario, "seed": args.seed, "mass_min": args.mass_min, "mass_max": args.mass_max,
-            "boxes": args.boxes, "carry": args.carry, "perception": args.perception, "perception_hz": args.perception_hz,
+            "boxes": args.boxes, "carry": args.carry, "rack_layout": args.rack_layout, "perception": args.perception,
+            "perception_hz": args.perception_hz,
             "latency": args.latency, "dropout": args.dropout, "max_time": args.max_time, "policy": str(policy.name),
             "runner": f"batched {args.device}" if args.batched else "mujoco_c", "machine": _machine_changes(args),
             "machine_config": {k: v for k, v in dataclasses.asdict(args.machine_cfg).items()
@@ -147,7 +149,7 @@ def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> d
     if old is None:
         raise SystemExit(f"lalo-task: --resume: {path} has no settings (written by an older lalo-task); "
                          "use another --out")
-    old = {"machine": {}, **old}   # records written before --machine ran the default rules
+    old = {"machine": {}, "rack_layout": "deep", **old}   # older records: the default rules, the deep rack
     # with every rule in both, those decide ("machine", the changes from the defaults of the time, only names them)
     rules = ("machine", "machine_config") if "machine_config" in old else ("machine_config",)
     diff = [f"{k} {old.get(k)!r} (record) vs {settings[k]!r} (now)" for k in settings
@@ -208,7 +210,7 @@ def _trials(args: argparse.Namespace) -> int:
                          "process)")
     selected = _selected(args)
     trials = sample_trials(args.scenario, args.n, seed=args.seed, mass=(args.mass_min, args.mass_max),
-                           num_boxes=args.boxes, carry=args.carry)
+                           num_boxes=args.boxes, carry=args.carry, rack_layout=args.rack_layout)
     policy = resolve_policy_arg(args.policy)
     out = Path(args.out)
     report = out / f"trials_{args.scenario}.json"
@@ -256,7 +258,8 @@ def _trials(args: argparse.Namespace) -> int:
     which = (f"{args.n} trials" if args.trials is None else
              f"trials {format_trial_indices(selected)} of {args.n} sampled trials")
     notes = [f"`lalo-task {' '.join(args.argv)}`: {which} of scenario {args.scenario} "
-             f"(seed {args.seed}, box mass U[{args.mass_min:g}, {args.mass_max:g}] kg, {args.boxes} box(es), carry "
+             f"(seed {args.seed}, box mass U[{args.mass_min:g}, {args.mass_max:g}] kg, {args.boxes} box(es), "
+             + (f"{args.rack_layout} rack, " if args.scenario == "rack" else "") + "carry "
              f"{args.carry}, {args.max_time:g} s per episode at most), policy {policy.name}"
              + "".join(f", {k}={v}" for k, v in settings["machine"].items()) + ".",
              f"{how}" + (f", trial(s) {format_trial_indices(todo)} run now" if todo else "")
@@ -351,6 +354,9 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--out", default="outputs/task")
         q.add_argument("--seed", type=int, default=0)
         q.add_argument("--max-time", type=float, default=120.0, help="simulated seconds per episode (default 120)")
+        q.add_argument("--rack-layout", choices=("deep", "row"), default=None,
+                       help="rack: deep (the boxes one behind the other, default) or row (side by side, 0.6 m apart: "
+                            "fails with the shipped policy, it cannot step 0.6 m sideways; docs/task.md)")
         q.add_argument("--carry", choices=("waist", "walk"), default="waist",
                        help="waist: place behind the pick pose by turning the waist (default); walk: carry the box to "
                             "a station 3 m away (fails with the shipped policy: it does not stop with a box)")
@@ -362,6 +368,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.perception is None:
         args.perception = "truth" if getattr(args, "batched", False) else "depth"
     args.machine_cfg = _machine_config(args.machine)
+    if args.rack_layout is not None and args.scenario != "rack":
+        raise SystemExit(f"lalo-task: --rack-layout applies to the rack scenario, not {args.scenario}")
+    args.rack_layout = args.rack_layout or "deep"
     return args.func(args)
 
 
