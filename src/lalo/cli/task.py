@@ -150,19 +150,19 @@ def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> d
         raise SystemExit(f"lalo-task: --resume: {path} has no settings (written by an older lalo-task); "
                          "use another --out")
     old = {"machine": {}, "rack_layout": "deep", **old}   # older records: the default rules, the deep rack
-    # with every rule in both, those decide ("machine", the changes from the defaults of the time, only names them)
-    rules = ("machine", "machine_config") if "machine_config" in old else ("machine_config",)
+    # The rules: every rule ("machine_config") decides where the record has them; "machine" (the changes from the
+    # defaults of its time) only where it has not.
+    was = old.get("machine_config")
+    skip = ("machine", "machine_config") if was is not None else ("machine_config",)
     diff = [f"{k} {old.get(k)!r} (record) vs {settings[k]!r} (now)" for k in settings
-            if k not in rules and old.get(k) != settings[k]]
-    if not diff and old.get("machine_config") != settings["machine_config"]:
-        was = old.get("machine_config")
-        if was is None:
-            diff = ["the record does not say which phase-machine rules it ran (written before lalo-task recorded them)"]
-        else:
-            now = settings["machine_config"]
-            diff = ["other phase-machine rules: " + ", ".join(
-                f"{k} {was.get(k)!r} (record) vs {now.get(k)!r} (now)" for k in sorted(set(was) | set(now))
-                if was.get(k) != now.get(k))]
+            if k not in skip and old.get(k) != settings[k]]
+    now = settings["machine_config"]
+    if not diff and was is None:
+        diff = ["the record does not say which phase-machine rules it ran (written before lalo-task recorded them)"]
+    elif not diff and was != now:
+        diff = ["other phase-machine rules: " + ", ".join(
+            f"{k} {was.get(k)!r} (record) vs {now.get(k)!r} (now)" for k in sorted(set(was) | set(now))
+            if was.get(k) != now.get(k))]
     if diff:
         raise SystemExit(f"lalo-task: --resume: {path} is a record of other trials: " + "; ".join(diff))
     done = dict(zip(record["indices"], record["results"]))

@@ -102,10 +102,11 @@ class MachineConfig:
     settle_time: float = 0.8           # s standing still before squatting / after the stop
     height_tolerance: float = 0.025    # m, |h - z*| to count a squat as reached
     association_radius: float = 0.15
-    """m: a detection within this of the tracked box is the same box (the nearest one wins). Below half the centre spacing of neighbouring boxes (0.30 m in a pallet stack), so a
-    frame that misses the tracked box does not hand the track to its neighbour: at 0.35 m, after the squat for the top
-    box, the track took the lower one and the pick was planned 0.30 m too low (fresh pallet trial 13, seed 11,
-    2026-12-18). The estimates of a resting box move by 1-2 cm between frames (docs/task.md, *Perception*)."""
+    """m: a detection within this of the tracked box is the same box (the nearest one wins). Below half the centre
+    spacing of neighbouring boxes (0.30 m in a pallet stack), so a frame that misses the tracked box does not hand the
+    track to its neighbour: at 0.35 m, after the squat for the top box, the track took the lower one and the pick was
+    planned 0.30 m too low (fresh pallet trial 13, seed 11, 2026-12-18). The estimates of a resting box move by 1-2 cm
+    between frames (docs/task.md, *Perception*)."""
     placed_radius: float = 0.35        # m: a detection this close (xy) to a place slot is a placed box, never picked
     higher_box_margin: float = 0.10
     """m: with the ``highest`` pick rule (the pallet), a candidate this far above the tracked box takes the track
