@@ -25,6 +25,9 @@ collapse_guard:              # ours (lalo.learning.collapse_guard): when the mea
   arm_fraction: 0.25
   healthy_ratio: 0.8
   max_rollbacks: 3
+  snapshot_interval: 10      # while healthy, keep the runner's state in memory every 10 iterations (the newest
+  snapshots: 3               # `snapshots`) to roll back to: checkpoints every save_interval come too rarely
+  onset_margin: 5            # return to a state kept >= 5 iterations before the drop (the lengths lag the policy)
   lr_factor: 0.5
   max_loss: 1.0e+10          # always on: a non-finite loss or one above this stops training (the last checkpoint stays)
 actor:

@@ -52,6 +52,11 @@ def test_compare_runs_plots_each_run(tmp_path):
     drawn = mod.main([*runs, "--out", str(out), "--steps-per-iteration", "96"])
     assert drawn["Metrics/lin_vel_error"] == 2 and drawn["Curriculum/randomization_level"] == 2
     assert drawn["Curriculum/rho"] == 0 and out.stat().st_size > 10_000
+    drawn = mod.main([*runs, "--out", str(out), "--tags", "directions"])
+    assert list(drawn) == list(mod.DIRECTION_TAGS) and drawn["Curriculum/randomization_level"] == 2
+    assert drawn["Metrics/speed_ratio_backward"] == 0
+    drawn = mod.main([*runs, "--out", str(out), "--tags", "Metrics/lin_vel_error"])
+    assert drawn == {"Metrics/lin_vel_error": 2}
 
 
 def test_direction_plot_draws_groups_with_ratios_and_skips_without(tmp_path):

@@ -11,17 +11,49 @@ from lalo.learning.collapse_guard import CollapseGuard, CollapseGuardConfig, Tra
 from lalo.learning.runner import LaloRunner, default_train_cfg, load_checkpoint
 
 
-def _feed(guard: CollapseGuard, lengths, start: int = 0, save_every: int = 25):
-    """Observe one length per iteration, 'saving' every ``save_every``; returns (iteration, target) of the first
-    rollback decision."""
+def _feed(guard: CollapseGuard, lengths, start: int = 0, save_every: int = 25, snapshots: bool = False):
+    """Observe one length per iteration, 'saving' every ``save_every`` (and keeping the snapshots the guard asks
+    for with ``snapshots``); returns (iteration, target) of the first rollback decision."""
     for i, n in enumerate(lengths):
         it = start + i
         target = guard.observe(it, n)
         if target is not None:
             return it, target
+        if snapshots and guard.wants_snapshot(it, n):
+            guard.record_snapshot(it, n)
         if it % save_every == 0:
             guard.record_save(it, f"model_{it}.pt", n)
     return None, None
+
+
+# Train/mean_episode_length of iterations 0-199 of the H100 run of 2026-12-25 (8192 worlds, omni_task recipe,
+# save_interval 50): the length peaks at 1916 at iteration 174 and falls to 84 by iteration 184.
+H100_2026_12_25 = [
+    13, 48, 71, 70, 67, 67, 72, 74, 69, 69, 75, 67, 69, 69, 65, 64, 63, 61, 61, 61, 60, 56, 56, 51, 50, 51, 48, 47,
+    45, 43, 42, 41, 41, 42, 45, 45, 44, 44, 45, 46, 47, 47, 46, 47, 49, 50, 54, 56, 57, 58, 63, 65, 71, 76, 75, 79,
+    89, 91, 94, 108, 103, 112, 115, 116, 128, 132, 129, 128, 134, 151, 136, 140, 152, 155, 146, 151, 158, 167, 177,
+    174, 173, 169, 175, 190, 199, 191, 205, 216, 232, 220, 252, 260, 253, 269, 258, 299, 270, 308, 309, 312, 308,
+    319, 334, 363, 366, 381, 398, 424, 404, 437, 456, 455, 479, 504, 509, 545, 490, 542, 544, 531, 568, 621, 659,
+    650, 643, 684, 692, 713, 710, 647, 647, 716, 751, 812, 874, 841, 805, 839, 803, 794, 831, 886, 887, 905, 931,
+    981, 960, 942, 990, 1056, 1154, 1231, 1383, 1520, 1671, 1640, 1629, 1406, 1338, 1357, 1494, 1609, 1618, 1579,
+    1745, 1789, 1745, 1816, 1887, 1808, 1879, 1909, 1857, 1831, 1916, 1692, 908, 599, 758, 461, 352, 208, 111, 125,
+    84, 102, 205, 310, 277, 279, 267, 265, 289, 264, 301, 288, 290, 331, 379, 370]
+
+
+def test_the_2026_12_25_collapse_has_no_checkpoint_on_disk_but_a_snapshot():
+    """Checkpoints every 50 iterations: the last before the drop (150, length 1154) is not healthy against the
+    peak of 1916, so only the in-memory snapshots give the guard somewhere to go."""
+    cfg = CollapseGuardConfig()
+    guard = CollapseGuard(cfg, max_episode_length=2000, steps_per_iteration=24)
+    assert _feed(guard, H100_2026_12_25, save_every=50) == (None, None)
+    assert guard.no_target_warnings == 1  # reported once, not every `patience` iterations
+    guard = CollapseGuard(cfg, max_episode_length=2000, steps_per_iteration=24)
+    it, target = _feed(guard, H100_2026_12_25, save_every=50, snapshots=True)
+    assert it == 178 and target.in_memory and 160 <= target.iteration < 176 - cfg.onset_margin
+    assert target.mean_episode_length >= cfg.healthy_ratio * 1916
+    assert len([c for c in guard.saved if c.in_memory]) <= cfg.snapshots
+    off = CollapseGuard(CollapseGuardConfig(snapshot_interval=0), max_episode_length=2000, steps_per_iteration=24)
+    assert not any(off.wants_snapshot(i, 1800.0) for i in range(300) if off.observe(i, 1800.0) is None)
 
 
 def test_the_2026_12_14_collapse_returns_to_the_checkpoint_before_it():
@@ -84,10 +116,11 @@ def make(make_env, tmp_path):
                 self.episode_length_buf.zero_()
             return obs, rewards, dones, extras
 
-    def _make(graph_update=False, **guard):
+    def _make(graph_update=False, save_interval=1, **guard):
         torch.manual_seed(0)
         env = CollapsingToyEnv(num_envs=16, max_episode_length=30, seed=0)
-        cfg = default_train_cfg(num_steps_per_env=8, save_interval=1, console="none", collapse_guard={**GUARD, **guard})
+        cfg = default_train_cfg(num_steps_per_env=8, save_interval=save_interval, console="none",
+                                collapse_guard={**GUARD, **guard})
         cfg["algorithm"]["graph_update"] = graph_update
         return LaloRunner(env, cfg, log_dir=str(tmp_path), device="cpu"), env
 
@@ -144,3 +177,35 @@ def test_too_many_collapses_stop_the_run_naming_the_checkpoint(make, tmp_path):
     with pytest.raises(TrainingCollapsedError, match=r"last healthy checkpoint is .*model_\d+\.pt"):
         r.learn(6)
     assert len(glob.glob(str(tmp_path / "model_*.pt"))) >= 12  # nothing deleted
+
+
+def test_a_collapse_between_checkpoints_rolls_back_to_a_snapshot(make, tmp_path):
+    """save_interval 1000: checkpoints only where learn() ends; the collapse comes after newer in-memory snapshots,
+    and the guard restores the newest healthy one (weights as they were, and still intact after training went
+    on from it: the optimiser does not alias it)."""
+    import copy
+
+    r, env = make(save_interval=1000, snapshot_interval=2, snapshots=4)
+    r.learn(12)  # healthy; its end writes model_11.pt
+    taken = {}
+    snapshot = r.snapshot
+
+    def recorded():
+        state = snapshot()
+        taken[r.current_learning_iteration] = copy.deepcopy(state["actor_state_dict"])
+        return state
+
+    r.snapshot = recorded
+    env.collapsed = lambda: r.current_learning_iteration >= 18 and r.collapse_guard.rollbacks == 0
+    r.learn(12)
+    ev = [json.loads(line) for line in open(tmp_path / "rollbacks.jsonl")]
+    assert len(ev) == 1 and ev[0]["restored"].startswith("the in-memory snapshot of iteration")
+    restored_it = ev[0]["restored_iteration"]
+    assert 11 < restored_it < 18 and restored_it in taken
+    assert len(r.run_guard._snapshots) <= 4
+    kept = r.run_guard._snapshots.get(restored_it)
+    if kept is not None:
+        for k, v in kept["actor_state_dict"].items():
+            assert torch.equal(v, taken[restored_it][k]), k
+    assert r.current_learning_iteration == 23 and r.logger.tot_timesteps == 24 * 16 * 8
+    assert all(bool(torch.isfinite(p).all()) for p in r.alg.actor.parameters())

@@ -6,7 +6,10 @@ randomization levels fell to 0, and 175 iterations later the policy was still fa
 checkpoint of 300 iterations before. rsl-rl keeps going; here :class:`CollapseGuard` watches the mean episode
 length of the logger's last 100 finished episodes (no extra host read) and, when it stays below
 ``drop_ratio`` x its peak over the last ``window`` iterations for ``patience`` iterations, names the newest
-checkpoint written before the drop began whose own episode length was healthy. :class:`RunnerGuard` then
+checkpoint written before the drop began whose own episode length was healthy. Checkpoints on disk come every
+``save_interval`` iterations, too rarely for a collapse that takes 5 iterations from the peak (every collapse of
+2026-12-25 on an H100 found none), so while the run is healthy the guard also keeps the runner's state in memory
+every ``snapshot_interval`` iterations (the newest ``snapshots`` of them) and rolls back to those as well. :class:`RunnerGuard` then
 loads it (weights, optimisers, normalisers, env curriculum state), keeps counting iterations and env steps
 from where the run is, sets the learning rate to ``lr_factor`` x the checkpoint's, writes the event to
 ``rollbacks.jsonl`` and ``Train/rollbacks``, and goes on. After ``max_rollbacks`` it stops with :class:`TrainingCollapsedError`.
@@ -17,6 +20,7 @@ single-process run; multi-GPU runs skip it with a warning, as their ranks would 
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import math
@@ -69,6 +73,16 @@ class CollapseGuardConfig:
     """A checkpoint to return to: written before the length fell below this fraction of the peak, at a length
     of at least this fraction of the peak."""
     max_rollbacks: int = 3
+    snapshot_interval: int = 10
+    """While armed and healthy (length >= healthy_ratio x the peak), keep the runner's state in memory every this
+    many iterations to roll back to (0: only the checkpoints on disk). ~10 MB each (weights, optimisers,
+    normalisers, env curriculum state), on the training device; nothing is written."""
+    snapshots: int = 3
+    """In-memory snapshots kept (the newest)."""
+    onset_margin: int = 5
+    """The checkpoint or snapshot returned to was kept at least this many iterations before the drop began: the
+    finished episodes lag the policy, so the weights of the last iterations before it may already be the broken
+    ones (2026-12-25: the adaptive learning rate fell 8x at iterations 172-174, the length at 176)."""
     lr_factor: float = 0.5
     """Learning rate after a rollback = this x the checkpoint's (the adaptive schedule adjusts it from there)."""
     max_loss: float = 1.0e10
@@ -103,7 +117,8 @@ class CollapseGuardConfig:
             raise ValueError(f"agent.collapse_guard: drop_ratio ({cfg.drop_ratio}) above healthy_ratio "
                              f"({cfg.healthy_ratio}) would call a healthy run collapsed")
         check_number(cfg.max_loss, "agent.collapse_guard.max_loss", positive=True)
-        for key, lo in (("patience", 1), ("window", 2), ("warmup", 0), ("max_rollbacks", 0)):
+        for key, lo in (("patience", 1), ("window", 2), ("warmup", 0), ("max_rollbacks", 0), ("snapshot_interval", 0),
+                        ("snapshots", 1), ("onset_margin", 0)):
             check_positive_int(getattr(cfg, key), f"agent.collapse_guard.{key}", minimum=lo)
         return cfg
 
@@ -115,7 +130,9 @@ class CollapseGuardConfig:
 class SavedCheckpoint:
     iteration: int
     path: str
+    """The checkpoint file, or a description of an in-memory snapshot."""
     mean_episode_length: float | None
+    in_memory: bool = False
 
 
 class CollapseGuard:
@@ -131,10 +148,35 @@ class CollapseGuard:
         self.no_target_warnings = 0
         self._watched = 0
         self._below = 0
+        self._warned = False  # this collapse found no target and was reported (once per collapse)
+        self._last_snapshot: int | None = None
 
     def record_save(self, iteration: int, path: str, mean_episode_length: float | None) -> None:
         """A checkpoint was written at ``iteration`` while the mean episode length was ``mean_episode_length``."""
         self.saved.append(SavedCheckpoint(int(iteration), str(path), mean_episode_length))
+
+    def wants_snapshot(self, iteration: int, mean_episode_length: float | None) -> bool:
+        """Whether the run is healthy enough, and the last snapshot old enough, to keep one at ``iteration``
+        (called after :meth:`observe` of the same iteration)."""
+        if self.cfg.snapshot_interval <= 0 or mean_episode_length is None or not math.isfinite(mean_episode_length):
+            return False
+        if self._watched <= self.warmup or not self.history:
+            return False
+        peak = self.peak()[1]  # type: ignore[index]
+        if peak < self.arm_length or mean_episode_length < self.cfg.healthy_ratio * peak:
+            return False
+        return self._last_snapshot is None or iteration - self._last_snapshot >= self.cfg.snapshot_interval
+
+    def record_snapshot(self, iteration: int, mean_episode_length: float | None) -> list[int]:
+        """A snapshot of the runner's state was kept at ``iteration``; returns the iterations of the snapshots
+        dropped to keep only the newest ``snapshots``."""
+        self.saved.append(SavedCheckpoint(int(iteration), f"the in-memory snapshot of iteration {iteration}",
+                                          mean_episode_length, in_memory=True))
+        self._last_snapshot = int(iteration)
+        kept = [c for c in self.saved if c.in_memory][-self.cfg.snapshots:]
+        dropped = [c.iteration for c in self.saved if c.in_memory and c not in kept]
+        self.saved = [c for c in self.saved if not c.in_memory or c in kept]
+        return dropped
 
     def restart(self, seed: tuple[int, float] | None = None) -> None:
         """After a rollback: forget the lengths seen so far and wait ``warmup`` iterations. ``seed`` (iteration,
@@ -161,15 +203,20 @@ class CollapseGuard:
         if peak < self.arm_length:
             return None
         self._below = self._below + 1 if mean_episode_length < self.cfg.drop_ratio * peak else 0
+        if self._below == 0:
+            self._warned = False
         if self._below < self.cfg.patience:
             return None
         healthy = self.cfg.healthy_ratio * peak
         onset = next((it for it, n in self.history if it > peak_it and n < healthy), iteration)
         for ck in reversed(self.saved):
-            if ck.iteration < onset and ck.mean_episode_length is not None and ck.mean_episode_length >= healthy:
+            if (ck.iteration < onset - self.cfg.onset_margin and ck.mean_episode_length is not None
+                    and ck.mean_episode_length >= healthy):
                 return ck
-        self.no_target_warnings += 1
-        self._below = 0  # checked again after another `patience` iterations
+        if not self._warned:  # reported once per collapse; checked again every `patience` iterations
+            self.no_target_warnings += 1
+            self._warned = True
+        self._below = 0
         return None
 
 
@@ -189,6 +236,8 @@ class RunnerGuard:
             else:
                 self.guard = CollapseGuard(cfg, max_episode_length=float(getattr(runner.env, "max_episode_length", 0)),
                                            steps_per_iteration=int(runner.cfg["num_steps_per_env"]))
+        self._snapshots: dict[int, dict[str, Any]] = {}
+        """iteration -> :meth:`LaloRunner.snapshot` of the in-memory snapshots the guard keeps."""
         self._updates = 0  # updates of this runner, for the iteration an explosion is reported at
         self._learn_start = self._updates_before_learn = 0
 
@@ -229,11 +278,16 @@ class RunnerGuard:
         if guard is None or logger.writer is None:
             return
         warned = guard.no_target_warnings
-        target = guard.observe(it, logger.mean_episode_length())
+        length = logger.mean_episode_length()
+        target = guard.observe(it, length)
         if target is None:
             if guard.no_target_warnings > warned:
                 warnings.warn(f"collapse_guard: the episode length collapsed at iteration {it} but no healthy "
-                              "checkpoint was written before it; training goes on")
+                              "checkpoint or snapshot was kept before it; training goes on")
+            elif guard.wants_snapshot(it, length):
+                self._snapshots[it] = self.runner.snapshot()
+                for old in guard.record_snapshot(it, length):
+                    self._snapshots.pop(old, None)
             return
         if guard.rollbacks >= guard.cfg.max_rollbacks:
             raise TrainingCollapsedError(
@@ -250,7 +304,10 @@ class RunnerGuard:
         alg, logger = r.alg, r.logger
         now_len, peak = logger.mean_episode_length(), guard.peak()
         steps = logger.tot_timesteps
-        r.load(target.path)
+        if target.in_memory:  # a copy: the optimiser's state would otherwise alias (and later move) the snapshot
+            r.load_state(copy.deepcopy(self._snapshots[target.iteration]), target.path)
+        else:
+            r.load(target.path)
         r.current_learning_iteration = it
         logger.tot_timesteps = steps
         # the checkpoint's learning rate (its optimiser's), not the collapsed run's: the adaptive schedule has

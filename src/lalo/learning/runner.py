@@ -42,6 +42,7 @@ Where rsl-rl 5.5.2 has no public hook, and what lalo does instead (the one list 
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 import time
@@ -269,10 +270,22 @@ class LaloRunner(OnPolicyRunner):
         In multi-process training every rank loads the same file; :meth:`learn` broadcasts rank 0's weights anyway.
         """
         ckpt = load_checkpoint(path, map_location=map_location if map_location is not None else self.device)
+        return self.load_state(ckpt, repr(path), load_cfg, strict)
+
+    def snapshot(self) -> dict[str, Any]:
+        """A copy of what :meth:`save` writes (weights, optimisers, normalisers, iteration, env ``extra_state``),
+        kept in memory on the training device; :meth:`load_state` restores it."""
+        saved = self.alg.save()
+        saved["iter"] = self.current_learning_iteration
+        saved["extra_state"] = self._env_state()
+        return copy.deepcopy(saved)
+
+    def load_state(self, ckpt: dict, source: str, load_cfg: dict | None = None, strict: bool = True) -> dict | None:
+        """:meth:`load` of a checkpoint already in memory (``source`` names it in errors)."""
         try:
             load_iteration = self.alg.load(ckpt, load_cfg, strict)
         except (KeyError, RuntimeError, ValueError) as exc:
-            raise CheckpointError(f"Checkpoint {path!r} does not match this runner: {exc}") from exc
+            raise CheckpointError(f"Checkpoint {source} does not match this runner: {exc}") from exc
         if load_iteration:
             self.current_learning_iteration = int(ckpt["iter"])
             self._iteration_completed = True
@@ -284,7 +297,7 @@ class LaloRunner(OnPolicyRunner):
             if callable(getattr(self.env, "load_state_dict", None)):
                 self.env.load_state_dict(extra_state)  # type: ignore[attr-defined]
             else:
-                warnings.warn(f"Checkpoint {path!r} has env extra_state but the env has no load_state_dict().")
+                warnings.warn(f"Checkpoint {source} has env extra_state but the env has no load_state_dict().")
         return ckpt.get("infos")
 
     def _env_state(self) -> dict | None:
