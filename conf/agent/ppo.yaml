@@ -36,6 +36,8 @@ actor:
 critic:
   hidden_dims: [512, 256, 256]
   activation: elu
+  raw_prescaled_fields: true   # ours: the Table III parameters and rho (already in [-1, 1]) skip the input normalizer,
+                               # whose running std of a column at curriculum level 0 is ~0 (lalo.learning.normalization)
 estimator:                   # Table IV: source/target encoders [256, 256], history 6, latent 32
   history_length: 6
   encoder_hidden_dims: [256, 256]
@@ -47,3 +49,4 @@ estimator:                   # Table IV: source/target encoders [256, 256], hist
   sinkhorn_iters: 3
   learning_rate: 1.0e-3
   max_grad_norm: 10.0
+  raw_prescaled_fields: true   # ours: the same for the target encoder's normalizer over the successor frame

@@ -29,6 +29,9 @@ class Field:
     unit: str
     source: str
     columns: tuple[str, ...] = ()
+    prescaled: bool = False
+    """Already in [-1, 1] by construction: the empirical normalizers of the critic and the estimator's target pass
+    it through (``agent.critic.raw_prescaled_fields``; :mod:`lalo.learning.normalization`)."""
 
     def __post_init__(self) -> None:
         if self.size <= 0:
@@ -140,8 +143,8 @@ def privileged_layout(policy: FrameLayout, randomization_columns: Sequence[str],
         Field("foot_force", 2, "500 N", "foot normal forces F_z / 500 N, left and right (0 after a reset)"),
         Field("randomization", len(randomization_columns), "-",
               "Table III parameters (v - c) / h, c and h the centre and half-width of the range",
-              tuple(randomization_columns)),
-        Field("rho", 1, "-", "upper-body curriculum intensity rho"),
+              tuple(randomization_columns), prescaled=True),
+        Field("rho", 1, "-", "upper-body curriculum intensity rho", prescaled=True),
     ))
 
 

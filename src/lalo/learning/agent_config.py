@@ -44,6 +44,9 @@ class NetworkConfig:
     hidden_dims: list[int] = field(default_factory=lambda: [512, 256, 256])   # Table IV
     activation: str = "elu"
     obs_normalization: bool = True
+    raw_prescaled_fields: bool = True
+    """Ours: the input normalizer passes the frame fields marked ``prescaled`` (the critic's Table III parameters and
+    rho, already in [-1, 1]) through unnormalized (:mod:`lalo.learning.normalization`); false: rsl-rl's."""
 
 
 @dataclass

@@ -34,6 +34,7 @@ from rsl_rl.utils import reduce_gradients_in_buckets, resolve_class, resolve_obs
 from tensordict import TensorDict
 
 from lalo.learning.estimator import EST_TARGET_DIM, EstimatorConfig, HistoryEstimator
+from lalo.learning.normalization import pass_prescaled_through, prescaled_mask
 from lalo.learning.rollout_checks import DeferredNaNCheck
 
 __all__ = [
@@ -313,11 +314,21 @@ class LaloPPO(PPO):
         alg_cfg = resolve_rnd_config(alg_cfg, obs, cfg["obs_groups"], env)
         alg_cfg = resolve_symmetry_config(alg_cfg, env)
 
+        raw_actor = actor_cfg.pop("raw_prescaled_fields", False)
+        raw_critic = critic_cfg.pop("raw_prescaled_fields", False)
         actor: MLPModel = actor_class(obs, cfg["obs_groups"], "actor", env.num_actions, **actor_cfg).to(device)
-        print(f"Actor Model: {actor}")
         if alg_cfg.pop("share_cnn_encoders", None):
             critic_cfg["cnns"] = actor.cnns
         critic: MLPModel = critic_class(obs, cfg["obs_groups"], "critic", 1, **critic_cfg).to(device)
+        # ours: the Table III columns (already in [-1, 1]) bypass the normalizers (lalo.learning.normalization)
+        frames = getattr(env, "frames", None) or {}
+        widths = {g: obs[g].shape[-1] for g in obs.keys()}
+        for model, raw, key in ((actor, raw_actor, "actor"), (critic, raw_critic, "critic")):
+            if raw and hasattr(model, "obs_normalizer"):
+                pass_prescaled_through(model, "obs_normalizer", prescaled_mask(frames, cfg["obs_groups"][key], widths))
+        if est_cfg.raw_prescaled_fields:
+            pass_prescaled_through(estimator.target, "normalizer", prescaled_mask(frames, [SUCCESSOR_GROUP], widths))
+        print(f"Actor Model: {actor}")
         print(f"Critic Model: {critic}")
 
         storage = EstimatorRolloutStorage("rl", env.num_envs, cfg["num_steps_per_env"], obs, [env.num_actions], device)

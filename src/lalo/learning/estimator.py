@@ -84,6 +84,9 @@ class EstimatorConfig:
     lr_follows_ppo: bool = False
     """If True the estimator's lr is set to PPO's adaptive lr before each step (as HIMLoco's code does)."""
     obs_normalization: bool = True
+    raw_prescaled_fields: bool = True
+    """Ours: the target encoder's normalizer passes the successor frame's pre-scaled fields (Table III parameters,
+    rho) through unnormalized (:mod:`lalo.learning.normalization`); false: rsl-rl's normalization of every column."""
     """Empirical normalisation of the history (exported with the policy) and of the successor input."""
 
     def __post_init__(self) -> None:
@@ -107,7 +110,7 @@ class EstimatorConfig:
             raise ValueError(
                 f"EstimatorConfig.swap_reduction must be one of {SWAP_REDUCTIONS}, got {self.swap_reduction!r}"
             )
-        for name in ("lr_follows_ppo", "obs_normalization"):
+        for name in ("lr_follows_ppo", "obs_normalization", "raw_prescaled_fields"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"EstimatorConfig.{name} must be a bool, got {getattr(self, name)!r}")
 

@@ -1,0 +1,91 @@
+"""The critic's and the estimator target's normalizers pass the pre-scaled frame fields (Table III parameters, rho)
+through: a column that was 0 while every world sat at curriculum level 0 has a running std of ~0, and rsl-rl's
+normalizer would multiply its first non-zero values by up to 1 / eps = 100."""
+import pytest
+import torch
+from rsl_rl.modules import EmpiricalNormalization
+
+from lalo.frames import Field, FrameLayout, frame_layouts
+from lalo.learning.normalization import PrescaledPassThrough, pass_prescaled_through, prescaled_mask
+from lalo.learning.runner import LaloRunner, default_train_cfg
+
+
+def _trained(norm, x):
+    norm.train()
+    norm.update(x)
+    return norm
+
+
+def test_a_column_that_was_zero_is_not_amplified():
+    """The push columns of 2026-12-25: 0 for 1.7e7 samples, then a push at level 0.25."""
+    zeros = torch.zeros(4096, 3)
+    zeros[:, 0] = torch.randn(4096)  # a normal column
+    plain = _trained(EmpiricalNormalization(3), zeros)
+    ours = _trained(PrescaledPassThrough(3, torch.tensor([False, True, True])), zeros)
+    push = torch.tensor([[0.5, 0.25, -0.25]])
+    assert plain(push)[0, 1:].abs().min() > 20  # 0.25 / (0 + 1e-2)
+    assert torch.equal(ours(push)[0, 1:], push[0, 1:])
+    assert torch.allclose(ours(push)[0, 0], plain(push)[0, 0])
+    assert set(ours.state_dict()) == set(plain.state_dict())  # checkpoints stay rsl-rl's
+
+
+def test_the_real_critic_frame_marks_the_table_iii_columns_and_rho():
+    frames = frame_layouts(27, 12, [f"p{i}" for i in range(52)])
+    critic = frames["critic"]
+    mask = prescaled_mask(frames, ["critic"], {"critic": critic.dim})
+    sl = critic.slice("randomization")
+    assert int(mask.sum()) == 53 and bool(mask[sl].all()) and bool(mask[critic.slice("rho")].all())
+    assert not bool(mask[: sl.start].any())
+    # the actor's input (policy frame + the estimator's outputs) has none
+    assert not bool(prescaled_mask(frames, ["policy", "estimate"], {"policy": 78, "estimate": 36}).any())
+    with pytest.raises(ValueError, match="139"):
+        prescaled_mask(frames, ["critic"], {"critic": 140})
+
+
+def test_replacing_keeps_the_statistics():
+    norm = _trained(EmpiricalNormalization(4), torch.randn(64, 4) * 3 + 1)
+    owner = torch.nn.Module()
+    owner.norm = norm
+    assert not pass_prescaled_through(owner, "norm", torch.zeros(4, dtype=torch.bool))
+    assert pass_prescaled_through(owner, "norm", torch.tensor([False, False, True, True]))
+    assert isinstance(owner.norm, PrescaledPassThrough)
+    assert torch.equal(owner.norm._std, norm._std) and int(owner.norm.count) == 64
+
+
+@pytest.fixture
+def framed_env(make_env):
+    """The toy env with frame layouts whose privileged tail is marked pre-scaled, as the real env's Table III."""
+
+    class FramedToyEnv(make_env):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            obs = self.get_observations()
+            priv = Field("priv", self.priv_dim, "-", "toy privileged features", prescaled=True)
+            rest = {g: obs[g].shape[-1] - self.priv_dim for g in ("critic", "successor")}
+            self.frames = {g: FrameLayout(g, (Field("rest", rest[g], "-", "-"), priv)) for g in rest}
+
+    return FramedToyEnv
+
+
+@pytest.mark.parametrize("raw", [True, False])
+def test_the_runner_builds_them_and_its_checkpoints_load_either_way(tmp_path, framed_env, raw):
+    torch.manual_seed(0)
+    env = framed_env(num_envs=8, max_episode_length=20)
+    cfg = default_train_cfg(num_steps_per_env=4, save_interval=100, console="none")
+    cfg["critic"]["raw_prescaled_fields"] = raw
+    cfg["algorithm"]["estimator_cfg"]["raw_prescaled_fields"] = raw
+    r = LaloRunner(env, cfg, log_dir=str(tmp_path), device="cpu")
+    kind = PrescaledPassThrough if raw else EmpiricalNormalization
+    assert type(r.alg.critic.obs_normalizer) is kind and type(r.alg.estimator.target.normalizer) is kind
+    assert type(r.alg.actor.obs_normalizer) is EmpiricalNormalization  # the exported actor is rsl-rl's
+    r.learn(2)
+    p = env.priv_dim
+    x = torch.randn(3, env.get_observations()["critic"].shape[-1]) * 5
+    out = r.alg.critic.obs_normalizer(x)
+    assert torch.equal(out[:, -p:], x[:, -p:]) == raw
+    path = r.save(str(tmp_path / "ck.pt"))
+    cfg2 = default_train_cfg(num_steps_per_env=4, save_interval=100, console="none")
+    cfg2["critic"]["raw_prescaled_fields"] = not raw
+    r2 = LaloRunner(framed_env(num_envs=8, max_episode_length=20), cfg2, log_dir=str(tmp_path / "b"), device="cpu")
+    r2.load(path)  # strict: the same keys
+    assert torch.equal(r2.alg.critic.obs_normalizer._std, r.alg.critic.obs_normalizer._std)
