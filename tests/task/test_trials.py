@@ -121,3 +121,51 @@ def test_a_gz_record_is_written_and_read_gzipped(tmp_path):
     (tmp_path / "bad2.json.gz").write_bytes(bytes(raw))
     with pytest.raises(ValueError, match="cannot read the trials report"):
         load_report(tmp_path / "bad2.json.gz")
+
+
+def test_a_worker_ends_when_its_run_is_killed(tmp_path):
+    """``--jobs N``: a run killed by SIGKILL (or SIGTERM, which Python does not turn into an exception) takes its
+    worker processes with it within about a second, instead of leaving them running trials for nobody."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    pid_file, script = tmp_path / "worker.pid", tmp_path / "run.py"
+    script.write_text(f"""
+import multiprocessing, os, time
+from concurrent.futures import ProcessPoolExecutor
+from lalo.task.trials import _worker_init
+
+def work(path):
+    open(path, "w").write(str(os.getpid()))
+    time.sleep(120)
+
+if __name__ == "__main__":
+    pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
+                               initargs=(os.getpid(),))
+    pool.submit(work, {str(pid_file)!r})
+    time.sleep(120)
+""")
+    parent = subprocess.Popen([sys.executable, str(script)])
+    try:
+        deadline = time.time() + 60
+        while not (pid_file.exists() and pid_file.read_text()) and time.time() < deadline:
+            time.sleep(0.2)
+        worker = int(pid_file.read_text())
+        os.kill(parent.pid, signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.time() + 10
+        while time.time() < deadline:
+            try:
+                os.kill(worker, 0)
+            except ProcessLookupError:
+                break
+            time.sleep(0.2)
+        else:
+            os.kill(worker, signal.SIGKILL)
+            raise AssertionError("the worker outlived its killed parent by 10 s")
+    finally:
+        if parent.poll() is None:
+            parent.kill()

@@ -16,6 +16,8 @@ import json
 import multiprocessing
 import os
 import pickle
+import threading
+import time
 import traceback
 import zlib
 from collections import Counter
@@ -130,7 +132,7 @@ def run_trials(policy_dir: str | os.PathLike, trials: Sequence[TrialConfig],
                          f"processes (a module-level function or a functools.partial of one, not a lambda): {e}") from e
     done: dict[int, EpisodeResult] = {}
     pool = ProcessPoolExecutor(max_workers=min(jobs, len(trials)), mp_context=multiprocessing.get_context("spawn"),
-                               initializer=_worker_init)
+                               initializer=_worker_init, initargs=(os.getpid(),))
     try:
         running = {pool.submit(_run_one, policy_dir, trial, estimator_for, max_time, episode_kwargs): i
                    for i, trial in enumerate(trials)}
@@ -163,10 +165,26 @@ def _stop(pool: ProcessPoolExecutor) -> None:
         proc.join(timeout=10)
 
 
-def _worker_init() -> None:
+def _worker_init(parent_pid: int | None = None) -> None:
     import torch
 
     torch.set_num_threads(1)   # TaskEpisode.run sets it for the episode; this covers loading the policy too
+    exit_with_parent(os.getppid() if parent_pid is None else parent_pid)
+
+
+def exit_with_parent(parent_pid: int, period: float = 1.0) -> threading.Thread:
+    """End this (worker) process within ``period`` s of the process ``parent_pid`` ending. A run killed by a signal
+    Python cannot catch (SIGTERM, SIGKILL) otherwise leaves its workers running their trials for nobody (seen
+    2026-12-25: two orphaned workers of a killed ``--jobs 2`` run still busy 23 min later)."""
+    def watch() -> None:
+        while True:
+            time.sleep(period)
+            if os.getppid() != parent_pid:   # re-parented: the parent is gone
+                os._exit(1)
+
+    t = threading.Thread(target=watch, name="exit-with-parent", daemon=True)
+    t.start()
+    return t
 
 
 def _episode(policy_dir, trial: TrialConfig, estimator_for, max_time: float, episode_kwargs: dict) -> EpisodeResult:
