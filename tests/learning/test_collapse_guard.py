@@ -161,7 +161,9 @@ def test_roll_back_restores_weights_and_lowers_the_learning_rate(make):
         for p in r.alg.actor.parameters():
             p.add_(1.0)
     r.alg.learning_rate = 1e-9  # what the adaptive schedule does during a collapse
+    wall = r.run_wall_s()
     r.roll_back(target, it=5)
+    assert r.run_wall_s() >= wall  # the run's clock goes on: not the checkpoint's
     saved = load_checkpoint(target.path)["actor_state_dict"]
     for k, v in r.alg.actor.state_dict().items():
         assert torch.equal(v, saved[k]), k

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import hashlib
 import os
+import time
 from pathlib import Path
 
 import pytest
+
 import torch
 
 FRAME_DIM = 78  # contracts.md "policy" frame
@@ -217,6 +219,10 @@ def test_resume_continues_iterations_without_overwriting(make_runner, tmp_path: 
     # the logger's totals continue over the resume ("Total steps" of iteration 3 = 4 collections)
     assert load_checkpoint(log_dir / "model_1.pt")["progress"]["env_steps"] == 2 * per_iteration
     assert load_checkpoint(log_dir / "model_3.pt")["progress"]["env_steps"] == 4 * per_iteration
+    # and so does the wall clock (time to target counts the whole run, not the resumed process)
+    wall_1, wall_3 = (load_checkpoint(log_dir / f"model_{i}.pt")["progress"]["wall_s"] for i in (1, 3))
+    assert 0 < wall_1 < wall_3 and b.run_wall_s() > wall_3
+    assert b.target_watch is not None and abs((time.time() - b.target_watch.t0) - b.run_wall_s()) < 1.0
     assert not list(log_dir.glob(".*tmp*"))  # no temporary files left behind
     acc = EventAccumulator(str(log_dir))
     acc.Reload()

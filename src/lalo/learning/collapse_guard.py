@@ -303,13 +303,16 @@ class RunnerGuard:
         assert guard is not None
         alg, logger = r.alg, r.logger
         now_len, peak = logger.mean_episode_length(), guard.peak()
-        steps = logger.tot_timesteps
+        steps, wall = logger.tot_timesteps, (r._wall_before, getattr(r.target_watch, "t0", None))
         if target.in_memory:  # a copy: the optimiser's state would otherwise alias (and later move) the snapshot
             r.load_state(copy.deepcopy(self._snapshots[target.iteration]), target.path)
         else:
             r.load(target.path)
         r.current_learning_iteration = it
         logger.tot_timesteps = steps
+        r._wall_before = wall[0]  # the run's clock goes on, as its step count does
+        if wall[1] is not None:
+            r.target_watch.t0 = wall[1]
         # the checkpoint's learning rate (its optimiser's), not the collapsed run's: the adaptive schedule has
         # usually driven that to ~0 by the time the collapse is seen
         alg.learning_rate = float(alg.optimizer.param_groups[0]["lr"]) * guard.cfg.lr_factor

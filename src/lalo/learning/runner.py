@@ -133,6 +133,7 @@ class LaloRunner(OnPolicyRunner):
             if stale:
                 warnings.warn(f"removed the temporary file(s) of killed checkpoint save(s): {stale}")
         self._t_built = time.time()
+        self._wall_before = 0.0  # seconds of this run spent in earlier processes (a resumed checkpoint's progress)
         self.target_watch = None
         if self.logger.log_dir is not None and train_cfg.get("target_watch", True):
             self.target_watch = TargetWatch.from_targets_file(self.logger.log_dir)
@@ -173,6 +174,11 @@ class LaloRunner(OnPolicyRunner):
     @progress.setter
     def progress(self, line: ProgressLine) -> None:
         self.logger.progress = line
+
+    def run_wall_s(self) -> float:
+        """Wall-clock seconds of this run so far: this process's since the runner was built, plus those of the
+        processes before a resume (carried in the checkpoint's ``progress``)."""
+        return self._wall_before + (time.time() - self._t_built)
 
     @property
     def last_saved(self) -> tuple[int, str] | None:
@@ -251,7 +257,7 @@ class LaloRunner(OnPolicyRunner):
         saved["infos"] = infos
         saved["extra_state"] = self._env_state()
         # the logger's totals, so a resumed run's "Total steps" continues instead of restarting at 0
-        saved["progress"] = {"env_steps": int(self.logger.tot_timesteps)}
+        saved["progress"] = {"env_steps": int(self.logger.tot_timesteps), "wall_s": self.run_wall_s()}
         saved["lalo_checkpoint_version"] = CHECKPOINT_VERSION
         atomic_torch_save(saved, target)
         if self.logger.log_dir is not None:  # the run directory's ledger: "newest" = along this branch
@@ -290,8 +296,11 @@ class LaloRunner(OnPolicyRunner):
             self.current_learning_iteration = int(ckpt["iter"])
             self._iteration_completed = True
             progress = ckpt.get("progress")  # absent in checkpoints written before it was added
-            if progress is not None:  # (not the elapsed time: rsl-rl's ETA divides it by this process's iterations)
+            if progress is not None:  # (not rsl-rl's elapsed time: its ETA divides it by this process's iterations)
                 self.logger.tot_timesteps = int(progress["env_steps"])
+                self._wall_before = float(progress.get("wall_s", 0.0))  # absent before 2026-12-25
+                if self.target_watch is not None:  # time to target counts the whole run's wall clock
+                    self.target_watch.t0 = self._t_built - self._wall_before
         extra_state = ckpt.get("extra_state")
         if extra_state is not None and (load_cfg is None or load_cfg.get("extra_state", True)):
             if callable(getattr(self.env, "load_state_dict", None)):

@@ -44,7 +44,8 @@ class FirstPass:
     value: float
     iteration: int
     env_steps: int
-    wall_s: float         # since the runner was built (the env was built before it: see lalo-train's summary.json)
+    wall_s: float         # since the run's first runner was built, over resumes (the env was built before it: see
+    #                       lalo-train's summary.json; checkpoints of before 2026-12-25 count from the resume)
     measured: float
 
 
