@@ -205,6 +205,10 @@ def test_a_collapse_between_checkpoints_rolls_back_to_a_snapshot(make, tmp_path)
     restored_it = ev[0]["restored_iteration"]
     assert 11 < restored_it < 18 and restored_it in taken
     assert len(r.run_guard._snapshots) <= 4
+    # nothing kept between the restored state and the rollback (the abandoned branch) is a target any more
+    rolled = ev[0]["iteration"]
+    assert all(c.iteration <= restored_it or c.iteration > rolled for c in r.collapse_guard.saved)
+    assert all(k <= restored_it or k > rolled for k in r.run_guard._snapshots)
     kept = r.run_guard._snapshots.get(restored_it)
     if kept is not None:
         for k, v in kept["actor_state_dict"].items():

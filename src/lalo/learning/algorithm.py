@@ -314,8 +314,8 @@ class LaloPPO(PPO):
         alg_cfg = resolve_rnd_config(alg_cfg, obs, cfg["obs_groups"], env)
         alg_cfg = resolve_symmetry_config(alg_cfg, env)
 
-        raw_actor = actor_cfg.pop("raw_prescaled_fields", False)
-        raw_critic = critic_cfg.pop("raw_prescaled_fields", False)
+        raw_actor = actor_cfg.pop("raw_prescaled_fields", True)   # the defaults of NetworkConfig
+        raw_critic = critic_cfg.pop("raw_prescaled_fields", True)
         actor: MLPModel = actor_class(obs, cfg["obs_groups"], "actor", env.num_actions, **actor_cfg).to(device)
         if alg_cfg.pop("share_cnn_encoders", None):
             critic_cfg["cnns"] = actor.cnns

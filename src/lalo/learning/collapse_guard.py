@@ -310,6 +310,11 @@ class RunnerGuard:
             r.load(target.path)
         r.current_learning_iteration = it
         logger.tot_timesteps = steps
+        # what was kept after the restored state belongs to the abandoned branch (the onset margin excluded some
+        # of it as possibly broken): a later collapse must not return there (the checkpoint files stay on disk)
+        guard.saved = [c for c in guard.saved if c.iteration <= target.iteration]
+        for k in [k for k in self._snapshots if k > target.iteration]:
+            del self._snapshots[k]
         r._wall_before = wall[0]  # the run's clock goes on, as its step count does
         if wall[1] is not None:
             r.target_watch.t0 = wall[1]

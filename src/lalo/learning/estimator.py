@@ -84,10 +84,10 @@ class EstimatorConfig:
     lr_follows_ppo: bool = False
     """If True the estimator's lr is set to PPO's adaptive lr before each step (as HIMLoco's code does)."""
     obs_normalization: bool = True
+    """Empirical normalisation of the history (exported with the policy) and of the successor input."""
     raw_prescaled_fields: bool = True
     """Ours: the target encoder's normalizer passes the successor frame's pre-scaled fields (Table III parameters,
     rho) through unnormalized (:mod:`lalo.learning.normalization`); false: rsl-rl's normalization of every column."""
-    """Empirical normalisation of the history (exported with the policy) and of the successor input."""
 
     def __post_init__(self) -> None:
         self.history_length = _check_int("history_length", self.history_length, minimum=1)

@@ -56,7 +56,8 @@ def pass_prescaled_through(owner: torch.nn.Module, attr: str, mask: torch.Tensor
     old = getattr(owner, attr)
     if not bool(mask.any()) or not isinstance(old, EmpiricalNormalization):
         return False
-    new = PrescaledPassThrough(int(mask.numel()), mask.to(old._mean.device), eps=old.eps, until=old.until)
+    device = old._mean.device
+    new = PrescaledPassThrough(int(mask.numel()), mask.to(device), eps=old.eps, until=old.until).to(device)
     new.load_state_dict(old.state_dict())
     new.train(old.training)
     setattr(owner, attr, new)
