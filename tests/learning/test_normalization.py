@@ -89,3 +89,26 @@ def test_the_runner_builds_them_and_its_checkpoints_load_either_way(tmp_path, fr
     r2 = LaloRunner(framed_env(num_envs=8, max_episode_length=20), cfg2, log_dir=str(tmp_path / "b"), device="cpu")
     r2.load(path)  # strict: the same keys
     assert torch.equal(r2.alg.critic.obs_normalizer._std, r.alg.critic.obs_normalizer._std)
+
+
+def test_critic_input_check_sees_the_amplification(tmp_path):
+    """experiments/critic_input_check.py on a critic whose Table III columns never varied (std 0): a level-0.25
+    world enters at 0.25 / 1e-2 = 25 through rsl-rl's normalizer, and moves the value more than passed through."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location(
+        "critic_input_check", Path(__file__).resolve().parents[2] / "experiments" / "critic_input_check.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    torch.manual_seed(0)
+    critic = frame_layouts(27, 12, [f"p{i}" for i in range(52)])["critic"]
+    mlp = torch.nn.Sequential(torch.nn.Linear(critic.dim, 64), torch.nn.ELU(), torch.nn.Linear(64, 1))
+    std = torch.ones(1, critic.dim)
+    std[0, critic.slice("randomization")] = 0.0
+    sd = {"obs_normalizer._mean": torch.zeros(1, critic.dim), "obs_normalizer._std": std,
+          **{f"mlp.{k}": v for k, v in mlp.state_dict().items()}}
+    torch.save({"critic_state_dict": sd}, tmp_path / "ck.pt")
+    r = mod.check(str(tmp_path / "ck.pt"), level=0.25)
+    assert r["tiny_std_columns"] == 52 and abs(r["max_input_rsl_rl"] - 100.0) < 1e-3   # push_active: 1 / 1e-2
+    assert r["dvalue_rsl_rl"] > 5 * r["dvalue_passed_through"]
