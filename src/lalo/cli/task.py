@@ -153,6 +153,8 @@ def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> d
     # The rules: every rule ("machine_config") decides where the record has them; "machine" (the changes from the
     # defaults of its time) only where it has not.
     was = old.get("machine_config")
+    if was is not None:  # records of before 2026-12-25 ran the stand corrections always: what "auto" does for the
+        was = {"stand_correction": "auto", **was}   # policies they could run (none had a stand mode)
     skip = ("machine", "machine_config") if was is not None else ("machine_config",)
     diff = [f"{k} {old.get(k)!r} (record) vs {settings[k]!r} (now)" for k in settings
             if k not in skip and old.get(k) != settings[k]]

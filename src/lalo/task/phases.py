@@ -124,6 +124,12 @@ class MachineConfig:
     arm_speed_fraction: float = 0.25   # arm joints peak at this fraction of their velocity limit
     waist_speed: float = 0.3           # rad/s peak of the waist (its reaction on the base makes the robot step)
     loaded_stand_vx: float = -0.2      # m/s commanded to stand still with a box (see BoxTaskMachine._stand)
+    stand_correction: Literal["auto", "on", "off"] = "auto"
+    """Whether ``loaded_stand_vx`` / ``heavy_stand_vx`` apply: they correct a policy that stands at any zero command
+    (the shipped one drifts forward with a box at 0 and stands at -0.2 m/s, as it does not walk backward). A policy
+    with an explicit stand mode (``policy.json`` ``phase.in_stand_modes: zero``) walks backward at them: iteration
+    890 of 2026-12-25 placed 0 of 10 pallet trials with them, moving 0.7-1.4 m while its waist turned the box. "auto"
+    (:func:`resolve_stand_correction`): on for the former, off (0 m/s) for the latter."""
     heavy_mass: float = 6.0
     """kg: from this box mass on, the heavy-box rules below replace ``loaded_stand_vx`` and the stand-up at once
     (the shipped policy holds a 5 kg box with them off; docs/task.md, *Heavy boxes*)."""
@@ -163,11 +169,22 @@ class MachineConfig:
     def __post_init__(self):
         if self.pick_heading not in ("box", "source"):
             raise ValueError(f"MachineConfig.pick_heading must be 'box' or 'source', got {self.pick_heading!r}")
+        if self.stand_correction not in ("auto", "on", "off"):
+            raise ValueError(f"MachineConfig.stand_correction must be 'auto', 'on' or 'off', got "
+                             f"{self.stand_correction!r}")
         for name in ("association_radius", "placed_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"MachineConfig.{name} must be > 0 m, got {getattr(self, name)!r}")
         if not self.higher_box_margin >= 0:   # NaN too
             raise ValueError(f"MachineConfig.higher_box_margin must be >= 0 m, got {self.higher_box_margin!r}")
+
+
+def resolve_stand_correction(cfg: MachineConfig, stand_phase: str) -> MachineConfig:
+    """``cfg`` with its stand-with-a-box speeds for a policy whose phase features while standing are
+    ``stand_phase`` (:class:`lalo.eval.deployment.DeploymentSpec`): 0 where ``stand_correction`` is "off", or "auto"
+    with an explicit stand mode ("zero")."""
+    off = cfg.stand_correction == "off" or (cfg.stand_correction == "auto" and stand_phase == "zero")
+    return dataclasses.replace(cfg, loaded_stand_vx=0.0, heavy_stand_vx=0.0) if off else cfg
 
 
 def machine_config(overrides: Sequence[str] = (), base: MachineConfig | None = None) -> MachineConfig:
