@@ -30,9 +30,9 @@ class Plant:
     height following z* at 0.5 m/s, arms tracking exactly; boxes static until held, a released box on its slot."""
 
     def __init__(self, boxes: list[np.ndarray], q0: np.ndarray, start: tuple[float, float, float] = (0.0, 0.0, 0.0),
-                 turn_gain: float = 0.5):
+                 turn_gain: float = 0.5, lateral: bool = False):
         self.x, self.y, self.yaw = start
-        self.turn_gain = turn_gain
+        self.turn_gain, self.lateral = turn_gain, lateral   # lateral: it steps sideways at vy (an omni policy)
         self.h = 0.85
         self.q = q0.copy()
         self.boxes = [b.copy() for b in boxes]
@@ -46,10 +46,10 @@ class Plant:
         return T
 
     def apply(self, cmd: np.ndarray, q: np.ndarray) -> None:
-        vx, _, wz, z = cmd
-        vx = max(vx, 0.0)
-        self.x += vx * math.cos(self.yaw) * DT
-        self.y += vx * math.sin(self.yaw) * DT
+        vx, vy, wz, z = cmd
+        vx, vy = max(vx, 0.0), (vy if self.lateral else 0.0)
+        self.x += (vx * math.cos(self.yaw) - vy * math.sin(self.yaw)) * DT
+        self.y += (vx * math.sin(self.yaw) + vy * math.cos(self.yaw)) * DT
         self.yaw += self.turn_gain * wz * DT
         self.h += float(np.clip(z - self.h, -0.005, 0.005))
         self.q = np.asarray(q, dtype=np.float64).copy()
@@ -73,7 +73,7 @@ def _layout(trial):
     return L, boxes
 
 
-def _run_both(planner, trials, starts=None, t_max=90.0, cfg=None, cycles=2, hide_top_until=None):
+def _run_both(planner, trials, starts=None, t_max=90.0, cfg=None, cycles=2, hide_top_until=None, lateral=False):
     """Step the Python machines and the batched machine on kinematic plants of ``trials`` (the same observations);
     assert equal transitions, times, reasons, cycle times and plant poses; return both. ``hide_top_until[i]``: world
     i's frames miss box 0 (the pallet's top box) before this time (s)."""
@@ -89,8 +89,8 @@ def _run_both(planner, trials, starts=None, t_max=90.0, cfg=None, cycles=2, hide
                for t, (lay, _) in zip(trials, layouts)]
     batched = BatchedTaskMachine(goal, planner, [t.box_mass for t in trials], cfg,
                                  source_centers=torch.tensor(np.stack([lay.source_center for lay, _ in layouts])))
-    plants_s = [Plant(b, planner.ready, st) for (_, b), st in zip(layouts, starts)]
-    plants_b = [Plant(b, planner.ready, st) for (_, b), st in zip(layouts, starts)]
+    plants_s = [Plant(b, planner.ready, st, lateral=lateral) for (_, b), st in zip(layouts, starts)]
+    plants_b = [Plant(b, planner.ready, st, lateral=lateral) for (_, b), st in zip(layouts, starts)]
     N, B = len(trials), len(layouts[0][1])
     t, k = 0.0, 0
     comp_checked = 0
@@ -305,3 +305,21 @@ def test_a_box_seen_on_top_of_the_tracked_one_takes_the_track_in_both_machines(p
     singles, _ = _run_both(planner, trials, starts, t_max=40.0, cycles=1, hide_top_until=[3.0, 2.0],
                            cfg=MachineConfig(higher_box_margin=10.0))
     assert [m.tracked_at_pick[2, 3] for m in singles] == pytest.approx([top_z - 0.30] * 2, abs=1e-6)
+
+
+def test_sidestep_on_the_final_line_in_both_machines(planner):
+    """``sidestep: on`` (what "auto" resolves to for a policy with a stand mode): on the final line the command
+    carries vy toward it, the same in both machines; a plant that steps sideways then gets there with it."""
+    trials = [TrialConfig(scenario="pallet", box_mass=5.0, box_offset=(0.0, 0.06)),
+              TrialConfig(scenario="pallet", box_mass=5.0, box_offset=(0.03, -0.07), box_yaw_deg=5.0)]
+    cfg = MachineConfig(sidestep="on")
+    singles, batched = _run_both(planner, trials, cfg=cfg, cycles=1, lateral=True)
+    assert all(m.phase == Phase.DONE for m in singles)
+    single = BoxTaskMachine(TaskGoal(source_center=np.zeros(3), source_yaw=0.0, place_targets=[np.eye(4)],
+                                     place_yaw=0.0, cycles=1), planner, cfg)
+    single.phase, single.nav_kind, single.nav_goal = Phase.NAV_APPROACH, "pick", (np.array([1.0, 0.1]), 0.0)
+    cmd = single._nav_step(0.0, TaskObservation(0.0, np.zeros(2), 0.0, 0.85, np.eye(4), planner.ready))
+    assert cmd[1] == pytest.approx(cfg.sidestep_gain * 0.1)   # the line 0.1 m to the left: step left
+    off = dataclasses.replace(cfg, sidestep="off")
+    single.cfg = off
+    assert single._nav_step(0.0, TaskObservation(0.0, np.zeros(2), 0.0, 0.85, np.eye(4), planner.ready))[1] == 0.0

@@ -200,17 +200,19 @@ def test_a_frame_without_the_tracked_box_does_not_hand_the_track_to_its_neighbou
 def test_the_stand_correction_follows_the_policy():
     """The stand-with-a-box speeds correct the shipped policy (no stand mode); a policy with an explicit stand mode
     walks backward at them, so "auto" drops them for it; --machine stand_correction=on|off decides by hand."""
-    from lalo.task.phases import machine_config, resolve_stand_correction
+    from lalo.task.phases import machine_config, resolve_for_policy
 
     cfg = MachineConfig()
     assert cfg.stand_correction == "auto"
-    shipped, stand_mode = resolve_stand_correction(cfg, "clock"), resolve_stand_correction(cfg, "zero")
+    shipped, stand_mode = resolve_for_policy(cfg, "clock"), resolve_for_policy(cfg, "zero")
     assert (shipped.loaded_stand_vx, shipped.heavy_stand_vx) == (cfg.loaded_stand_vx, cfg.heavy_stand_vx) != (0, 0)
     assert (stand_mode.loaded_stand_vx, stand_mode.heavy_stand_vx) == (0.0, 0.0)
     on = machine_config(["stand_correction=on"])
-    assert resolve_stand_correction(on, "zero").loaded_stand_vx == cfg.loaded_stand_vx
-    assert resolve_stand_correction(machine_config(["stand_correction=off"]), "clock").heavy_stand_vx == 0.0
+    assert resolve_for_policy(on, "zero").loaded_stand_vx == cfg.loaded_stand_vx
+    assert resolve_for_policy(machine_config(["stand_correction=off"]), "clock").heavy_stand_vx == 0.0
     with pytest.raises(ValueError, match="stand_correction"):
         machine_config(["stand_correction=sometimes"])
     with pytest.raises(ValueError, match="stand_correction"):
         MachineConfig(stand_correction="yes")
+    assert stand_mode.sidestep == "on" and shipped.sidestep == "off"   # "auto" resolved per policy
+    assert resolve_for_policy(machine_config(["sidestep=off"]), "zero").sidestep == "off"

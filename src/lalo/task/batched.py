@@ -59,7 +59,7 @@ from lalo.task.boxes import _CUBE_GROUP
 from lalo.task.episode import HEIGHT_GROUPS, EpisodeResult, _yaw_diff, initial_data
 from lalo.task.manipulation import ArmPlanner, GraspConfig
 from lalo.task.perception import BatchedGroundTruthBoxEstimator, GroundTruthEstimatorConfig
-from lalo.task.phases import MachineConfig, TaskGoal, resolve_stand_correction
+from lalo.task.phases import MachineConfig, TaskGoal, resolve_for_policy
 from lalo.task.scene import TrialConfig, build_task_model
 
 __all__ = ["BatchedTrials"]
@@ -182,7 +182,7 @@ class BatchedTrials:
         self.robot = load_robot(spec.robot)
         self.latency_ms, self.perception_period = float(latency_ms), float(perception_period)
         self.perception_latency, self.dropout = float(perception_latency), float(dropout)
-        self.mcfg = resolve_stand_correction(machine or MachineConfig(), spec.stand_phase)
+        self.mcfg = resolve_for_policy(machine or MachineConfig(), spec.stand_phase)
         self.planner = ArmPlanner(self.robot, box_size=trials[0].box_size, cfg=grasp)
         # one compiled scene per trial (the reference of the per-world fields), the batch model from the highest
         scenes = [build_task_model(self.robot, t) for t in trials]

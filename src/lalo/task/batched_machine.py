@@ -378,7 +378,8 @@ class BatchedTaskMachine:
         self._go(t, stop, Phase.NAV_STOP, "stop {v:.2f} m before the pick pose", along)
         go_on = mp & ~missed & ~stop
         wz = self._steer(c.heading_gain * err + c.cross_track_gain * cross)
-        cmd = torch.where(go_on[:, None], torch.stack([torch.full_like(z, c.approach_speed), zero, wz, z], -1), cmd)
+        vy = (c.sidestep_gain * cross).clamp(-c.sidestep_speed, c.sidestep_speed) if c.sidestep == "on" else zero
+        cmd = torch.where(go_on[:, None], torch.stack([torch.full_like(z, c.approach_speed), vy, wz, z], -1), cmd)
         # NAV_STOP
         ms = m & (ph == P[Phase.NAV_STOP])
         add = ms & upd

@@ -40,7 +40,7 @@ from lalo.task.grasp import WeldGrasp
 from lalo.task.manipulation import ArmPlanner, GraspConfig
 from lalo.task.perception import BoxPoseEstimator, CameraObservation, box_pose_error
 from lalo.task.phases import (NAV_PHASES, BoxTaskMachine, MachineConfig, Phase, TaskGoal, TaskObservation,
-                              resolve_stand_correction)
+                              resolve_for_policy)
 from lalo.task.scene import VIEW_CAMERA, TaskLayout, TrialConfig, build_task_model
 
 __all__ = ["EpisodeResult", "TASK_HEAD_CAMERA", "TaskEpisode", "head_camera_observation", "initial_data"]
@@ -218,7 +218,7 @@ class TaskEpisode:
         self.latency_ms = float(latency_ms)
         self.perception_period = float(perception_period)
         mcfg = dataclasses.replace(machine or MachineConfig(), nominal_mass=trial.box_mass)   # plans for this box
-        mcfg = resolve_stand_correction(mcfg, self.spec.stand_phase)
+        mcfg = resolve_for_policy(mcfg, self.spec.stand_phase)
         self.planner = planner or ArmPlanner(self.robot, box_size=trial.box_size, cfg=grasp)
         L: TaskLayout = self.layout
         goal = TaskGoal(source_center=L.source_center, source_yaw=L.source_yaw, place_targets=L.place_targets,

@@ -79,6 +79,14 @@ class MachineConfig:
     steer_deadband: float = 0.1        # rad/s: smaller steering requests are not sent
     min_turn_rate: float = 0.6         # rad/s: smaller ones the policy ignores
     cross_track_gain: float = 2.0      # wz per m of lateral error on the final line
+    sidestep: Literal["auto", "on", "off"] = "auto"
+    """On the final line, also step sideways toward it: vy = ``sidestep_gain`` x the lateral offset, at most
+    ``sidestep_speed``. For a policy that walks sideways; the shipped one stands for sideways commands. "auto"
+    (:func:`resolve_for_policy`): on for a policy with a stand mode (``phase.in_stand_modes: zero``, the omni
+    recipes), off otherwise. Iteration 890 of 2026-12-25, which turns at a third of the commanded rate, missed the
+    final line by 0.27-0.28 m three times in 2 of 10 pallet trials with steering alone."""
+    sidestep_gain: float = 1.0         # m/s per m of lateral offset
+    sidestep_speed: float = 0.2        # m/s at most (the trained lateral range is +-0.4 m/s)
     standoff: float = 0.44             # m, pelvis to box centre along the heading when grasping
     pick_heading: Literal["box", "source"] = "source"
     """the heading of the pick stand pose, ``standoff`` from the box centre either way: ``"source"``, the source's
@@ -129,7 +137,7 @@ class MachineConfig:
     (the shipped one drifts forward with a box at 0 and stands at -0.2 m/s, as it does not walk backward). A policy
     with an explicit stand mode (``policy.json`` ``phase.in_stand_modes: zero``) walks backward at them: iteration
     890 of 2026-12-25 placed 0 of 10 pallet trials with them, moving 0.7-1.4 m while its waist turned the box. "auto"
-    (:func:`resolve_stand_correction`): on for the former, off (0 m/s) for the latter."""
+    (:func:`resolve_for_policy`): on for the former, off (0 m/s) for the latter."""
     heavy_mass: float = 6.0
     """kg: from this box mass on, the heavy-box rules below replace ``loaded_stand_vx`` and the stand-up at once
     (the shipped policy holds a 5 kg box with them off; docs/task.md, *Heavy boxes*)."""
@@ -169,9 +177,12 @@ class MachineConfig:
     def __post_init__(self):
         if self.pick_heading not in ("box", "source"):
             raise ValueError(f"MachineConfig.pick_heading must be 'box' or 'source', got {self.pick_heading!r}")
-        if self.stand_correction not in ("auto", "on", "off"):
-            raise ValueError(f"MachineConfig.stand_correction must be 'auto', 'on' or 'off', got "
-                             f"{self.stand_correction!r}")
+        for key in ("stand_correction", "sidestep"):
+            if getattr(self, key) not in ("auto", "on", "off"):
+                raise ValueError(f"MachineConfig.{key} must be 'auto', 'on' or 'off', got {getattr(self, key)!r}")
+        if not (self.sidestep_gain >= 0 and 0 <= self.sidestep_speed <= 0.4):
+            raise ValueError(f"MachineConfig.sidestep_gain must be >= 0 and sidestep_speed in [0, 0.4] m/s, got "
+                             f"{self.sidestep_gain}, {self.sidestep_speed}")
         for name in ("association_radius", "placed_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"MachineConfig.{name} must be > 0 m, got {getattr(self, name)!r}")
@@ -179,12 +190,17 @@ class MachineConfig:
             raise ValueError(f"MachineConfig.higher_box_margin must be >= 0 m, got {self.higher_box_margin!r}")
 
 
-def resolve_stand_correction(cfg: MachineConfig, stand_phase: str) -> MachineConfig:
-    """``cfg`` with its stand-with-a-box speeds for a policy whose phase features while standing are
-    ``stand_phase`` (:class:`lalo.eval.deployment.DeploymentSpec`): 0 where ``stand_correction`` is "off", or "auto"
-    with an explicit stand mode ("zero")."""
-    off = cfg.stand_correction == "off" or (cfg.stand_correction == "auto" and stand_phase == "zero")
-    return dataclasses.replace(cfg, loaded_stand_vx=0.0, heavy_stand_vx=0.0) if off else cfg
+def resolve_for_policy(cfg: MachineConfig, stand_phase: str) -> MachineConfig:
+    """``cfg`` for a policy whose phase features while standing are ``stand_phase``
+    (:class:`lalo.eval.deployment.DeploymentSpec`; "zero": a policy with an explicit stand mode, trained by the omni
+    recipes): the stand-with-a-box speeds 0 where ``stand_correction`` is "off", or "auto" with a stand mode;
+    ``sidestep`` "auto" resolved to "on" with a stand mode, else "off"."""
+    stand_mode = stand_phase == "zero"
+    if cfg.stand_correction == "off" or (cfg.stand_correction == "auto" and stand_mode):
+        cfg = dataclasses.replace(cfg, loaded_stand_vx=0.0, heavy_stand_vx=0.0)
+    if cfg.sidestep == "auto":
+        cfg = dataclasses.replace(cfg, sidestep="on" if stand_mode else "off")
+    return cfg
 
 
 def machine_config(overrides: Sequence[str] = (), base: MachineConfig | None = None) -> MachineConfig:
@@ -558,7 +574,9 @@ class BoxTaskMachine:
                 return self._stand(z)
             err = _wrap(yaw - obs.base_yaw)
             wz = self._steer(cfg.heading_gain * err + cfg.cross_track_gain * cross)
-            return np.array([cfg.approach_speed, 0.0, wz, z])
+            vy = float(np.clip(cfg.sidestep_gain * cross, -cfg.sidestep_speed, cfg.sidestep_speed)) \
+                if cfg.sidestep == "on" else 0.0
+            return np.array([cfg.approach_speed, vy, wz, z])
         # NAV_STOP: stand until the base is still for settle_time
         if tracked_now:
             self._stop_heading += [math.cos(yaw), math.sin(yaw)]
