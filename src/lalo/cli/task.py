@@ -133,6 +133,16 @@ def _trial_settings(args: argparse.Namespace, policy) -> dict:
                                if k != "nominal_mass"}}   # every rule (a changed default too); mass: the trial's
 
 
+def _rules_added_2026_12_25() -> dict:
+    """The MachineConfig rules of 2026-12-25 (stand correction, sidestep) at their defaults."""
+    import dataclasses
+
+    from lalo.task.phases import MachineConfig
+
+    names = ("stand_correction", "sidestep", "sidestep_gain", "sidestep_speed")
+    return {f.name: f.default for f in dataclasses.fields(MachineConfig) if f.name in names}
+
+
 def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> dict:
     """The finished trials of the record at ``path`` that a ``--resume`` keeps (1-based index -> result: every
     trial of the record, whether selected or not); exits naming what differs if the record is of other trials."""
@@ -153,8 +163,8 @@ def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> d
     # The rules: every rule ("machine_config") decides where the record has them; "machine" (the changes from the
     # defaults of its time) only where it has not.
     was = old.get("machine_config")
-    if was is not None:  # records of before 2026-12-25 ran the stand corrections always: what "auto" does for the
-        was = {"stand_correction": "auto", **was}   # policies they could run (none had a stand mode)
+    if was is not None:  # rules added on 2026-12-25 that older records lack: at their defaults, what those records
+        was = {**_rules_added_2026_12_25(), **was}   # ran ("auto" for a policy without a stand mode, as all were)
     skip = ("machine", "machine_config") if was is not None else ("machine_config",)
     diff = [f"{k} {old.get(k)!r} (record) vs {settings[k]!r} (now)" for k in settings
             if k not in skip and old.get(k) != settings[k]]

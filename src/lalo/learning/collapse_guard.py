@@ -9,7 +9,8 @@ length of the logger's last 100 finished episodes (no extra host read) and, when
 checkpoint written before the drop began whose own episode length was healthy. Checkpoints on disk come every
 ``save_interval`` iterations, too rarely for a collapse that takes 5 iterations from the peak (every collapse of
 2026-12-25 on an H100 found none), so while the run is healthy the guard also keeps the runner's state in memory
-every ``snapshot_interval`` iterations (the newest ``snapshots`` of them) and rolls back to those as well. :class:`RunnerGuard` then
+every ``snapshot_interval`` iterations (the newest ``snapshots`` of them) and rolls back to those as well.
+:class:`RunnerGuard` then
 loads it (weights, optimisers, normalisers, env curriculum state), keeps counting iterations and env steps
 from where the run is, sets the learning rate to ``lr_factor`` x the checkpoint's, writes the event to
 ``rollbacks.jsonl`` and ``Train/rollbacks``, and goes on. After ``max_rollbacks`` it stops with :class:`TrainingCollapsedError`.
@@ -303,7 +304,7 @@ class RunnerGuard:
         assert guard is not None
         alg, logger = r.alg, r.logger
         now_len, peak = logger.mean_episode_length(), guard.peak()
-        steps, wall = logger.tot_timesteps, (r._wall_before, getattr(r.target_watch, "t0", None))
+        steps, wall_before = logger.tot_timesteps, r._wall_before
         if target.in_memory:  # a copy: the optimiser's state would otherwise alias (and later move) the snapshot
             r.load_state(copy.deepcopy(self._snapshots[target.iteration]), target.path)
         else:
@@ -315,9 +316,7 @@ class RunnerGuard:
         guard.saved = [c for c in guard.saved if c.iteration <= target.iteration]
         for k in [k for k in self._snapshots if k > target.iteration]:
             del self._snapshots[k]
-        r._wall_before = wall[0]  # the run's clock goes on, as its step count does
-        if wall[1] is not None:
-            r.target_watch.t0 = wall[1]
+        r._wall_before = wall_before  # the run's clock goes on, as its step count does
         # the checkpoint's learning rate (its optimiser's), not the collapsed run's: the adaptive schedule has
         # usually driven that to ~0 by the time the collapse is seen
         alg.learning_rate = float(alg.optimizer.param_groups[0]["lr"]) * guard.cfg.lr_factor

@@ -136,7 +136,7 @@ class LaloRunner(OnPolicyRunner):
         self._wall_before = 0.0  # seconds of this run spent in earlier processes (a resumed checkpoint's progress)
         self.target_watch = None
         if self.logger.log_dir is not None and train_cfg.get("target_watch", True):
-            self.target_watch = TargetWatch.from_targets_file(self.logger.log_dir)
+            self.target_watch = TargetWatch.from_targets_file(self.logger.log_dir, clock=self.run_wall_s)
             on_pass = lambda fp: print(  # noqa: E731
                 f"time to target: {fp.metric} {'<=' if fp.bound == 'max' else '>='} {fp.value:g} first met at "
                 f"iteration {fp.iteration}, {fp.env_steps / 1e6:.1f} M env steps, {fp.wall_s:.0f} s "
@@ -252,10 +252,8 @@ class LaloRunner(OnPolicyRunner):
         target = free_path(path)
         if target != path:
             warnings.warn(f"Checkpoint {path!r} exists; not overwriting, saving to {target!r} instead.")
-        saved = self.alg.save()
-        saved["iter"] = it
+        saved = self._state()
         saved["infos"] = infos
-        saved["extra_state"] = self._env_state()
         # the logger's totals, so a resumed run's "Total steps" continues instead of restarting at 0
         saved["progress"] = {"env_steps": int(self.logger.tot_timesteps), "wall_s": self.run_wall_s()}
         saved["lalo_checkpoint_version"] = CHECKPOINT_VERSION
@@ -279,12 +277,16 @@ class LaloRunner(OnPolicyRunner):
         return self.load_state(ckpt, repr(path), load_cfg, strict)
 
     def snapshot(self) -> dict[str, Any]:
-        """A copy of what :meth:`save` writes (weights, optimisers, normalisers, iteration, env ``extra_state``),
-        kept in memory on the training device; :meth:`load_state` restores it."""
+        """A copy of the state :meth:`save` writes (weights, optimisers, normalisers, iteration, env
+        ``extra_state``), kept in memory on the training device; :meth:`load_state` restores it."""
+        return copy.deepcopy(self._state())
+
+    def _state(self) -> dict[str, Any]:
+        """The learning state of a checkpoint (live tensors, not copies)."""
         saved = self.alg.save()
         saved["iter"] = self.current_learning_iteration
         saved["extra_state"] = self._env_state()
-        return copy.deepcopy(saved)
+        return saved
 
     def load_state(self, ckpt: dict, source: str, load_cfg: dict | None = None, strict: bool = True) -> dict | None:
         """:meth:`load` of a checkpoint already in memory (``source`` names it in errors)."""
@@ -299,8 +301,6 @@ class LaloRunner(OnPolicyRunner):
             if progress is not None:  # (not rsl-rl's elapsed time: its ETA divides it by this process's iterations)
                 self.logger.tot_timesteps = int(progress["env_steps"])
                 self._wall_before = float(progress.get("wall_s", 0.0))  # absent before 2026-12-25
-                if self.target_watch is not None:  # time to target counts the whole run's wall clock
-                    self.target_watch.t0 = self._t_built - self._wall_before
         extra_state = ckpt.get("extra_state")
         if extra_state is not None and (load_cfg is None or load_cfg.get("extra_state", True)):
             if callable(getattr(self.env, "load_state_dict", None)):

@@ -56,17 +56,26 @@ class TargetWatch:
     a policy that falls right after each reset meets the height target trivially, at its start pose."""
 
     def __init__(self, log_dir: str | None, targets: list[tuple[str, str, str, float]], t0: float | None = None,
-                 min_episode_fraction: float = 0.5):
+                 min_episode_fraction: float = 0.5, clock: Callable[[], float] | None = None):
+        """``clock``: the run's wall-clock seconds so far (:meth:`LaloRunner.run_wall_s`, which counts a resumed
+        run's earlier processes too); without it, the seconds since ``t0`` (default: now)."""
         self.log_dir, self.targets = log_dir, targets
         self.min_episode_fraction = min_episode_fraction
-        self.t0 = time.time() if t0 is None else t0
+        start = time.time() if t0 is None else t0
+        self.clock = clock or (lambda: time.time() - start)
         self.passed: dict[str, FirstPass] = {}
         if log_dir is not None and os.path.exists(self.path):  # a resumed run keeps its first passes
             for row in json.loads(open(self.path).read()).get("first_pass", []):
                 self.passed[row["metric"]] = FirstPass(**row)
 
+    @property
+    def t0(self) -> float:
+        """When the run began, as a time.time() (now minus :attr:`clock`)."""
+        return time.time() - self.clock()
+
     @classmethod
-    def from_targets_file(cls, log_dir: str | None, path: str | None = None, t0: float | None = None) -> "TargetWatch":
+    def from_targets_file(cls, log_dir: str | None, path: str | None = None, t0: float | None = None,
+                          clock: Callable[[], float] | None = None) -> "TargetWatch":
         from lalo.eval.targets import load_targets
 
         rows = []
@@ -74,7 +83,7 @@ class TargetWatch:
             key = TRAINING_PROXIES.get(t.metric)
             if key is not None and t.cell is None:
                 rows.append((t.metric, key, t.op, float(t.threshold)))
-        return cls(log_dir, rows + list(EXTRA_TARGETS), t0)
+        return cls(log_dir, rows + list(EXTRA_TARGETS), t0, clock=clock)
 
     @property
     def extra_keys(self) -> list[str]:
@@ -93,7 +102,7 @@ class TargetWatch:
             if metric in self.passed or v is None or not (lasting or key.startswith("Train/")):
                 continue
             if (v <= value) if bound == "max" else (v >= value):
-                fp = FirstPass(metric, key, bound, value, int(it), int(env_steps), time.time() - self.t0, float(v))
+                fp = FirstPass(metric, key, bound, value, int(it), int(env_steps), self.clock(), float(v))
                 self.passed[metric] = fp
                 new.append(fp)
                 if writer is not None:
