@@ -18,3 +18,10 @@ def test_default_policy_loads_and_acts():
 def test_unknown_policy_is_named():
     with pytest.raises(FileNotFoundError, match="no-such-policy.*known"):
         default_policy("no-such-policy")
+
+
+@pytest.mark.parametrize("name", available_policies())
+def test_every_shipped_policy_loads_and_acts(name):
+    policy = lalo.load_exported_policy(default_policy(name))
+    actions = policy(torch.zeros(2, policy.input_dim))
+    assert actions.shape == (2, 12) and torch.isfinite(actions).all()
