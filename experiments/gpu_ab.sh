@@ -55,7 +55,11 @@ poll)
   status; bring_back ;;
 finish)
   EVAL_S=${1:-150}
-  pkill -INT -f "[l]alo[.]cli[.]train"; sleep 8; pkill -f "[l]alo[.]cli[.]train"; sleep 2
+  # SIGTERM: each training ends after its iteration in progress and writes its checkpoint (a background job ignores
+  # SIGINT); SIGKILL for one still running after 30 s
+  pkill -TERM -f "[l]alo[.]cli[.]train"
+  for _ in $(seq 30); do pgrep -f "[l]alo[.]cli[.]train" > /dev/null || break; sleep 1; done
+  pkill -KILL -f "[l]alo[.]cli[.]train"; sleep 1
   status; bring_back
   runs=()
   for d in "$AB"/*/; do

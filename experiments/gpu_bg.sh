@@ -70,7 +70,11 @@ poll)
   progress 8; bring_back ;;
 finish)
   EVAL_S=${1:-90}
-  pkill -INT -f lalo.cli.train; sleep 5; pkill -f lalo.cli.train; sleep 2
+  # SIGTERM: each training ends after its iteration in progress and writes its checkpoint (a background job ignores
+  # SIGINT); SIGKILL for one still running after 30 s
+  pkill -TERM -f "[l]alo[.]cli[.]train"
+  for _ in $(seq 30); do pgrep -f "[l]alo[.]cli[.]train" > /dev/null || break; sleep 1; done
+  pkill -KILL -f "[l]alo[.]cli[.]train"; sleep 1
   progress 4; bring_back
   last=$(newest)
   [ -n "$last" ] && timeout 120 python3 -m lalo.cli.export "$last" 2>&1 | grep -E "^(torchscript|metadata|lalo-export)"

@@ -50,3 +50,5 @@ estimator:                   # Table IV: source/target encoders [256, 256], hist
   learning_rate: 1.0e-3
   max_grad_norm: 10.0
   raw_prescaled_fields: true   # ours: the same for the target encoder's normalizer over the successor frame
+  policy_tau: 0.1              # ours: the policy reads (and export ships) a slow copy of the source encoder, moved 0.1
+                               # of the way to the trained one per update (1.0: the trained one, as in the paper)

@@ -214,6 +214,12 @@ def test_missing_and_corrupt_inputs(smoke_run, tmp_path, capsys):
     shutil.copy(smoke_run / "config.yaml", run / "config.yaml")
     with pytest.raises(FileNotFoundError, match="without a checkpoint"):
         resolve_source(run)
+    moved = tmp_path / "newest_moved"  # the ledger's newest checkpoint was moved away; an older one is there
+    shutil.copytree(smoke_run, moved, ignore=shutil.ignore_patterns("exported"))
+    newest = max(moved.glob("model_*.pt"), key=lambda f: int(f.stem.split("_")[1]))
+    newest.rename(tmp_path / newest.name)
+    with pytest.raises(FileNotFoundError, match=r"is missing; pass a checkpoint file"):
+        resolve_source(moved)
     half = tmp_path / "half_export"
     half.mkdir()
     shutil.copy(smoke_run / "exported" / "policy.pt", half / "policy.pt")

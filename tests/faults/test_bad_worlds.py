@@ -89,6 +89,7 @@ def test_normaliser_statistics_stay_bounded(faulty_run):
     runner, _, _, _ = faulty_run
     norms = {"actor": runner.alg.actor.obs_normalizer, "critic": runner.alg.critic.obs_normalizer,
              "estimator history": runner.estimator.source.normalizer,
+             "estimator history, the policy's copy": runner.estimator.policy_encoder.normalizer,
              "estimator successor": runner.estimator.target.normalizer}
     for name, nrm in norms.items():
         assert torch.isfinite(nrm._mean).all() and torch.isfinite(nrm._var).all(), name

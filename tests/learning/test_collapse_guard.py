@@ -215,3 +215,37 @@ def test_a_collapse_between_checkpoints_rolls_back_to_a_snapshot(make, tmp_path)
             assert torch.equal(v, taken[restored_it][k]), k
     assert r.current_learning_iteration == 23 and r.logger.tot_timesteps == 24 * 16 * 8
     assert all(bool(torch.isfinite(p).all()) for p in r.alg.actor.parameters())
+
+
+# Train/mean_episode_length of iterations 242-519 of the `raw` H100 run of 2026-12-25 (8192 worlds, omni_task,
+# save_interval 25), after its rollback at 241 to model_175 (length 1835): the length swings between ~1000 and ~1900
+# with the task-motion curriculum, peaks at 1935 at 420, and collapses to 17 at 519.
+H100_2026_12_25_RAW_242 = [
+    956, 875, 1023, 1045, 915, 1016, 1123, 1243, 1231, 1289, 1250, 899, 891, 1057, 1361, 1503, 1573, 1508, 1594,
+    1678, 1725, 1604, 1547, 1546, 1593, 1631, 1661, 1911, 1923, 1759, 1212, 1273, 1221, 1307, 1061, 1054, 1080,
+    1009, 1065, 1060, 931, 853, 868, 887, 931, 1071, 1134, 1077, 1113, 1141, 1222, 1112, 1225, 1140, 1047, 1238,
+    1738, 1591, 1535, 1398, 1389, 1409, 1269, 1230, 1282, 1353, 1344, 1181, 1312, 1320, 1821, 1788, 1518, 1394,
+    1413, 1201, 1295, 1421, 1299, 1246, 1033, 1008, 1375, 1390, 1333, 1026, 1009, 915, 985, 1079, 1077, 1287, 1220,
+    1110, 1362, 1574, 1375, 1260, 1210, 1051, 1155, 1114, 1120, 1081, 1119, 1155, 1033, 1103, 1080, 1108, 1148,
+    1428, 1596, 1440, 1268, 1231, 1244, 1205, 1200, 1323, 1203, 1255, 1303, 1356, 1390, 1738, 1512, 1296, 1220,
+    1213, 1295, 1328, 1382, 1327, 1123, 1160, 1172, 1665, 1509, 1313, 1267, 978, 908, 956, 1164, 1107, 1310, 1291,
+    1305, 1339, 1284, 1304, 1097, 1114, 1332, 1232, 1232, 1307, 1321, 1329, 1310, 1297, 1334, 1615, 1895, 1672,
+    1572, 1577, 1696, 1727, 1783, 1626, 1602, 1589, 1486, 1567, 1531, 1555, 1935, 1641, 1488, 1397, 1353, 1464,
+    1494, 1449, 1449, 1486, 1515, 1267, 1390, 1315, 1305, 1349, 1433, 1567, 1662, 1587, 1624, 1639, 1483, 1523,
+    1505, 1531, 1526, 1485, 1509, 1547, 1556, 1326, 1329, 1370, 1396, 1298, 1355, 1399, 1379, 1901, 1865, 1819,
+    1678, 1577, 1335, 1305, 1439, 1617, 1527, 1541, 1313, 1327, 1236, 1098, 1086, 1039, 1134, 1356, 1513, 1595,
+    1477, 1276, 1210, 1313, 1255, 1231, 1351, 1222, 1287, 1842, 1440, 1358, 1311, 1346, 1341, 1575, 1569, 1475,
+    1448, 1184, 1067, 1123, 1284, 1404, 1298, 1144, 1164, 1179, 1243, 1202, 1104, 1012, 901, 976, 1086, 1030, 1062,
+    740, 520, 17]
+
+
+def test_a_dip_the_run_recovered_from_does_not_date_the_collapse():
+    """The collapse at 519 began after the last healthy length (496), not at the first dip after the peak (430):
+    the guard returns to the snapshot of 489, where it used to return to model_175, 344 iterations back."""
+    cfg = CollapseGuardConfig()
+    guard = CollapseGuard(cfg, max_episode_length=2000, steps_per_iteration=24)
+    guard.record_save(175, "model_175.pt", 1835.0)
+    guard.restart(seed=(241, 1835.0))
+    it, target = _feed(guard, H100_2026_12_25_RAW_242, start=242, snapshots=True)
+    assert it == 519 and guard.peak() == (420, 1935.0)
+    assert target.in_memory and target.iteration == 489 and target.mean_episode_length >= cfg.healthy_ratio * 1935

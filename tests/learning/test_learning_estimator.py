@@ -123,7 +123,8 @@ def test_update_renormalises_prototypes_and_uses_own_optimizer() -> None:
     # re-normalised before the step; one Adam step (lr 1e-3) moves each entry by at most ~lr
     assert (est.prototypes.norm(dim=-1) - 1).abs().max() < 0.05
     opt_params = {id(p) for g in est.optimizer.param_groups for p in g["params"]}
-    assert opt_params == {id(p) for p in est.parameters()}
+    assert opt_params == {id(p) for p in est.trained_parameters()}
+    assert not opt_params & {id(p) for p in est.policy_source.parameters()}  # the policy's copy is not trained
     assert est.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)
 
 
@@ -151,6 +152,8 @@ def test_update_rejects_bad_target_width() -> None:
         ("obs_normalization", "yes"),
         ("lr_follows_ppo", 1),
         ("swap_reduction", "sum"),
+        ("policy_tau", 0.0),
+        ("policy_tau", 1.5),
     ],
 )
 def test_config_validation_names_field(field: str, value: object) -> None:
@@ -174,3 +177,63 @@ def test_config_from_dict() -> None:
 def test_history_dim_must_match_history_length() -> None:
     with pytest.raises(ValueError, match="history_length"):
         HistoryEstimator(100, SUCCESSOR_DIM, EstimatorConfig(history_length=6))
+
+
+def _trained(seed: int = 0, **cfg) -> HistoryEstimator:
+    """An estimator after a few updates (and normaliser updates) on random data, its policy copy not yet moved."""
+    torch.manual_seed(seed)
+    est = HistoryEstimator(HISTORY_DIM, SUCCESSOR_DIM, EstimatorConfig(**cfg))
+    for _ in range(3):
+        h = 2.0 * torch.randn(64, HISTORY_DIM) + 0.5
+        est.update(h, torch.randn(64, 4), torch.randn(64, SUCCESSOR_DIM))
+        est.update_normalization(h, torch.randn(64, SUCCESSOR_DIM))
+    return est
+
+
+def test_the_policy_reads_a_slow_copy_that_moves_tau_of_the_way() -> None:
+    """policy_tau: the policy's copy of the source encoder (weights and normaliser) stays put while the encoder
+    trains, moves policy_tau of the way to it per update_policy_source, and is what estimate() returns."""
+    est = _trained(policy_tau=0.25)
+    h = torch.randn(16, HISTORY_DIM)
+    torch.manual_seed(0)
+    fresh = HistoryEstimator(HISTORY_DIM, SUCCESSOR_DIM, EstimatorConfig(policy_tau=0.25))  # same initial weights
+    torch.testing.assert_close(est.estimate(h), fresh.estimate(h))  # the updates did not touch the copy
+    assert not torch.allclose(est.estimate(h), torch.cat(est(h), -1).detach())  # the trained encoder moved
+    before = {k: v.clone() for k, v in est.policy_source.state_dict().items()}
+    est.update_policy_source()
+    src = est.source.state_dict()
+    for k, v in est.policy_source.state_dict().items():
+        if k.endswith("count"):
+            assert v == src[k]  # the sample count is the encoder's
+        elif k.endswith("_std"):  # the std of the averaged variance
+            torch.testing.assert_close(v, est.policy_source.state_dict()[k[:-4] + "_var"].sqrt())
+        else:
+            torch.testing.assert_close(v, before[k] + 0.25 * (src[k] - before[k]), rtol=1e-5, atol=1e-6)
+    for _ in range(200):  # repeated, the copy converges to the encoder
+        est.update_policy_source()
+    torch.testing.assert_close(est.estimate(h), torch.cat(est(h), -1).detach(), rtol=1e-4, atol=1e-5)
+
+
+def test_policy_tau_one_is_the_trained_encoder_itself() -> None:
+    est = _trained(policy_tau=1.0)
+    assert est.policy_source is None and est.policy_encoder is est.source
+    h = torch.randn(8, HISTORY_DIM)
+    est.update_policy_source()  # a no-op
+    torch.testing.assert_close(est.estimate(h), torch.cat(est(h), -1).detach())
+
+
+def test_checkpoints_with_and_without_the_policy_copy() -> None:
+    """A state dict from before policy_tau starts the copy from its source encoder (what its policy read); one
+    whose policy read a copy is refused by an estimator without one, with the setting to change."""
+    old = _trained(policy_tau=1.0)
+    new = HistoryEstimator(HISTORY_DIM, SUCCESSOR_DIM, EstimatorConfig(policy_tau=0.1))
+    new.load_state_dict(old.state_dict())
+    h = torch.randn(8, HISTORY_DIM)
+    torch.testing.assert_close(new.estimate(h), old.estimate(h))
+    copy_run = _trained(policy_tau=0.1)
+    with pytest.raises(ValueError, match="policy_tau"):
+        HistoryEstimator(HISTORY_DIM, SUCCESSOR_DIM, EstimatorConfig(policy_tau=1.0)).load_state_dict(copy_run.state_dict())
+    again = HistoryEstimator(HISTORY_DIM, SUCCESSOR_DIM, EstimatorConfig(policy_tau=0.1))
+    again.load_state_dict(copy_run.state_dict())  # the copy round-trips as it is
+    torch.testing.assert_close(again.estimate(h), copy_run.estimate(h))
+    assert not torch.allclose(again.estimate(h), torch.cat(copy_run(h), -1).detach())

@@ -60,7 +60,8 @@ def test_structure_and_optimizer_separation(make_runner) -> None:
     est_opt_params = {id(p) for g in alg.estimator.optimizer.param_groups for p in g["params"]}
     assert ppo_params.isdisjoint(_param_ids(alg.estimator))
     assert ppo_params == _param_ids(alg.actor) | _param_ids(alg.critic)
-    assert est_opt_params == _param_ids(alg.estimator)
+    assert est_opt_params == {id(p) for p in alg.estimator.trained_parameters()}
+    assert est_opt_params.isdisjoint(_param_ids(alg.estimator.policy_source))  # the policy's copy is averaged, not trained
     # the actor holds no reference to the estimator
     assert _param_ids(alg.actor).isdisjoint(_param_ids(alg.estimator))
 
@@ -164,7 +165,7 @@ def test_learn_logs_estimator_and_env_scalars(make_runner, tmp_path: Path) -> No
     acc = EventAccumulator(str(tmp_path))
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
-    for key in ("vel", "height", "swap", "vx_mse", "vy_mse", "height_mse", "shift_vel", "shift_latent",
+    for key in ("vel", "height", "swap", "vx_mse", "vy_mse", "height_mse", "shift_vel", "shift_latent", "shift_latent_trained",
                 "rollout_vx_mse", "rollout_vy_mse", "rollout_height_mse"):
         assert f"Estimator/{key}" in tags
     assert "/toy/rho" in tags and "Episode/toy_reward" in tags  # env extras["log"] (rsl-rl Logger)
@@ -320,7 +321,7 @@ def test_estimator_shift_measures_how_far_an_update_moves_the_policy_input(make_
     runner.learn(1)
     alg = runner.alg
     probe = alg._estimator_probe()
-    hist, target, before = probe
+    hist, target, before, _ = probe
     assert hist.shape[0] <= alg.SHIFT_PROBE and target.shape == (hist.shape[0], 4)
     shift = alg._estimator_shift(probe)
     assert shift["shift_vel"] == 0.0 and shift["shift_latent"] == 0.0  # nothing changed
@@ -328,9 +329,29 @@ def test_estimator_shift_measures_how_far_an_update_moves_the_policy_input(make_
     for i, k in ((0, "vx"), (1, "vy"), (3, "height")):
         assert shift[f"rollout_{k}_mse"] == pytest.approx(float((before[:, i] - target[:, i]).square().mean()), rel=1e-5)
     with torch.no_grad():
-        alg.estimator.source.mlp[-1].bias.add_(0.1)  # every output moves by 0.1
+        alg.estimator.policy_encoder.mlp[-1].bias.add_(0.1)  # every output the policy reads moves by 0.1
     shift = alg._estimator_shift(probe)
     assert shift["shift_vel"] == pytest.approx(0.1 * 3**0.5, rel=1e-4) and shift["shift_latent"] > 0
+    assert shift["shift_latent_trained"] == 0.0  # the trained encoder did not move
+    with torch.no_grad():
+        alg.estimator.source.mlp[-1].bias.add_(0.5)
+    moved = alg._estimator_shift(probe)
+    assert moved["shift_latent_trained"] > 0 and moved["shift_latent"] == shift["shift_latent"]
     assert shift["rollout_vx_mse"] == pytest.approx(float((before[:, 0] - target[:, 0]).square().mean()), rel=1e-5)
     stats = alg.estimator_stats
     assert stats["shift_vel"] > 0 and 0 <= stats["shift_latent"] <= 2  # the last update's, logged as Estimator/*
+
+
+def test_each_update_moves_the_policy_copy_tau_of_the_way(make_runner) -> None:
+    """agent.estimator.policy_tau: after every PPO update the estimator the policy reads is
+    copy + tau x (trained - copy), weights and normaliser statistics alike."""
+    runner: LaloRunner = make_runner()
+    est = runner.alg.estimator
+    tau = est.cfg.policy_tau
+    assert 0 < tau < 1  # the default
+    c0 = [p.detach().clone() for p in est.policy_source.parameters()]
+    m0 = est.policy_source.normalizer._mean.clone()
+    runner.learn(1)
+    for old, new, trained in zip(c0, est.policy_source.parameters(), est.source.parameters()):
+        torch.testing.assert_close(new, old + tau * (trained - old), rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(est.policy_source.normalizer._mean, m0 + tau * (est.source.normalizer._mean - m0))

@@ -49,3 +49,19 @@ def test_training_stops_at_the_wall_clock_budget_with_a_checkpoint(make_runner, 
     assert (tmp_path / "model_0.pt").exists()
     with pytest.raises(ValueError, match="max_wall_s"):
         make_runner(num_envs=8, max_wall_s=-1.0)
+
+
+def test_sigterm_stops_training_after_the_iteration_with_its_checkpoint(make_runner, tmp_path) -> None:
+    """A SIGTERM (what `kill`, a scheduler or a GPU script sends) ends the run after the iteration in progress and
+    writes that iteration's checkpoint; the handlers are restored afterwards."""
+    import os
+    import signal
+
+    runner = make_runner(log_dir=str(tmp_path), num_envs=8, save_interval=100)
+    before = signal.getsignal(signal.SIGTERM)
+    runner.logger.add_after_log(lambda log_args, means: os.kill(os.getpid(), signal.SIGTERM)
+                                if int(log_args["it"]) == 1 else None)
+    runner.learn(50)
+    assert runner.current_learning_iteration == 2 and runner.stop_signal == signal.SIGTERM
+    assert (tmp_path / "model_2.pt").exists()
+    assert signal.getsignal(signal.SIGTERM) is before

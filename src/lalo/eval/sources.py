@@ -83,9 +83,12 @@ def resolve_source(path: str | Path, group_by: str = "variant") -> Source:
             run_dir = p
             try:
                 kind, policy = "checkpoint", Path(resolve_checkpoint(str(p)))
-            except FileNotFoundError:
+            except FileNotFoundError as exc:
                 if _is_exported_dir(p / "exported"):
                     kind, policy = "exported", p / "exported"
+                elif list(p.glob("model_*.pt")):  # e.g. the ledger's newest checkpoint was moved away
+                    raise FileNotFoundError(f"{str(path)!r}: {exc}; pass a checkpoint file (model_<N>.pt) to "
+                                            "evaluate another of the run's checkpoints") from None
                 else:
                     raise FileNotFoundError(f"{str(path)!r}: run directory without a checkpoint (model_*.pt) "
                                             "or an exported policy (exported/policy.pt)") from None

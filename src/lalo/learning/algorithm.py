@@ -189,28 +189,33 @@ class LaloPPO(PPO):
     SHIFT_PROBE = 2048
     """Rollout samples on which :meth:`update` measures how far one update moves the estimator's output."""
 
-    def _estimator_probe(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(history, est_target, estimate) of up to ``SHIFT_PROBE`` samples spread over the rollout, before the update."""
+    def _estimator_probe(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(history, est_target, estimate, trained latent) of up to ``SHIFT_PROBE`` samples spread over the rollout,
+        before the update: the estimate is what the policy reads, the latent the trained encoder's."""
         hist, target = (self.storage.observations[k].flatten(0, 1) for k in (HISTORY_GROUP, EST_TARGET_GROUP))
         stride = max(1, hist.shape[0] // self.SHIFT_PROBE)
         hist, target = (t[::stride][: self.SHIFT_PROBE].clone() for t in (hist, target))
         with torch.no_grad():
-            return hist, target, self.estimator.estimate(hist)
+            return hist, target, self.estimator.estimate(hist), self.estimator.source(hist)[2]
 
-    def _estimator_shift(self, probe: tuple[torch.Tensor, torch.Tensor, torch.Tensor]) -> dict[str, float]:
-        """``shift_vel``: RMS change of v̂ (m/s) and ``shift_latent``: 1 - mean cosine of the latents, between
-        before and after this update, on the same samples. The policy reads both: a jump here changes its input
-        without any change in the world (the 2026-12-14 collapse began with one). ``rollout_vx_mse``, ``_vy_``,
-        ``_height_``: the estimator's error on these samples before it trained on them -- what lalo-eval measures,
-        where ``vx_mse`` ... are means over the update's 5 epochs on the same batch. One host read."""
-        hist, target, before = probe
+    def _estimator_shift(self, probe: tuple[torch.Tensor, ...]) -> dict[str, float]:
+        """``shift_vel``: RMS change of v̂ (m/s) and ``shift_latent``: 1 - mean cosine of the latents the policy
+        reads, between before and after this update, on the same samples. A jump here changes the policy's input
+        without any change in the world (the 2026-12-14 collapse and the three of 2026-12-25 began with one).
+        ``shift_latent_trained``: the same for the trained encoder (equal to ``shift_latent`` with
+        ``policy_tau`` = 1). ``rollout_vx_mse``, ``_vy_``, ``_height_``: the policy's estimate's error on these
+        samples before the update -- what lalo-eval measures, where ``vx_mse`` ... are the trained encoder's means
+        over the update's 5 epochs on the same batch. One host read."""
+        hist, target, before, latent_before = probe
         with torch.no_grad():
             after = self.estimator.estimate(hist)
             dv = (after[:, :3] - before[:, :3]).square().sum(-1).mean().sqrt()
             dz = 1.0 - F.cosine_similarity(after[:, 4:], before[:, 4:], dim=-1).mean()
+            dzt = 1.0 - F.cosine_similarity(self.estimator.source(hist)[2], latent_before, dim=-1).mean()
             mse = (before[:, :4] - target[:, :4]).square().mean(0)
-        v, z, mx, my, _, mh = torch.cat([torch.stack([dv, dz]), mse]).tolist()
-        return {"shift_vel": v, "shift_latent": z, "rollout_vx_mse": mx, "rollout_vy_mse": my, "rollout_height_mse": mh}
+        v, z, zt, mx, my, _, mh = torch.cat([torch.stack([dv, dz, dzt]), mse]).tolist()
+        return {"shift_vel": v, "shift_latent": z, "shift_latent_trained": zt,
+                "rollout_vx_mse": mx, "rollout_vy_mse": my, "rollout_height_mse": mh}
 
     def update(self) -> dict[str, float]:
         """PPO update (rsl-rl) with one estimator step per mini-batch; estimator stats go to ``estimator_stats``."""
@@ -230,6 +235,7 @@ class LaloPPO(PPO):
         # Normaliser statistics are refreshed after the epochs, as rsl-rl does for the actor and critic.
         obs = self.storage.observations.flatten(0, 1)
         self.estimator.update_normalization(obs[HISTORY_GROUP], obs[SUCCESSOR_GROUP])
+        self.estimator.update_policy_source()  # the policy's slow copy follows (agent.estimator.policy_tau)
         self.estimator_stats = {**self.estimator_stats, **self._estimator_shift(probe)}
         if self.loss_check is not None:
             self.loss_check({**loss_dict, **{f"estimator/{k}": v for k, v in self.estimator_stats.items()}})
@@ -282,7 +288,7 @@ class LaloPPO(PPO):
 
     def reduce_estimator_gradients(self) -> None:
         """Average the estimator's gradients over the ranks, exactly as :meth:`PPO.reduce_parameters` does."""
-        reduce_gradients_in_buckets(self.estimator.parameters(), self.gpu_world_size, self.grad_reduce_bucket_mb)
+        reduce_gradients_in_buckets(self.estimator.trained_parameters(), self.gpu_world_size, self.grad_reduce_bucket_mb)
 
     # ------------------------------------------------------------------ construction
     @staticmethod

@@ -71,7 +71,7 @@ class CollapseGuardConfig:
     arm_fraction: float = 0.25
     """The guard arms once the peak reaches this fraction of the env's max episode length."""
     healthy_ratio: float = 0.8
-    """A checkpoint to return to: written before the length fell below this fraction of the peak, at a length
+    """A checkpoint to return to: written before the last length of at least this fraction of the peak, at a length
     of at least this fraction of the peak."""
     max_rollbacks: int = 3
     snapshot_interval: int = 10
@@ -209,7 +209,11 @@ class CollapseGuard:
         if self._below < self.cfg.patience:
             return None
         healthy = self.cfg.healthy_ratio * peak
-        onset = next((it for it, n in self.history if it > peak_it and n < healthy), iteration)
+        # the drop began after the last healthy length: an earlier dip the run recovered from is not this collapse
+        # (2026-12-25, H100: the length swung between ~1000 and ~1900 with the task-motion curriculum for 90
+        # iterations before the collapse at 519; dating it from the first dip sent the guard 344 iterations back)
+        last_healthy = next((it for it, n in reversed(self.history) if n >= healthy), peak_it)
+        onset = last_healthy + 1
         for ck in reversed(self.saved):
             if (ck.iteration < onset - self.cfg.onset_margin and ck.mean_episode_length is not None
                     and ck.mean_episode_length >= healthy):

@@ -17,6 +17,7 @@ detached estimates.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from collections.abc import Callable, Mapping, Sequence
@@ -88,6 +89,13 @@ class EstimatorConfig:
     raw_prescaled_fields: bool = True
     """Ours: the target encoder's normalizer passes the successor frame's pre-scaled fields (Table III parameters,
     rho) through unnormalized (:mod:`lalo.learning.normalization`); false: rsl-rl's normalization of every column."""
+    policy_tau: float = 0.1
+    """Ours: the policy reads a slow copy of the source encoder (weights and normaliser), moved this fraction of the
+    way to the trained encoder after every PPO update (Polyak averaging; time constant ~1/tau updates), and the
+    copy is what is exported. 1.0: the policy reads the trained encoder itself (the paper's and HIMLoco's setup).
+    Why: the SwAV latent is defined only up to a rotation shared with the prototypes, and a jump of it changes
+    the actor's input with no change in the world; on 2026-12-25 (H100) each of three collapses began one
+    update after such a jump (``Estimator/shift_latent`` 0.04-0.05 against 0.001-0.015)."""
 
     def __post_init__(self) -> None:
         self.history_length = _check_int("history_length", self.history_length, minimum=1)
@@ -110,6 +118,9 @@ class EstimatorConfig:
             raise ValueError(
                 f"EstimatorConfig.swap_reduction must be one of {SWAP_REDUCTIONS}, got {self.swap_reduction!r}"
             )
+        self.policy_tau = _check_float("policy_tau", self.policy_tau, positive=True)
+        if self.policy_tau > 1.0:
+            raise ValueError(f"EstimatorConfig.policy_tau must be in (0, 1], got {self.policy_tau}")
         for name in ("lr_follows_ppo", "obs_normalization", "raw_prescaled_fields"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"EstimatorConfig.{name} must be a bool, got {getattr(self, name)!r}")
@@ -281,8 +292,57 @@ class HistoryEstimator(nn.Module):
             successor_dim, c.latent_dim, c.target_hidden_dims, c.activation, c.obs_normalization
         )
         self.prototypes = nn.Parameter(F.normalize(torch.randn(c.num_prototypes, c.latent_dim), dim=-1))
+        self.policy_source: HistorySourceEncoder | None = None
+        """The slow copy of :attr:`source` the policy reads (``policy_tau`` < 1), else ``None``: see :attr:`policy_encoder`."""
+        if c.policy_tau < 1.0:
+            self.policy_source = copy.deepcopy(self.source).requires_grad_(False)
         # Own optimiser (HIMLoco): the estimator is never part of PPO's optimiser.
-        self.optimizer = torch.optim.Adam(self.parameters(), lr=c.learning_rate)
+        self.optimizer = torch.optim.Adam(self.trained_parameters(), lr=c.learning_rate)
+
+    def trained_parameters(self) -> list[nn.Parameter]:
+        """The parameters the estimator's optimiser trains (all but the policy's slow copy)."""
+        return [p for name, p in self.named_parameters() if not name.startswith("policy_source.")]
+
+    @property
+    def policy_encoder(self) -> HistorySourceEncoder:
+        """The source encoder the policy reads (in training and when exported): the slow copy, else :attr:`source`."""
+        return self.policy_source if self.policy_source is not None else self.source
+
+    @torch.no_grad()
+    def update_policy_source(self) -> None:
+        """Move the policy's copy ``policy_tau`` of the way to :attr:`source`: weights and normaliser statistics
+        (the sample count is copied). Once per PPO update; no host read. No-op without a copy."""
+        if self.policy_source is None:
+            return
+        tau = self.cfg.policy_tau
+        slow = list(self.policy_source.parameters())
+        torch._foreach_lerp_(slow, [p.detach() for p in self.source.parameters()], tau)
+        buffers = dict(self.policy_source.named_buffers())
+        for name, b_fast in self.source.named_buffers():
+            b_slow = buffers[name]
+            if name.endswith("_std"):
+                continue  # from the averaged variance below, as EmpiricalNormalization keeps it
+            if b_slow.is_floating_point() and not name.endswith("count"):
+                b_slow.lerp_(b_fast, tau)
+            else:
+                b_slow.copy_(b_fast)
+        for name, b_slow in buffers.items():
+            if name.endswith("_std"):
+                torch.sqrt(buffers[name[: -len("_std")] + "_var"], out=b_slow)
+
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False):
+        """:meth:`nn.Module.load_state_dict`; a checkpoint from before ``policy_tau`` (no ``policy_source.*``)
+        starts the policy's copy from its source encoder, which is what its policy read. A checkpoint whose policy
+        read a slow copy cannot load into an estimator without one (the exported policy would change)."""
+        has_copy = any(k.startswith("policy_source.") for k in state_dict)
+        if has_copy and self.policy_source is None:
+            raise ValueError("this checkpoint's policy read a slow copy of the estimator (agent.estimator.policy_tau"
+                             " < 1), this estimator has none (policy_tau = 1.0): set agent.estimator.policy_tau "
+                             "to the run's value (its config.yaml)")
+        if not has_copy and self.policy_source is not None:
+            state_dict = {**state_dict, **{f"policy_source.{k[len('source.'):]}": v for k, v in state_dict.items()
+                                           if k.startswith("source.")}}
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
 
     def forward(self, history: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """Return (v̂, ẑ, z) for a flattened history [B, H·F]; differentiable."""
@@ -290,8 +350,8 @@ class HistoryEstimator(nn.Module):
 
     @torch.no_grad()
     def estimate(self, history: torch.Tensor) -> torch.Tensor:
-        """Detached policy input [v̂, ẑ, z] of shape [B, 4 + D] (Table I's estimator rows)."""
-        return torch.cat(self.source(history), dim=-1)
+        """Detached policy input [v̂, ẑ, z] of shape [B, 4 + D] (Table I's estimator rows), from :attr:`policy_encoder`."""
+        return torch.cat(self.policy_encoder(history), dim=-1)
 
     def update(
         self,
@@ -342,7 +402,7 @@ class HistoryEstimator(nn.Module):
         loss.backward()
         if reduce_gradients is not None:
             reduce_gradients()
-        nn.utils.clip_grad_norm_(self.parameters(), c.max_grad_norm)
+        nn.utils.clip_grad_norm_(self.trained_parameters(), c.max_grad_norm)
         self.optimizer.step()
 
         vel_mse = vel_sq.detach().mean(dim=0)
@@ -369,5 +429,6 @@ class HistoryEstimator(nn.Module):
     def extra_repr(self) -> str:
         return (
             f"history_dim={self.history_dim}, successor_dim={self.successor_dim}, "
-            f"estimate_dim={self.estimate_dim}, num_prototypes={self.cfg.num_prototypes}"
+            f"estimate_dim={self.estimate_dim}, num_prototypes={self.cfg.num_prototypes}, "
+            f"policy_tau={self.cfg.policy_tau}"
         )

@@ -143,7 +143,7 @@ def make_deployable_policy(runner_or_modules: Any) -> DeployablePolicy:
         det = nn.Identity()
     mlp = copy.deepcopy(actor.mlp)
     policy = DeployablePolicy(
-        source=copy.deepcopy(estimator.source),
+        source=copy.deepcopy(estimator.policy_encoder),  # what the policy read in training
         actor_normalizer=copy.deepcopy(actor.obs_normalizer),
         actor_mlp=mlp,
         deterministic_output=det,

@@ -21,7 +21,8 @@ Where rsl-rl 5.5.2 has no public hook, and what lalo does instead (the one list 
    ``Logger`` subclass) built with the same arguments.
 2. ``OnPolicyRunner.learn`` has no per-iteration callback and no stop condition: the collapse guard, the
    time-to-target watch and ``max_wall_s`` are ``LaloLogger.add_after_log`` hooks, run right after rsl-rl logs
-   an iteration; ``max_wall_s`` raises :class:`WallClockBudgetReached`, which :meth:`LaloRunner.learn` catches.
+   an iteration; ``max_wall_s`` raises :class:`WallClockBudgetReached`, a SIGTERM (:func:`stop_on_signals`) its
+   subclass :class:`StopRequested`, which :meth:`LaloRunner.learn` catches (the iteration's checkpoint is written).
 3. ``Logger.log`` always prints its 50-line block: ``LaloLogger.log`` swallows it (``console=line|none``) and
    prints :class:`~lalo.learning.progress.ProgressLine`.
 4. rsl-rl's rollout loop reads the GPU back every env step (``check_nan``, ``Logger.process_env_step``): its
@@ -42,9 +43,12 @@ Where rsl-rl 5.5.2 has no public hook, and what lalo does instead (the one list 
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import os
+import signal
+import threading
 import time
 import warnings
 from typing import Any
@@ -85,6 +89,8 @@ __all__ = [
     "LaloInferencePolicy",
     "LaloRunner",
     "WallClockBudgetReached",
+    "StopRequested",
+    "stop_on_signals",
     "default_train_cfg",
     "load_checkpoint",
     "validate_train_cfg",
@@ -149,6 +155,13 @@ class LaloRunner(OnPolicyRunner):
             if not (isinstance(self.max_wall_s, (int, float)) and math.isfinite(self.max_wall_s) and self.max_wall_s > 0):
                 raise ValueError(f"max_wall_s must be a positive number of seconds or null, got {self.max_wall_s!r}")
             self.logger.add_after_log(self._stop_at_wall_budget)
+        self.stop_signal: int | None = None
+        """Set by :func:`stop_on_signals`: the signal that asked the run to stop after the iteration in progress."""
+        self.logger.add_after_log(self._stop_on_request)
+
+    def _stop_on_request(self, log_args: dict[str, Any], means: dict[str, float | None]) -> None:
+        if self.stop_signal is not None:
+            raise StopRequested(int(log_args["it"]), self.stop_signal)
 
     def _stop_at_wall_budget(self, log_args: dict[str, Any], means: dict[str, float | None]) -> None:
         if time.time() - self._t_built > self.max_wall_s:  # type: ignore[operator]
@@ -198,10 +211,13 @@ class LaloRunner(OnPolicyRunner):
             # rsl-rl keeps the index of the last finished iteration; continue with the next one.
             self.current_learning_iteration += 1
         self.run_guard.start_learn(self.current_learning_iteration)
+        self.stop_signal = None
         try:
-            super().learn(num_learning_iterations, init_at_random_ep_len)
-        except WallClockBudgetReached as stop:  # max_wall_s: end here, with the iteration's checkpoint
-            print(f"max_wall_s = {self.max_wall_s} s reached after iteration {stop.iteration}", flush=True)
+            with stop_on_signals(self):
+                super().learn(num_learning_iterations, init_at_random_ep_len)
+        except WallClockBudgetReached as stop:  # max_wall_s or a stop signal: end here, with the iteration's checkpoint
+            print(str(stop) if isinstance(stop, StopRequested) else
+                  f"max_wall_s = {self.max_wall_s} s reached after iteration {stop.iteration}", flush=True)
             if self.logger.writer is not None:
                 self.save(os.path.join(self.logger.log_dir, f"model_{self.current_learning_iteration}.pt"))
         finally:
@@ -338,4 +354,42 @@ class WallClockBudgetReached(Exception):
     def __init__(self, iteration: int):
         super().__init__(f"wall-clock budget reached after iteration {iteration}")
         self.iteration = iteration
+
+
+class StopRequested(WallClockBudgetReached):
+    """SIGTERM (or a first Ctrl-C) arrived: the run ends after the iteration in progress, with its checkpoint."""
+
+    def __init__(self, iteration: int, signum: int):
+        Exception.__init__(self, f"{signal.Signals(signum).name} received; stopped after iteration {iteration}")
+        self.iteration, self.signum = iteration, signum
+
+
+@contextlib.contextmanager
+def stop_on_signals(runner: LaloRunner):
+    """While training: SIGTERM, and Ctrl-C where Python would raise KeyboardInterrupt, ask ``runner`` to stop after
+    the iteration in progress and write its checkpoint (:class:`StopRequested`); a second one stops at once. A
+    background job started by a shell ignores SIGINT, and then still does. Main thread of a single-process run only
+    (torchrun signals its ranks itself)."""
+    if runner.is_distributed or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous: dict[int, Any] = {}
+
+    def request(signum: int, frame: Any) -> None:
+        if runner.stop_signal is not None:  # the second: now
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
+            raise KeyboardInterrupt(f"second {signal.Signals(signum).name}")
+        runner.stop_signal = signum
+        print(f"{signal.Signals(signum).name}: stopping after this iteration with its checkpoint "
+              "(send it again to stop at once)", flush=True)
+
+    signals = [signal.SIGTERM] + ([signal.SIGINT] if signal.getsignal(signal.SIGINT) is signal.default_int_handler else [])
+    for sig in signals:
+        previous[sig] = signal.signal(sig, request)
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 

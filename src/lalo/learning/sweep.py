@@ -109,7 +109,8 @@ def train_command(spec: RunSpec, sweep_dir: str | os.PathLike, overrides: Sequen
 
 
 def _stop(procs: dict[str, subprocess.Popen], grace_s: float) -> None:
-    """SIGINT, then SIGKILL after ``grace_s``: each run keeps its checkpoints (it loses what came after the newest)."""
+    """SIGTERM, then SIGKILL after ``grace_s``: each run ends after its iteration in progress and writes its checkpoint
+    (:func:`lalo.learning.runner.stop_on_signals`); one killed keeps its checkpoints up to the newest."""
     def signal_group(p: subprocess.Popen, sig: int) -> None:
         try:
             os.killpg(p.pid, sig)  # each run is its own session: its group is its pid
@@ -118,7 +119,7 @@ def _stop(procs: dict[str, subprocess.Popen], grace_s: float) -> None:
 
     for p in procs.values():
         if p.poll() is None:
-            signal_group(p, signal.SIGINT)
+            signal_group(p, signal.SIGTERM)
     end = time.time() + grace_s
     for p in procs.values():
         try:
