@@ -67,3 +67,4 @@ reference:
   cycle_time: 0.64
   clearance: 0.08        # m: peak swing clearance H of the sole above the ground
   double_support: 0.1
+  turn_with_hip_yaw: false  # ours: the soles turn with the yaw command (hip yaw in q_ref); the omni recipes set it

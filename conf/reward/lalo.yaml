@@ -120,6 +120,7 @@ terms:
     sigma: 50.0
     deadband: 0.1
     norm_coef: 0.01
+    yaw_from_reference: false  # ours: hip yaw measured from q_ref's (env.reference.turn_with_hip_yaw); omni recipes
 
   # ||a_t - a_{t-1}||^2 + ||a_t + a_{t-2} - 2 a_{t-1}||^2
   action_smoothness:

@@ -216,3 +216,34 @@ def test_cuda(robot):
     cmd = torch.tensor([0.5, 0.0, 0.2, 0.85], device="cuda").expand(1024, 4)
     out = ref.update(cmd)
     assert out.q_ref.device.type == "cuda" and out.q_ref.shape == (1024, 12)
+
+
+def test_turning_soles_keep_their_heading_in_stance(robot):
+    """turn_with_hip_yaw: while the pelvis turns at ω, a stance sole's yaw relative to the pelvis falls at -ω (it
+    keeps its heading in the world), from +ω β T_c / 2 at touch-down to -ω β T_c / 2 at lift-off; the soles stay
+    flat and where the reference puts them. Checked with MuJoCo's FK of q_ref (the robot's own joint axes)."""
+    w = 0.6
+    cmd = torch.tensor([[0.0, 0.0, w, 0.85], [0.3, 0.1, -w, 0.80], [0.5, 0.0, 0.0, 0.85]], dtype=torch.float64)
+    m = 64
+    outs = _cycle(robot, cmd, m=m, turn_with_hip_yaw=True)
+    pos = torch.cat([o.foot_pos_ref for o in outs]).numpy()
+    q_ref = torch.cat([o.q_ref for o in outs]).numpy()
+    assert torch.cat([o.reachable for o in outs]).all()
+    q = np.tile(robot.default_pos, (len(q_ref), 1))
+    q[:, :12] = q_ref
+    fk = mujoco_fk(robot.compile(), robot, q, frames=robot.foot_sites)
+    stance = torch.stack([o.stance_mask for o in outs]).numpy()  # [m, N, 2]
+    beta = 0.5 + 2 * math.asin(0.1) / (2 * math.pi)  # the stance fraction with the default double support
+    amp = w * beta * T_C / 2
+    for i, s in enumerate(robot.foot_sites):
+        p, R = fk[s]
+        assert np.abs(p - pos[:, i]).max() < 2e-3  # where the reference puts the sole
+        assert np.abs(R[:, 2, 2] - 1).max() < 1e-6  # flat
+        yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0]).reshape(m, 3)
+        assert np.abs(yaw[:, 2]).max() < 1e-9  # no yaw command: no sole yaw
+        for k, sign in ((0, 1.0), (1, -1.0)):
+            st = stance[:, k, i]
+            rate = (np.roll(yaw[:, k], -1) - yaw[:, k]) / (T_C / m)
+            both = st & np.roll(st, -1)
+            np.testing.assert_allclose(rate[both], -sign * w, rtol=0.08)  # the sole keeps its world heading
+            assert np.abs(yaw[st, k]).max() == pytest.approx(amp, rel=0.08)  # ±ω β T_c / 2 over the stance

@@ -41,6 +41,19 @@ def test_the_follower_walks_and_the_harness_does_not_carry_it(omni) -> None:
     assert stand["feet_contact_consistency"] < omni.cell("stand", "follow").per_second["feet_contact_consistency"] - 0.3
 
 
+def test_a_turn_made_with_the_hips_is_not_charged(omni) -> None:
+    """The default recipe's reference turns its soles with the yaw command (env.reference.turn_with_hip_yaw) and
+    hip_deviation measures the hip yaw from it (yaw_from_reference): the turning follower keeps the whole term,
+    and a robot that does not turn its hips under a turn command pays for it. With hip yaw 0 in q_ref the same
+    physical turn lost 0.17/s of it (2.56 s landscape, 2026-12-25; docs/recipes.md)."""
+    weight = 0.5
+    follow = omni.cell("turn", "follow").per_second
+    assert follow["hip_deviation"] > 0.97 * weight
+    for fallback in ("stand", "in_place"):
+        assert omni.cell("turn", fallback).per_second["hip_deviation"] < follow["hip_deviation"] - 0.1, fallback
+    assert omni.cell("forward", "follow").per_second["hip_deviation"] > 0.97 * weight  # no yaw command, no yaw
+
+
 def test_the_paper_recipe_stands_at_a_zero_walk_command_and_half_speed_pays(paper) -> None:
     """What the 2026-12-14 policy learnt from: no stepping in place, and walking at half speed nearly as good."""
     in_place = paper.cell("in_place", "follow").per_second

@@ -165,6 +165,8 @@ class ReferenceConfig:
     cycle_time: float = 0.64
     clearance: float = 0.08              # peak swing clearance H of the sole above the ground (m)
     double_support: float = 0.1
+    turn_with_hip_yaw: bool = False      # ours: the soles keep their world heading in stance while the pelvis
+                                         # turns (hip yaw in q_ref); False: §III-B's hip yaw 0
 
 
 @dataclasses.dataclass

@@ -85,6 +85,7 @@ class LaloEnv(EpisodeLog, VecEnv):
         rc = cfg.reference
         self.reference = GaitReference(n, GaitReferenceConfig(cycle_time=rc.cycle_time, clearance=rc.clearance,
                                                               double_support=rc.double_support, dt=self.dt,
+                                                              turn_with_hip_yaw=rc.turn_with_hip_yaw,
                                                               stand_when_still=not cfg.commands.step_in_place,
                                                               height_range=(self.offsets.z_min, self.offsets.z_max)),
                                        robot=robot, device=dev, generator=self.gen)

@@ -33,7 +33,13 @@ r0 + D/2 at touch-down to r0 - D/2 at lift-off -- without the double-support ban
 v·T_c/4, the symmetric "-v·T/4 .. +v·T/4" footstep about the hip. The swing foot goes from
 r0 - D/2 back to r0 + D/2 along a cubic Hermite curve whose end velocities equal the stance
 velocity, so the sole has zero world velocity at lift-off and touch-down (no slip, soft
-contact). Hip yaw is 0; the feet do not rotate relative to the pelvis.
+contact). Hip yaw is 0; the feet do not rotate relative to the pelvis -- unless
+``turn_with_hip_yaw`` (ours): then a stance sole keeps its heading in the world while the pelvis turns
+at ω_z*, i.e. its yaw relative to the pelvis goes from +ω_z* β T_c / 2 at touch-down to -ω_z* β T_c / 2
+at lift-off, and the swing brings it back along the same profile as its position (a turn in place at
+0.6 rad/s: ±0.10 rad). The hip-yaw joint that gives the flat sole that heading is
+ψ / (cos q_hip_roll cos q_hip_pitch) (the yaw axis lies along the thigh), which the leg IK then solves
+with.
 
 Everything is batched torch on the reference's device: no Python loops over worlds and no
 host syncs in :meth:`GaitReference.reset`, :meth:`advance`, :meth:`compute`, :meth:`update`.
@@ -78,6 +84,9 @@ class GaitReferenceConfig:
     in place, ``commands.step_in_place``)."""
     height_range: tuple[float, float] | None = (0.55, 0.97)
     """Commanded heights are clamped to this range (that of the offset table); None: no clamp."""
+    turn_with_hip_yaw: bool = False
+    """Ours: the soles turn with the commanded yaw rate (hip yaw, see the module docstring); False: hip yaw 0,
+    as §III-B's foot-end trajectories (position only)."""
 
     def __post_init__(self):
         if self.cycle_time <= 0 or self.dt <= 0:
@@ -236,6 +245,11 @@ class GaitReference:
         foot_pos = torch.stack([x, y, h - z.unsqueeze(-1)], -1)  # [N, 2, 3]
 
         q_ref, reachable = self.legs.ik(foot_pos)
+        if c.turn_with_hip_yaw:
+            sole_yaw = frac * (wz * span * moving)  # [N, 2]: heading of the sole relative to the pelvis
+            q6 = q_ref.unflatten(-1, (2, 6))
+            hip_yaw = sole_yaw / (torch.cos(q6[..., 0]) * torch.cos(q6[..., 1]))
+            q_ref, reachable = self.legs.ik(foot_pos, hip_yaw=hip_yaw)
         return GaitReferenceOutput(
             phase=phi, phase_obs=phase_obs, stance_mask=stance, swing_progress=tau, foot_height_ref=h,
             foot_pos_ref=foot_pos, q_ref=q_ref, reachable=reachable, standing=standing,

@@ -248,16 +248,24 @@ def contact_momentum(s: RewardState, force_threshold: float = 50.0) -> Tensor:
 # ------------------------------------------------------------------------------------------
 @reward_term
 def hip_deviation(
-    s: RewardState, sigma: float = 50.0, deadband: float = 0.1, norm_coef: float = 0.01
+    s: RewardState, sigma: float = 50.0, deadband: float = 0.1, norm_coef: float = 0.01,
+    yaw_from_reference: bool = False,
 ) -> Tensor:
     """Hip-joint deviation: exp(-50 delta_hip) - 0.01 ||q_leg - q_leg^0||. Weight 0.5.
 
     Interpretation: delta_hip = sum over hip roll and yaw of both legs of
     clip(|q_j - q_j^0| - 0.1, 0, inf) (a 0.1 rad dead band per joint; humanoid-gym applies
     it once to the sum of per-leg norms). q^0 = ``leg_nominal``, the height-conditioned offset
-    the actions are added to. Range (-inf, 1].
+    the actions are added to. ``yaw_from_reference`` (ours): the hip-yaw entries of q^0 are the
+    reference's (``leg_ref``), so a turn made with the hip yaw that ``reference.turn_with_hip_yaw``
+    asks for is not charged (±0.10 rad at 0.6 rad/s, the whole dead band); without a reference
+    ``leg_ref`` is ``leg_nominal``. Range (-inf, 1].
     """
-    dq = _leg_pos(s) - s.leg_nominal
+    nominal = s.leg_nominal
+    if yaw_from_reference:
+        yaw_ids = s.hip_ids[1::2]  # hip_ids: (left roll, left yaw, right roll, right yaw)
+        nominal = nominal.index_copy(1, yaw_ids, s.leg_ref.index_select(1, yaw_ids))
+    dq = _leg_pos(s) - nominal
     delta = (dq.index_select(1, s.hip_ids).abs() - deadband).clamp(min=0.0).sum(-1)
     return torch.exp(-sigma * delta) - norm_coef * dq.norm(dim=-1)
 
