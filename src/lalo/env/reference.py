@@ -145,6 +145,8 @@ class GaitReference:
         self.generator = generator
         c = self.cfg
         self.foot_y = float(self.legs.geom.foot_y if c.foot_y is None else c.foot_y)
+        # the yaw pass of turn_with_hip_yaw: 2 fixed-point iterations reach the soles within 1e-7 m (8: the default)
+        self._turn_legs = LegKinematics(self.legs.geom, yaw_iters=2) if c.turn_with_hip_yaw else None
         self.phase_band = math.asin(c.double_support) / (2 * math.pi)  # φ_b
         self.stance_fraction = 0.5 + 2 * self.phase_band  # β
         self._steps = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)
@@ -249,7 +251,7 @@ class GaitReference:
             sole_yaw = frac * (wz * span * moving)  # [N, 2]: heading of the sole relative to the pelvis
             q6 = q_ref.unflatten(-1, (2, 6))
             hip_yaw = sole_yaw / (torch.cos(q6[..., 0]) * torch.cos(q6[..., 1]))
-            q_ref, reachable = self.legs.ik(foot_pos, hip_yaw=hip_yaw)
+            q_ref, reachable = self._turn_legs.ik(foot_pos, hip_yaw=hip_yaw)  # type: ignore[union-attr]
         return GaitReferenceOutput(
             phase=phi, phase_obs=phase_obs, stance_mask=stance, swing_progress=tau, foot_height_ref=h,
             foot_pos_ref=foot_pos, q_ref=q_ref, reachable=reachable, standing=standing,
