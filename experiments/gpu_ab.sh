@@ -7,8 +7,8 @@
 #   bash experiments/gpu_ab.sh start "LABEL overrides..." "LABEL overrides..." ...   e.g.
 #       bash experiments/gpu_ab.sh start "paper recipe=paper" "omni"
 #   bash experiments/gpu_ab.sh poll <seconds>     wait, then copy each run's newest checkpoint + a tgz of the events
-#   bash experiments/gpu_ab.sh finish <eval_s>    stop all, export each newest checkpoint, lalo-eval them as one grouped
-#       report (EVAL_ENVS worlds x 20 s, default 2000) -> $OUT/ab_eval.tgz
+#   bash experiments/gpu_ab.sh finish <eval_s>    stop all, export each newest checkpoint, lalo-eval them in one report,
+#       one column per run (--group-by source; EVAL_ENVS worlds x 20 s, default 2000) -> $OUT/ab_eval.tgz
 # Env: NUM_ENVS (4096), SAVE (25), SEED (1), START_WAIT (60 s), CUDA_TESTS_K (pytest -k of the CUDA tests to run first).
 set -uo pipefail
 OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
@@ -70,7 +70,7 @@ finish)
   if [ "$EVAL_S" -gt 0 ] && [ ${#runs[@]} -gt 0 ]; then
     # shellcheck disable=SC2086
     timeout "$EVAL_S" python3 -m lalo.cli.eval "${runs[@]}" --num-envs ${EVAL_ENVS:-2000} --duration 20 --device cuda:0 \
-      --out /root/ab_eval ${EVAL_ARGS:-} 2>&1 | grep -v "^Module" | tail -40
+      --out /root/ab_eval --group-by source ${EVAL_ARGS:-} 2>&1 | grep -v "^Module" | tail -40
     tar czf "$OUT/ab_eval.tgz" -C /root ab_eval
   fi
   (cd "$AB" && tar czf "$OUT/ab_exports.tgz" */exported* 2>/dev/null) || true ;;
