@@ -35,16 +35,24 @@ def test_table_iv_in_agent_config():
     assert t["actor"]["hidden_dims"] == [512, 256, 256]
 
 
-def test_recipes_differ_only_in_commands_tracking_and_exploration():
+def test_recipes_differ_only_in_commands_tracking_turning_and_exploration():
     omni, paper = _cfg("recipe=omni"), _cfg("recipe=paper")  # the default, omni_task, is omni + the box task
     assert omni.recipe.name == "omni" and paper.recipe.name == "paper"
     assert omni.env.commands.step_in_place and not paper.env.commands.get("step_in_place", False)
     assert omni.reward.terms.vel_tracking_hard.enabled and not paper.reward.terms.vel_tracking_hard.enabled
-    for key in ("actions", "observations", "terminations", "upper_body_curriculum", "reference", "sim"):
+    # turning with the hips: the reference's sole yaw and hip_deviation's anchor (docs/recipes.md)
+    assert omni.env.reference.turn_with_hip_yaw and not paper.env.reference.turn_with_hip_yaw
+    assert omni.reward.terms.hip_deviation.yaw_from_reference and not paper.reward.terms.hip_deviation.yaw_from_reference
+    for key in ("actions", "observations", "terminations", "upper_body_curriculum", "sim"):
         assert omni.env[key] == paper.env[key], key
+    assert {k: v for k, v in omni.env.reference.items() if k != "turn_with_hip_yaw"} == \
+        {k: v for k, v in paper.env.reference.items() if k != "turn_with_hip_yaw"}
     assert omni.randomization == paper.randomization
-    assert {k: v for k, v in omni.reward.terms.items() if k != "vel_tracking_hard"} == \
-        {k: v for k, v in paper.reward.terms.items() if k != "vel_tracking_hard"}
+    differ = ("vel_tracking_hard", "hip_deviation")
+    assert {k: v for k, v in omni.reward.terms.items() if k not in differ} == \
+        {k: v for k, v in paper.reward.terms.items() if k not in differ}
+    assert {k: v for k, v in omni.reward.terms.hip_deviation.items() if k != "yaw_from_reference"} == \
+        {k: v for k, v in paper.reward.terms.hip_deviation.items() if k != "yaw_from_reference"}
 
 
 def test_bad_agent_override_is_named():

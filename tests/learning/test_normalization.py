@@ -77,7 +77,10 @@ def test_the_runner_builds_them_and_its_checkpoints_load_either_way(tmp_path, fr
     r = LaloRunner(env, cfg, log_dir=str(tmp_path), device="cpu")
     kind = PrescaledPassThrough if raw else EmpiricalNormalization
     assert type(r.alg.critic.obs_normalizer) is kind and type(r.alg.estimator.target.normalizer) is kind
-    assert type(r.alg.actor.obs_normalizer) is EmpiricalNormalization  # the exported actor is rsl-rl's
+    # the actor (agent.actor.raw_prescaled_fields, default true) passes the estimator's unit-norm latent through
+    assert type(r.alg.actor.obs_normalizer) is PrescaledPassThrough
+    latent_cols = r.alg.actor_raw_columns()
+    assert sum(latent_cols) == r.alg.estimator.cfg.latent_dim and latent_cols[-1] and not latent_cols[0]
     r.learn(2)
     p = env.priv_dim
     x = torch.randn(3, env.get_observations()["critic"].shape[-1]) * 5
@@ -112,3 +115,31 @@ def test_critic_input_check_sees_the_amplification(tmp_path):
     r = mod.check(str(tmp_path / "ck.pt"), level=0.25)
     assert r["tiny_std_columns"] == 52 and abs(r["max_input_rsl_rl"] - 100.0) < 1e-3   # push_active: 1 / 1e-2
     assert r["dvalue_rsl_rl"] > 5 * r["dvalue_passed_through"]
+
+
+def test_an_actor_loads_with_the_columns_it_was_trained_with(tmp_path, framed_env):
+    """The columns an actor passed through travel with its checkpoint: a checkpoint from before they did
+    (2026-12-25; no ``actor_raw_columns``) loads with every column normalised, as it was trained, and so does its
+    export; a new one passes the latent through whatever the loading run's config says."""
+    from lalo.learning.export import make_deployable_policy
+
+    torch.manual_seed(0)
+    cfg = default_train_cfg(num_steps_per_env=4, save_interval=100, console="none")
+    r = LaloRunner(framed_env(num_envs=8, max_episode_length=20), cfg, log_dir=str(tmp_path), device="cpu")
+    r.learn(2)
+    path = r.save(str(tmp_path / "new.pt"))
+    old = torch.load(path, weights_only=False)
+    del old["actor_raw_columns"]
+    torch.save(old, tmp_path / "old.pt")
+    x = torch.randn(5, r.alg.actor.obs_dim)
+    for name, raw in (("new.pt", True), ("old.pt", False)):
+        off = default_train_cfg(num_steps_per_env=4, save_interval=100, console="none")
+        off["actor"]["raw_prescaled_fields"] = False  # the loading run's setting does not decide
+        r2 = LaloRunner(framed_env(num_envs=8, max_episode_length=20), off, log_dir=str(tmp_path / name[:3]), device="cpu")
+        r2.load(str(tmp_path / name))
+        assert any(r2.alg.actor_raw_columns()) == raw, name
+        norm = r2.alg.actor.obs_normalizer
+        plain = (x - norm._mean) / (norm._std + norm.eps)
+        assert torch.equal(norm(x), plain) != raw, name
+        exported = make_deployable_policy(r2).actor_normalizer
+        torch.testing.assert_close(exported(x), norm(x))

@@ -3,6 +3,10 @@ the raw MuJoCo Warp physics rate of the same model, measured in the same run. JS
 
     lalo-bench --num-envs 4096 8192 16384 --steps 200 --out bench.json
     lalo-bench --num-envs 4096 --learning --out learn.json    # the PPO + estimator learning phase instead
+    lalo-bench --num-envs 8192 recipe=paper                   # the env of `lalo-train recipe=paper`
+
+The env is the one ``lalo-train <overrides>`` builds (the default recipe without overrides), with every world at
+the full randomization table (no curriculum, no carried box) and random actions.
 
 ``--learning`` times one learning phase (Table IV: 5 epochs x 4 mini-batches, one estimator step each) on a
 real rollout of the env, with rsl-rl's ``PPO.update`` and with the static-buffer / CUDA-graph update
@@ -50,15 +54,24 @@ def raw_physics_rate(env, steps: int) -> float:
     return steps * sim.decimation * sim.num_worlds / dt
 
 
-def bench(num_envs: int, steps: int, device: str, warmup: int = 20, graph_step: bool = True) -> dict:
+def bench_env_config(overrides: list[str] | None = None) -> dict:
+    """The env config of ``lalo-train <overrides>`` at the full Table III (:func:`at_full_table`)."""
+    from lalo.env.randomization import at_full_table  # the full Table III, not the curriculum's start
+    from lalo.learning.launch import compose_train_config, env_config
+
+    cfg = env_config(compose_train_config(list(overrides or [])))
+    cfg["randomization"] = at_full_table(cfg.get("randomization"))
+    return cfg
+
+
+def bench(num_envs: int, steps: int, device: str, warmup: int = 20, graph_step: bool = True,
+          overrides: list[str] | None = None) -> dict:
     import torch
 
     import lalo
-    from lalo.env.randomization import at_full_table  # the full Table III, not the curriculum's start
 
     t0 = time.perf_counter()
-    env = lalo.make_env(sim={"num_worlds": num_envs, "device": device, "graph_step": graph_step},
-                        randomization=at_full_table())
+    env = lalo.make_env(bench_env_config(overrides), sim={"num_worlds": num_envs, "device": device, "graph_step": graph_step})
     setup = time.perf_counter() - t0
     gen = torch.Generator(device=env.device).manual_seed(0)
     acts = torch.empty(num_envs, env.num_actions, device=env.device)
@@ -92,7 +105,7 @@ def bench(num_envs: int, steps: int, device: str, warmup: int = 20, graph_step: 
     return out
 
 
-def bench_learning(num_envs: int, device: str, repeats: int = 5) -> dict:
+def bench_learning(num_envs: int, device: str, repeats: int = 5, overrides: list[str] | None = None) -> dict:
     """Seconds per learning phase (median of ``repeats`` after a first, warm-up one that also captures the graph),
     with rsl-rl's update and with ``graph_update``, on the storage of one real rollout each."""
     import statistics
@@ -100,10 +113,9 @@ def bench_learning(num_envs: int, device: str, repeats: int = 5) -> dict:
     import torch
 
     import lalo
-    from lalo.env.randomization import at_full_table
     from lalo.learning.runner import LaloRunner, default_train_cfg
 
-    env = lalo.make_env(sim={"num_worlds": num_envs, "device": device}, randomization=at_full_table())
+    env = lalo.make_env(bench_env_config(overrides), sim={"num_worlds": num_envs, "device": device})
     out: dict = {"num_envs": num_envs, "device": str(env.device), "repeats": repeats}
     for name, graph in (("rsl_rl", False), ("graph_update", True)):
         cfg = default_train_cfg(console="none")
@@ -141,11 +153,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--learning", action="store_true",
                    help="time the PPO + estimator learning phase (rsl-rl's update vs graph_update) instead")
     p.add_argument("--repeats", type=int, default=5, help="learning phases timed per variant (--learning)")
+    p.add_argument("overrides", nargs="*", help="lalo-train (Hydra) overrides of the env: recipe=paper, env.reference...")
     args = p.parse_args(argv)
+    bench_env_config(args.overrides)  # a bad override fails here, before any simulation
     device = ("cuda:0" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
     if args.learning:
         report = {"date": time.strftime("%Y-%m-%d"), "host": platform.node(), "torch": torch.__version__,
-                  "learning": [bench_learning(n, device, args.repeats) for n in args.num_envs]}
+                  "overrides": args.overrides,
+                  "learning": [bench_learning(n, device, args.repeats, args.overrides) for n in args.num_envs]}
         for r in report["learning"]:
             print(f"N={r['num_envs']:6d}  learning phase: rsl-rl {r['rsl_rl_update_s']:.4f} s  graph_update "
                   f"{r['graph_update_update_s']:.4f} s  ({r['speedup']:.2f}x)", flush=True)
@@ -158,9 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.eager_baseline:
         runs.insert(1, (args.num_envs[0], False))
     results = []
-    report = {"date": time.strftime("%Y-%m-%d"), "host": platform.node(), "torch": torch.__version__, "results": results}
+    report = {"date": time.strftime("%Y-%m-%d"), "host": platform.node(), "torch": torch.__version__,
+              "overrides": args.overrides, "results": results}
     for n, graph_step in runs:
-        r = bench(n, args.steps, device, graph_step=graph_step)
+        r = bench(n, args.steps, device, graph_step=graph_step, overrides=args.overrides)
         results.append(r)
         if args.out:  # after every size, so an interrupted run keeps what it measured
             with open(args.out, "w") as f:

@@ -29,12 +29,13 @@ from rsl_rl.algorithms import PPO
 from rsl_rl.env import VecEnv
 from rsl_rl.extensions import resolve_rnd_config, resolve_symmetry_config
 from rsl_rl.models import MLPModel
+from rsl_rl.modules import EmpiricalNormalization
 from rsl_rl.storage import RolloutStorage
 from rsl_rl.utils import reduce_gradients_in_buckets, resolve_class, resolve_obs_groups
 from tensordict import TensorDict
 
 from lalo.learning.estimator import EST_TARGET_DIM, EstimatorConfig, HistoryEstimator
-from lalo.learning.normalization import pass_prescaled_through, prescaled_mask
+from lalo.learning.normalization import PrescaledPassThrough, pass_prescaled_through, prescaled_mask
 from lalo.learning.rollout_checks import DeferredNaNCheck
 
 __all__ = [
@@ -259,8 +260,32 @@ class LaloPPO(PPO):
         super().eval_mode()
         self.estimator.eval()
 
+    def actor_raw_columns(self) -> list[bool]:
+        """The actor's input columns its normaliser passes through unnormalized (all False: it normalises all)."""
+        norm = getattr(self.actor, "obs_normalizer", None)
+        if isinstance(norm, PrescaledPassThrough):
+            return norm._raw.squeeze(0).tolist()
+        return [False] * int(getattr(self.actor, "obs_dim", 0))
+
+    def _restore_actor_raw_columns(self, raw: list[bool] | None) -> None:
+        """Make the actor's normaliser pass through exactly the columns it passed in training: ``raw`` from the
+        checkpoint, or, for a checkpoint from before ``actor_raw_columns`` was saved (2026-12-25), none (the actor
+        then normalised every column, the latent included)."""
+        norm = getattr(self.actor, "obs_normalizer", None)
+        if not isinstance(norm, EmpiricalNormalization):
+            return
+        width = int(norm._mean.shape[-1])
+        mask = torch.tensor([False] * width if raw is None else raw, dtype=torch.bool)
+        if mask.numel() != width:
+            raise ValueError(f"checkpoint actor_raw_columns has {mask.numel()} entries, the actor {width} inputs")
+        if isinstance(norm, PrescaledPassThrough):
+            norm._raw.copy_(mask.to(norm._raw.device).unsqueeze(0))
+        else:
+            pass_prescaled_through(self.actor, "obs_normalizer", mask)
+
     def save(self) -> dict:
         saved = super().save()
+        saved["actor_raw_columns"] = self.actor_raw_columns()
         saved["estimator_state_dict"] = self.estimator.state_dict()
         saved["estimator_optimizer_state_dict"] = self.estimator.optimizer.state_dict()
         for key in ("optimizer_state_dict", "estimator_optimizer_state_dict"):  # graph_update's device lr -> float,
@@ -273,6 +298,8 @@ class LaloPPO(PPO):
         """Load like :meth:`PPO.load`; ``load_cfg["estimator"]`` defaults to ``load_cfg["actor"]``."""
         load_iteration = super().load(loaded_dict, load_cfg, strict)
         cfg = load_cfg if load_cfg is not None else {"actor": True, "optimizer": True}
+        if cfg.get("actor", False):
+            self._restore_actor_raw_columns(loaded_dict.get("actor_raw_columns"))
         if cfg.get("estimator", cfg.get("actor", False)):
             self.estimator.load_state_dict(loaded_dict["estimator_state_dict"], strict=strict)
         if cfg.get("optimizer") and "estimator_optimizer_state_dict" in loaded_dict:
@@ -329,9 +356,13 @@ class LaloPPO(PPO):
         # ours: the Table III columns (already in [-1, 1]) bypass the normalizers (lalo.learning.normalization)
         frames = getattr(env, "frames", None) or {}
         widths = {g: obs[g].shape[-1] for g in obs.keys()}
+        # ... and so does the estimator's unit-norm latent in the actor's input (its std is ~0.07: a shift of it
+        # was amplified ~15x)
+        latent = torch.arange(estimator.estimate_dim) >= estimator.estimate_dim - est_cfg.latent_dim
         for model, raw, key in ((actor, raw_actor, "actor"), (critic, raw_critic, "critic")):
             if raw and hasattr(model, "obs_normalizer"):
-                pass_prescaled_through(model, "obs_normalizer", prescaled_mask(frames, cfg["obs_groups"][key], widths))
+                pass_prescaled_through(model, "obs_normalizer", prescaled_mask(
+                    frames, cfg["obs_groups"][key], widths, extra={ESTIMATE_GROUP: latent}))
         if est_cfg.raw_prescaled_fields:
             pass_prescaled_through(estimator.target, "normalizer", prescaled_mask(frames, [SUCCESSOR_GROUP], widths))
         print(f"Actor Model: {actor}")

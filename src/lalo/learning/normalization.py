@@ -9,6 +9,13 @@ iteration 325, with 54 % of the worlds at level 0.25, so a push entered the crit
 collapses of that day came as the first worlds reached level 0.25 (value loss up 10-60x, then the falls).
 :class:`PrescaledPassThrough` keeps the statistics (its buffers and state dict are rsl-rl's) but passes the
 fields marked ``prescaled`` through unchanged.
+
+The actor's input has such columns too: the estimator's latent z is L2-normalised (each entry in [-1, 1]), and it
+is nearly the same vector for every sample (2026-12-25: mean pairwise cosine 0.996-1.000 over 6400 rollout
+histories of a trained policy), so its running std is tiny (~0.066) and normalising it amplified a shift of
+the latent ~15x: a coherent rotation of 1 - cos = 0.05 dropped that policy's survival from 0.70 to 0.17 in
+closed loop. With ``agent.actor.raw_prescaled_fields`` the latent columns pass through. Which columns an
+actor passed through is saved with its checkpoint (``actor_raw_columns``), so a policy loads as it was trained.
 """
 from __future__ import annotations
 
@@ -34,15 +41,20 @@ class PrescaledPassThrough(EmpiricalNormalization):
         return torch.where(self._raw, x, (x - self._mean) / (self._std + self.eps))
 
 
-def prescaled_mask(frames: Mapping[str, Any], groups: Sequence[str], widths: Mapping[str, int]) -> torch.Tensor:
+def prescaled_mask(frames: Mapping[str, Any], groups: Sequence[str], widths: Mapping[str, int],
+                   extra: Mapping[str, torch.Tensor] | None = None) -> torch.Tensor:
     """The columns of ``groups`` concatenated (a model's input) that belong to a field marked ``prescaled`` in
     the env's frame layouts ``frames`` (group name -> :class:`lalo.frames.FrameLayout`); a group without a layout
-    (the estimator's outputs) has none. ``widths``: each group's column count."""
+    has the mask ``extra[group]`` (the estimator's outputs: the unit-norm latent), else none. ``widths``: each
+    group's column count."""
     parts = []
     for g in groups:
         layout = frames.get(g)
         if layout is None:
-            parts.append(torch.zeros(int(widths[g]), dtype=torch.bool))
+            mask = (extra or {}).get(g)
+            if mask is not None and mask.numel() != int(widths[g]):
+                raise ValueError(f"observation group {g!r} has {widths[g]} columns but its mask {mask.numel()}")
+            parts.append(mask.to(torch.bool).cpu() if mask is not None else torch.zeros(int(widths[g]), dtype=torch.bool))
             continue
         if layout.dim != int(widths[g]):
             raise ValueError(f"observation group {g!r} has {widths[g]} columns but its frame layout {layout.dim}")
