@@ -83,14 +83,17 @@ def main(argv: list[str] | None = None) -> dict:
             obs, *_ = env.step(policy(obs["history"]))
             hist.append(obs["history"].clone())
         h = torch.cat(hist[10:])
-        z = policy.source(h)[2]
-        zn = torch.nn.functional.normalize(z, dim=-1)
-        cos = (zn @ zn.t()).mean().item()
+        h = h[torch.randperm(h.shape[0], generator=torch.Generator().manual_seed(0))[:4096]]
+        zn = torch.nn.functional.normalize(policy.source(h)[2], dim=-1)
+        n = zn.shape[0]
+        cos = ((zn @ zn.t()).sum() - n).item() / max(1, n * (n - 1))  # mean over distinct pairs
         norm = policy.actor_normalizer
         cols = slice(3 + 1, 4 + dim) if policy.estimate_first else slice(policy.frame_dim + 4, policy.frame_dim + 4 + dim)
         std = float(norm._std.squeeze(0)[cols].mean()) if hasattr(norm, "_std") else float("nan")
         raw = bool(norm._raw.squeeze(0)[cols].all()) if hasattr(norm, "_raw") else False
-        ck = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
+        ck = torch.load(src.policy_path, map_location="cpu", weights_only=False)
+        if "actor_state_dict" not in ck:
+            raise SystemExit(f"{args.checkpoint}: needs a training checkpoint (model_<N>.pt or its run directory)")
         a_std = ck["actor_state_dict"]["distribution.std_param"].abs().mean().item()
         a0 = policy(h)
         shifts = {str(r): ((RotatedLatent(policy, rotation(dim, r))(h) - a0).square().mean().sqrt() / a_std).item()

@@ -133,3 +133,26 @@ def test_resume_auto_refuses_a_finished_run_without_checkpoint(tmp_path):
     assert run_finished(tmp_path, 5) and not run_finished(tmp_path, 6)
     with pytest.raises(FileNotFoundError, match="no model_"):
         _auto_checkpoint(str(tmp_path))  # asked for more than it has, nothing to continue from
+
+
+def test_a_run_stopped_by_a_signal_exits_143_with_its_checkpoint_and_resumes(tmp_path, monkeypatch):
+    """lalo-train ended by SIGTERM writes its checkpoint, export and summary but exits 128 + 15, so a scheduler or
+    the sweep does not take it for finished; resume=auto continues it."""
+    import signal
+
+    from lalo.learning.runner import LaloRunner
+
+    learn = LaloRunner.learn
+
+    def stopped_learn(self, n, init_at_random_ep_len=False):
+        learn(self, 1, init_at_random_ep_len)
+        self.stop_signal = signal.SIGTERM  # as if a SIGTERM had ended it after its first iteration
+
+    monkeypatch.setattr(LaloRunner, "learn", stopped_learn)
+    run = str(tmp_path / "run")
+    with pytest.raises(SystemExit) as ex:
+        train(_cfg("experiment=smoke", "num_envs=2", "max_iterations=3"), run)
+    assert ex.value.code == 128 + signal.SIGTERM
+    assert glob.glob(os.path.join(run, "model_*.pt")) and os.path.isfile(os.path.join(run, "summary.json"))
+    monkeypatch.setattr(LaloRunner, "learn", learn)
+    train(_cfg("experiment=smoke", "num_envs=2", "max_iterations=3", "resume=auto"), run)  # continues, exits 0

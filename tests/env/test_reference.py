@@ -225,6 +225,9 @@ def test_turning_soles_keep_their_heading_in_stance(robot):
     w = 0.6
     cmd = torch.tensor([[0.0, 0.0, w, 0.85], [0.3, 0.1, -w, 0.80], [0.5, 0.0, 0.0, 0.85]], dtype=torch.float64)
     m = 64
+    # the whole walking command range is reachable with the yaw (float64 tolerance; the fastest turn, both heights)
+    fast = torch.tensor([[0.0, 0.0, 0.8, 0.80], [1.0, 0.4, -0.8, 0.93], [-0.6, -0.4, 0.8, 0.80]], dtype=torch.float64)
+    assert torch.stack([o.reachable for o in _cycle(robot, fast, m=m, turn_with_hip_yaw=True)]).all()
     outs = _cycle(robot, cmd, m=m, turn_with_hip_yaw=True)
     pos = torch.cat([o.foot_pos_ref for o in outs]).numpy()
     q_ref = torch.cat([o.q_ref for o in outs]).numpy()

@@ -65,3 +65,21 @@ def test_sigterm_stops_training_after_the_iteration_with_its_checkpoint(make_run
     assert runner.current_learning_iteration == 2 and runner.stop_signal == signal.SIGTERM
     assert (tmp_path / "model_2.pt").exists()
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_a_second_signal_stops_at_once(make_runner, tmp_path) -> None:
+    import os
+    import signal
+
+    runner = make_runner(log_dir=str(tmp_path), num_envs=8, save_interval=100)
+    before = signal.getsignal(signal.SIGTERM)
+
+    def twice(log_args, means):
+        if int(log_args["it"]) == 1:
+            os.kill(os.getpid(), signal.SIGTERM)
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    runner.logger.add_after_log(twice)
+    with pytest.raises(KeyboardInterrupt, match="second SIGTERM"):
+        runner.learn(50)
+    assert signal.getsignal(signal.SIGTERM) is before

@@ -115,6 +115,11 @@ def train(cfg: DictConfig, run_dir: str) -> str:
         raise
     if created:
         shutdown_distributed()
+    stop = getattr(result.runner, "stop_signal", None)
+    if stop is not None:  # ended by SIGTERM / Ctrl-C: saved, exported, summary written -- but not done
+        log.info("stopped by signal %d after iteration %d; exit status %d (resume=auto continues the run)",
+                 stop, result.runner.current_learning_iteration, 128 + stop)
+        raise SystemExit(128 + stop)
     return result.run_dir
 
 

@@ -145,8 +145,9 @@ class GaitReference:
         self.generator = generator
         c = self.cfg
         self.foot_y = float(self.legs.geom.foot_y if c.foot_y is None else c.foot_y)
-        # the yaw pass of turn_with_hip_yaw: 2 fixed-point iterations reach the soles within 1e-7 m (8: the default)
-        self._turn_legs = LegKinematics(self.legs.geom, yaw_iters=2) if c.turn_with_hip_yaw else None
+        # the yaw pass of turn_with_hip_yaw: 4 fixed-point iterations meet the IK's float64 tolerance at |ω| <= 0.8
+        # and 0.6-0.93 m (2 leave the soles within 1e-7 m but flag some unreachable; 8: the default)
+        self._turn_legs = LegKinematics(self.legs.geom, yaw_iters=4) if c.turn_with_hip_yaw else None
         self.phase_band = math.asin(c.double_support) / (2 * math.pi)  # φ_b
         self.stance_fraction = 0.5 + 2 * self.phase_band  # β
         self._steps = torch.zeros(self.num_envs, dtype=torch.long, device=self.device)

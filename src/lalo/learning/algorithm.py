@@ -278,6 +278,11 @@ class LaloPPO(PPO):
         mask = torch.tensor([False] * width if raw is None else raw, dtype=torch.bool)
         if mask.numel() != width:
             raise ValueError(f"checkpoint actor_raw_columns has {mask.numel()} entries, the actor {width} inputs")
+        if mask.tolist() != self.actor_raw_columns():
+            warnings.warn(f"the checkpoint's actor passed {int(mask.sum())} input columns through unnormalized "
+                          f"({'none recorded: from before 2026-12-25' if raw is None else 'actor_raw_columns'}), "
+                          f"this config {sum(self.actor_raw_columns())}: the actor keeps the checkpoint's, as it "
+                          "was trained (agent.actor.raw_prescaled_fields applies to fresh runs)")
         if isinstance(norm, PrescaledPassThrough):
             norm._raw.copy_(mask.to(norm._raw.device).unsqueeze(0))
         else:
@@ -300,6 +305,7 @@ class LaloPPO(PPO):
         cfg = load_cfg if load_cfg is not None else {"actor": True, "optimizer": True}
         if cfg.get("actor", False):
             self._restore_actor_raw_columns(loaded_dict.get("actor_raw_columns"))
+        self.discard_graphed_update()  # graph_update: captured again on the loaded state (and modules)
         if cfg.get("estimator", cfg.get("actor", False)):
             self.estimator.load_state_dict(loaded_dict["estimator_state_dict"], strict=strict)
         if cfg.get("optimizer") and "estimator_optimizer_state_dict" in loaded_dict:

@@ -161,6 +161,8 @@ class LaloRunner(OnPolicyRunner):
 
     def _stop_on_request(self, log_args: dict[str, Any], means: dict[str, float | None]) -> None:
         if self.stop_signal is not None:
+            print(f"{signal.Signals(self.stop_signal).name}: stopping after iteration {log_args['it']} with its "
+                  "checkpoint (a second signal stops at once)", flush=True)
             raise StopRequested(int(log_args["it"]), self.stop_signal)
 
     def _stop_at_wall_budget(self, log_args: dict[str, Any], means: dict[str, float | None]) -> None:
@@ -378,11 +380,9 @@ def stop_on_signals(runner: LaloRunner):
     def request(signum: int, frame: Any) -> None:
         if runner.stop_signal is not None:  # the second: now
             for sig, handler in previous.items():
-                signal.signal(sig, handler)
+                signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
             raise KeyboardInterrupt(f"second {signal.Signals(signum).name}")
-        runner.stop_signal = signum
-        print(f"{signal.Signals(signum).name}: stopping after this iteration with its checkpoint "
-              "(send it again to stop at once)", flush=True)
+        runner.stop_signal = signum  # reported by the after-log hook (a print here could re-enter stdout)
 
     signals = [signal.SIGTERM] + ([signal.SIGINT] if signal.getsignal(signal.SIGINT) is signal.default_int_handler else [])
     for sig in signals:
@@ -390,6 +390,5 @@ def stop_on_signals(runner: LaloRunner):
     try:
         yield
     finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
-
+        for sig, handler in previous.items():  # None: a handler installed from C, not restorable from Python
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)

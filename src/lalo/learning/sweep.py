@@ -134,7 +134,7 @@ def run_sweep(specs: Sequence[RunSpec], sweep_dir: str | os.PathLike, overrides:
               poll_s: float = 2.0, grace_s: float = 30.0) -> dict[str, str]:
     """Train every unfinished run of the plan, ``jobs`` at a time (one process each, e.g. on one GPU).
 
-    ``time_limit_s``: stop the running trainings after that many seconds (SIGINT; a rerun continues them) and start
+    ``time_limit_s``: stop the running trainings after that many seconds (SIGTERM; a rerun continues them) and start
     none with less than ``min_start_s`` left. ``stagger_s``: wait between starts (the first compiles the kernel
     cache the others then load). Returns ``{name: outcome}`` with outcome ``finished`` (before or now), ``stopped``
     (by the time limit), ``not started`` or ``failed (exit N)``; logs in ``<sweep>/logs/<name>.log``.
