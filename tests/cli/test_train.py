@@ -3,6 +3,7 @@ resume, the ablation variants and bad overrides."""
 from __future__ import annotations
 
 import glob
+import json
 import os
 
 import pytest
@@ -153,6 +154,8 @@ def test_a_run_stopped_by_a_signal_exits_143_with_its_checkpoint_and_resumes(tmp
     with pytest.raises(SystemExit) as ex:
         train(_cfg("experiment=smoke", "num_envs=2", "max_iterations=3"), run)
     assert ex.value.code == 128 + signal.SIGTERM
-    assert glob.glob(os.path.join(run, "model_*.pt")) and os.path.isfile(os.path.join(run, "summary.json"))
+    assert glob.glob(os.path.join(run, "model_*.pt"))
+    summary = json.loads(open(os.path.join(run, "summary.json")).read())
+    assert summary["stopped_by"] == "SIGTERM" and summary["iterations"] < summary["target_iterations"] == 3
     monkeypatch.setattr(LaloRunner, "learn", learn)
     train(_cfg("experiment=smoke", "num_envs=2", "max_iterations=3", "resume=auto"), run)  # continues, exits 0

@@ -79,6 +79,13 @@ def test_report_from_the_smoke_runs(smoke_sweep, tmp_path):
     names = tarfile.open(tgz).getnames()
     assert "sweep/lalo_s1/config.yaml" in names and "sweep/lalo_s1/summary.json" in names
     assert not any(n.endswith(".pt") for n in names) and any("events.out.tfevents" in n for n in names)
+    # a run stopped short of its budget (a time limit or SIGTERM also write a summary) keeps its checkpoint
+    short = sweep / "lalo_s1"
+    summary = json.loads((short / "summary.json").read_text())
+    assert summary["target_iterations"] == 2 and summary["stopped_by"] is None
+    (short / "summary.json").write_text(json.dumps({**summary, "iterations": 1, "stopped_by": "SIGTERM"}))
+    names = tarfile.open(sw.pack(sweep, tmp_path / "sweep2.tgz")).getnames()
+    assert any(n.startswith("sweep/lalo_s1/model_") and n.endswith(".pt") for n in names)
 
 
 def test_ordering_verdicts():

@@ -18,6 +18,7 @@ import json
 import logging
 import os
 import shutil
+import signal
 import sys
 import time
 from dataclasses import dataclass
@@ -166,8 +167,10 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
     log.info("env ready: %d worlds on %s in %.1f s", env.num_envs, device, time.time() - t0)
     runner = LaloRunner(env, train_cfg, log_dir=run_dir if info.is_main else None, device=device)
     iterations = int(cfg.max_iterations)
+    start = 0
     if ckpt is not None:
         runner.load(ckpt)
+        start = runner.current_learning_iteration + 1
         log.info("resumed from %s at iteration %d", ckpt, runner.current_learning_iteration)
         if cfg.resume == AUTO_RESUME:  # max_iterations in all: what is left of them
             iterations = max(0, iterations - (runner.current_learning_iteration + 1))
@@ -186,9 +189,13 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
         if cfg.export:
             out = export_policy(runner, os.path.join(run_dir, "exported"), metadata=env.metadata())  # atomic
             log.info("exported deployable policy to %s", out)
+        target = (int(cfg.max_iterations) if cfg.resume == AUTO_RESUME else start + int(cfg.max_iterations))
+        stop = getattr(runner, "stop_signal", None)
         iterations = runner.current_learning_iteration + 1
         with open(os.path.join(run_dir, "summary.json"), "w") as f:  # the run's totals, resumed iterations included
             json.dump({"iterations": iterations, "last_iteration": runner.current_learning_iteration,
+                       "target_iterations": target,  # this launch's budget: a stopped run has fewer iterations
+                       "stopped_by": None if stop is None else signal.Signals(stop).name,
                        "wall_s": time.time() - t0, "world_size": info.world_size,
                        "env_steps": iterations * env.num_envs * train_cfg["num_steps_per_env"] * info.world_size}, f)
     return TrainResult(run_dir=run_dir, runner=runner, env=env, dist=info, seed=seed, device=device, checkpoint=ckpt)

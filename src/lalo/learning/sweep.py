@@ -216,6 +216,18 @@ def slurm_command(specs: Sequence[RunSpec], sweep_dir: str | os.PathLike, overri
             f"hydra.sweep.dir={os.path.abspath(sweep_dir)}"]  # subdir: ${run_name} (conf/config.yaml)
 
 
+def _run_done(run: Path) -> bool:
+    """Whether a run directory finished the budget of its last launch: a run stopped early (a time limit, a
+    SIGTERM) also writes ``summary.json``, with fewer ``iterations`` than its ``target_iterations``. A summary
+    without the target (before 2026-12-25) counts as done, as it did."""
+    try:
+        summary = json.loads((run / "summary.json").read_text())
+    except (OSError, ValueError):
+        return False
+    target = summary.get("target_iterations")
+    return target is None or run_finished(run, int(target))
+
+
 def pack(sweep_dir: str | os.PathLike, out: str | os.PathLike, checkpoints: str = "unfinished") -> str:
     """A ``.tar.gz`` of the sweep small enough to carry between machines (unpack it beside the sweep to go on).
 
@@ -232,7 +244,7 @@ def pack(sweep_dir: str | os.PathLike, out: str | os.PathLike, checkpoints: str 
         for run in sorted(runs):
             files = {f for pattern in PACKED for f in run.glob(pattern) if f.is_file()}
             ckpt = newest_checkpoint(run)
-            finished = (run / "summary.json").is_file()
+            finished = _run_done(run)
             if ckpt is not None and (checkpoints == "all" or (checkpoints == "unfinished" and not finished)):
                 files.add(Path(ckpt))
             for f in sorted(files):
