@@ -5,8 +5,9 @@ the raw MuJoCo Warp physics rate of the same model, measured in the same run. JS
     lalo-bench --num-envs 4096 --learning --out learn.json    # the PPO + estimator learning phase instead
     lalo-bench --num-envs 8192 recipe=paper                   # the env of `lalo-train recipe=paper`
 
-The env is the one ``lalo-train <overrides>`` builds (the default recipe without overrides), with every world at
-the full randomization table (no curriculum, no carried box) and random actions.
+The env (and, with ``--learning``, the agent) is the one ``lalo-train <overrides>`` builds (the default recipe
+without overrides), with every world at the full randomization table (no curriculum, no carried box) and random
+actions. Since 2026-12-25; earlier figures are of the env's dataclass defaults and rsl-rl's agent defaults.
 
 ``--learning`` times one learning phase (Table IV: 5 epochs x 4 mini-batches, one estimator step each) on a
 real rollout of the env, with rsl-rl's ``PPO.update`` and with the static-buffer / CUDA-graph update
@@ -113,12 +114,13 @@ def bench_learning(num_envs: int, device: str, repeats: int = 5, overrides: list
     import torch
 
     import lalo
-    from lalo.learning.runner import LaloRunner, default_train_cfg
+    from lalo.learning.launch import build_train_cfg, compose_train_config
+    from lalo.learning.runner import LaloRunner
 
     env = lalo.make_env(bench_env_config(overrides), sim={"num_worlds": num_envs, "device": device})
     out: dict = {"num_envs": num_envs, "device": str(env.device), "repeats": repeats}
     for name, graph in (("rsl_rl", False), ("graph_update", True)):
-        cfg = default_train_cfg(console="none")
+        cfg = build_train_cfg(compose_train_config([*(overrides or []), "console=none"]))  # lalo-train's agent
         cfg["algorithm"]["graph_update"] = graph
         runner = LaloRunner(env, cfg, log_dir=None, device=str(env.device))
         runner.learn(1)  # one rollout + the first update (optimiser state; the capture with graph_update)

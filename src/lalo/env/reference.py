@@ -39,7 +39,8 @@ at ω_z*, i.e. its yaw relative to the pelvis goes from +ω_z* β T_c / 2 at tou
 at lift-off, and the swing brings it back along the same profile as its position (a turn in place at
 0.6 rad/s: ±0.10 rad). The hip-yaw joint that gives the flat sole that heading is
 ψ / (cos q_hip_roll cos q_hip_pitch) (the yaw axis lies along the thigh), which the leg IK then solves
-with.
+with: first order, so the stance sole's heading rate is −ω_z* within ~8 % at the walking heights
+(0.80-0.93 m) and up to ~50 % off at 0.60 m with fast walking (there the reference only guides the reward).
 
 Everything is batched torch on the reference's device: no Python loops over worlds and no
 host syncs in :meth:`GaitReference.reset`, :meth:`advance`, :meth:`compute`, :meth:`update`.
