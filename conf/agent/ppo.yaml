@@ -33,6 +33,8 @@ collapse_guard:              # ours (lalo.learning.collapse_guard): when the mea
 actor:
   hidden_dims: [512, 256, 256]   # Table IV
   activation: elu
+  raw_prescaled_fields: true     # ours: the estimator's unit-norm latent skips the input normalizer (its std is ~0.07,
+                                 # which amplified a shift of it ~15x); checkpoints record it (actor_raw_columns)
 critic:
   hidden_dims: [512, 256, 256]
   activation: elu
