@@ -6,7 +6,8 @@
 # usage (kit installed, from the repo root, `source /root/site/env.sh` first):
 #   bash experiments/gpu_ab.sh start "LABEL overrides..." "LABEL overrides..." ...   e.g.
 #       bash experiments/gpu_ab.sh start "paper recipe=paper" "omni"
-#   bash experiments/gpu_ab.sh poll <seconds>     wait, then copy each run's newest checkpoint + a tgz of the events
+#   bash experiments/gpu_ab.sh poll <seconds>     wait, then copy each run's newest checkpoint (and its newest one 100+
+#       iterations older, KEEP_BACK) + a tgz of the events
 #   bash experiments/gpu_ab.sh finish <eval_s>    stop all, export each newest checkpoint, lalo-eval them in one report,
 #       one column per run (--group-by source; EVAL_ENVS worlds x 20 s, default 2000) -> $OUT/ab_eval.tgz
 # Env: NUM_ENVS (4096), SAVE (25), SEED (1), START_WAIT (60 s), CUDA_TESTS_K (pytest -k of the CUDA tests to run first).
@@ -15,6 +16,14 @@ OUT=${OUT:-/tmp/out}; mkdir -p "$OUT"
 AB=/root/ab
 cmd=${1:?start|poll|finish}; shift
 newest() { ls -v "$1"/model_*.pt 2>/dev/null | tail -1; }
+iter_of() { local b; b=$(basename "$1" .pt); echo "${b#model_}"; }
+# the newest checkpoint of run dir $1 at least KEEP_BACK (100) iterations older than $2: a safety net, should the
+# newest be from a run that has just begun to collapse (as gpu_bg.sh does)
+older_than() {
+  local n o="" f; n=$(iter_of "$2")
+  for f in $(ls -v "$1"/model_*.pt 2>/dev/null); do [ "$(iter_of "$f")" -le $((n - ${KEEP_BACK:-100})) ] && o=$f; done
+  echo "$o"
+}
 status() {
   for d in "$AB"/*/; do
     l=$(basename "$d")
@@ -28,6 +37,7 @@ bring_back() {
   for d in "$AB"/*/; do
     l=$(basename "$d"); last=$(newest "$d")
     [ -n "$last" ] && cp "$last" "$OUT/${l}_$(basename "$last")"
+    [ -n "$last" ] && back=$(older_than "$d" "$last") && [ -n "$back" ] && cp "$back" "$OUT/${l}_$(basename "$back")"
   done
   (cd "$AB" && tar czf "$OUT/ab_runs.tgz" */config.yaml */events.out.tfevents.* */rollbacks.jsonl *.log 2>/dev/null) || true
 }
