@@ -16,6 +16,7 @@ real rollout of the env, with rsl-rl's ``PPO.update`` and with the static-buffer
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import platform
 import time
@@ -66,13 +67,15 @@ def bench_env_config(overrides: list[str] | None = None) -> dict:
 
 
 def bench(num_envs: int, steps: int, device: str, warmup: int = 20, graph_step: bool = True,
-          overrides: list[str] | None = None) -> dict:
+          env_cfg: dict | None = None) -> dict:
+    """Env steps/s of ``env_cfg`` (:func:`bench_env_config`; None: the default recipe's) at ``num_envs`` worlds."""
     import torch
 
     import lalo
 
     t0 = time.perf_counter()
-    env = lalo.make_env(bench_env_config(overrides), sim={"num_worlds": num_envs, "device": device, "graph_step": graph_step})
+    env = lalo.make_env(env_cfg if env_cfg is not None else bench_env_config(),
+                        sim={"num_worlds": num_envs, "device": device, "graph_step": graph_step})
     setup = time.perf_counter() - t0
     gen = torch.Generator(device=env.device).manual_seed(0)
     acts = torch.empty(num_envs, env.num_actions, device=env.device)
@@ -119,8 +122,9 @@ def bench_learning(num_envs: int, device: str, repeats: int = 5, overrides: list
 
     env = lalo.make_env(bench_env_config(overrides), sim={"num_worlds": num_envs, "device": device})
     out: dict = {"num_envs": num_envs, "device": str(env.device), "repeats": repeats}
+    agent = build_train_cfg(compose_train_config([*(overrides or []), "console=none"]))  # lalo-train's agent
     for name, graph in (("rsl_rl", False), ("graph_update", True)):
-        cfg = build_train_cfg(compose_train_config([*(overrides or []), "console=none"]))  # lalo-train's agent
+        cfg = copy.deepcopy(agent)
         cfg["algorithm"]["graph_update"] = graph
         runner = LaloRunner(env, cfg, log_dir=None, device=str(env.device))
         runner.learn(1)  # one rollout + the first update (optimiser state; the capture with graph_update)
@@ -157,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=5, help="learning phases timed per variant (--learning)")
     p.add_argument("overrides", nargs="*", help="lalo-train (Hydra) overrides of the env: recipe=paper, env.reference...")
     args = p.parse_args(argv)
-    bench_env_config(args.overrides)  # a bad override fails here, before any simulation
+    env_cfg = bench_env_config(args.overrides)  # a bad override fails here, before any simulation
     device = ("cuda:0" if torch.cuda.is_available() else "cpu") if args.device == "auto" else args.device
     if args.learning:
         report = {"date": time.strftime("%Y-%m-%d"), "host": platform.node(), "torch": torch.__version__,
@@ -178,7 +182,7 @@ def main(argv: list[str] | None = None) -> int:
     report = {"date": time.strftime("%Y-%m-%d"), "host": platform.node(), "torch": torch.__version__,
               "overrides": args.overrides, "results": results}
     for n, graph_step in runs:
-        r = bench(n, args.steps, device, graph_step=graph_step, overrides=args.overrides)
+        r = bench(n, args.steps, device, graph_step=graph_step, env_cfg=env_cfg)
         results.append(r)
         if args.out:  # after every size, so an interrupted run keeps what it measured
             with open(args.out, "w") as f:

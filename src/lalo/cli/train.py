@@ -173,7 +173,7 @@ def run_training(cfg: DictConfig, run_dir: str, info: DistInfo, device: str) -> 
         start = runner.current_learning_iteration + 1
         log.info("resumed from %s at iteration %d", ckpt, runner.current_learning_iteration)
         if cfg.resume == AUTO_RESUME:  # max_iterations in all: what is left of them
-            iterations = max(0, iterations - (runner.current_learning_iteration + 1))
+            iterations = max(0, iterations - start)
             log.info("resume=auto: %d of %d iterations left", iterations, cfg.max_iterations)
     profiler = contextlib.nullcontext()
     if profile_n and info.is_main:

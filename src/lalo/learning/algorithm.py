@@ -197,7 +197,9 @@ class LaloPPO(PPO):
         stride = max(1, hist.shape[0] // self.SHIFT_PROBE)
         hist, target = (t[::stride][: self.SHIFT_PROBE].clone() for t in (hist, target))
         with torch.no_grad():
-            return hist, target, self.estimator.estimate(hist), self.estimator.source(hist)[2]
+            est = self.estimator.estimate(hist)
+            trained = est[:, 4:] if self.estimator.policy_source is None else self.estimator.source(hist)[2]
+            return hist, target, est, trained
 
     def _estimator_shift(self, probe: tuple[torch.Tensor, ...]) -> dict[str, float]:
         """``shift_vel``: RMS change of v̂ (m/s) and ``shift_latent``: 1 - mean cosine of the latents the policy
@@ -212,7 +214,8 @@ class LaloPPO(PPO):
             after = self.estimator.estimate(hist)
             dv = (after[:, :3] - before[:, :3]).square().sum(-1).mean().sqrt()
             dz = 1.0 - F.cosine_similarity(after[:, 4:], before[:, 4:], dim=-1).mean()
-            dzt = 1.0 - F.cosine_similarity(self.estimator.source(hist)[2], latent_before, dim=-1).mean()
+            latent_after = after[:, 4:] if self.estimator.policy_source is None else self.estimator.source(hist)[2]
+            dzt = 1.0 - F.cosine_similarity(latent_after, latent_before, dim=-1).mean()
             mse = (before[:, :4] - target[:, :4]).square().mean(0)
         v, z, zt, mx, my, _, mh = torch.cat([torch.stack([dv, dz, dzt]), mse]).tolist()
         return {"shift_vel": v, "shift_latent": z, "shift_latent_trained": zt,
@@ -278,10 +281,11 @@ class LaloPPO(PPO):
         mask = torch.tensor([False] * width if raw is None else raw, dtype=torch.bool)
         if mask.numel() != width:
             raise ValueError(f"checkpoint actor_raw_columns has {mask.numel()} entries, the actor {width} inputs")
-        if mask.tolist() != self.actor_raw_columns():
+        configured = self.actor_raw_columns()
+        if mask.tolist() != configured:
             warnings.warn(f"the checkpoint's actor passed {int(mask.sum())} input columns through unnormalized "
                           f"({'none recorded: from before 2026-12-25' if raw is None else 'actor_raw_columns'}), "
-                          f"this config {sum(self.actor_raw_columns())}: the actor keeps the checkpoint's, as it "
+                          f"this config {sum(configured)}: the actor keeps the checkpoint's, as it "
                           "was trained (agent.actor.raw_prescaled_fields applies to fresh runs)")
         if isinstance(norm, PrescaledPassThrough):
             norm._raw.copy_(mask.to(norm._raw.device).unsqueeze(0))

@@ -317,18 +317,14 @@ class HistoryEstimator(nn.Module):
         tau = self.cfg.policy_tau
         slow = list(self.policy_source.parameters())
         torch._foreach_lerp_(slow, [p.detach() for p in self.source.parameters()], tau)
-        buffers = dict(self.policy_source.named_buffers())
-        for name, b_fast in self.source.named_buffers():
-            b_slow = buffers[name]
-            if name.endswith("_std"):
-                continue  # from the averaged variance below, as EmpiricalNormalization keeps it
-            if b_slow.is_floating_point() and not name.endswith("count"):
-                b_slow.lerp_(b_fast, tau)
-            else:
+        for (name, b_slow), b_fast in zip(self.policy_source.named_buffers(), self.source.buffers()):
+            if name.endswith("count") or not b_slow.is_floating_point():
                 b_slow.copy_(b_fast)
-        for name, b_slow in buffers.items():
-            if name.endswith("_std"):
-                torch.sqrt(buffers[name[: -len("_std")] + "_var"], out=b_slow)
+            elif not name.endswith("_std"):  # the std follows from the averaged variance, as the normaliser keeps it
+                b_slow.lerp_(b_fast, tau)
+        for norm in self.policy_source.modules():
+            if isinstance(norm, EmpiricalNormalization):
+                torch.sqrt(norm._var, out=norm._std)
 
     def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False):
         """:meth:`nn.Module.load_state_dict`; a checkpoint from before ``policy_tau`` (no ``policy_source.*``)

@@ -222,10 +222,10 @@ def _run_done(run: Path) -> bool:
     without the target (before 2026-12-25) counts as done, as it did."""
     try:
         summary = json.loads((run / "summary.json").read_text())
-    except (OSError, ValueError):
+        target = summary.get("target_iterations")
+        return target is None or int(summary["iterations"]) >= int(target)
+    except (OSError, ValueError, KeyError, TypeError):
         return False
-    target = summary.get("target_iterations")
-    return target is None or run_finished(run, int(target))
 
 
 def pack(sweep_dir: str | os.PathLike, out: str | os.PathLike, checkpoints: str = "unfinished") -> str:
