@@ -1,6 +1,6 @@
 """Re-cut the wheel kit of ../shared/device/wheels.sh (.dw/c1..c4, ~60 MiB each) into folders small enough to
-travel with the tracked tree under the device's 64 MiB carry limit: .dw/k1..kN of < 47 MiB, whole wheels first
-(first-fit decreasing), larger ones in 44 MiB parts; install.sh goes into the last (smallest) folder.
+travel with the tracked tree under the device's 64 MiB carry limit: .dw/k1..kN of < 40 MiB, whole wheels first
+(first-fit decreasing), larger ones in 38 MiB parts; install.sh goes into the last (smallest) folder.
 
     sed 's/warp-lang==1.19.0/warp-lang==1.20.1/' ../shared/device/wheels.sh > /tmp/wheels.sh && bash /tmp/wheels.sh .dw
     python3 experiments/recut_kit.py            # prints the folders and the calls to send them
@@ -19,8 +19,8 @@ MIB = 2**20
 def main(argv: list[str] | None = None) -> list[str]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--kit", default=".dw", help="the folder wheels.sh wrote (c1..cN inside)")
-    p.add_argument("--limit-mib", type=float, default=47.0)
-    p.add_argument("--part-mib", type=float, default=44.0)
+    p.add_argument("--limit-mib", type=float, default=40.0)
+    p.add_argument("--part-mib", type=float, default=38.0)
     a = p.parse_args(argv)
     limit, part = int(a.limit_mib * MIB), int(a.part_mib * MIB)
     cs = sorted((d for d in os.listdir(a.kit) if re.fullmatch(r"c\d+", d)), key=lambda d: int(d[1:]))

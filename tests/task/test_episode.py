@@ -11,6 +11,7 @@ from lalo.task.depth_perception import DepthBoxEstimator, DepthBoxEstimatorConfi
 from lalo.task.episode import TASK_HEAD_CAMERA, TaskEpisode, _VideoSink
 from lalo.task.perception import GroundTruthBoxEstimator, GroundTruthEstimatorConfig
 from lalo.task.scene import TrialConfig
+from lalo.task.trials import sample_trials
 
 LOOKING = ("seek", "nav_turn", "nav_walk", "nav_align", "nav_approach", "nav_stop", "squat")
 
@@ -63,6 +64,24 @@ def test_scenario_b_one_box_end_to_end_with_depth_perception():
     # the estimates it used, against the true box
     assert res.estimate_error and max(res.estimate_error) < 0.03 and max(res.estimate_rot_error_deg) < 5.0
     assert res.pose_error[0] < 0.03
+
+
+def test_the_papers_carry_with_a_stand_mode_policy():
+    """Scenario (b) with the paper's carry (``carry="walk"``): pick the top box, turn, walk it 3 m to the place
+    station, stop, squat and put it down. The policy is iteration 514 of 2026-12-25, which has a stand mode, so the
+    machine's "auto" rules resolve to its set: no stand correction, sidestep, the slow loaded approach. Trial 8 of
+    ``lalo-task trials pallet -n 10 --seed 17 --carry walk`` (5 kg): approaching at 0.35 m/s, this policy fell 0.7 m
+    past the place pose 1.9 s after the stop command. First cycle only (~45 s simulated, ~15 s wall)."""
+    trial = sample_trials("pallet", 10, seed=17, mass=(5.0, 5.0), num_boxes=2, carry="walk")[7]
+    policy = lalo.default_policy("lalo-2026-12-25-h200-omni_task-iter514")
+    ep = TaskEpisode(policy, trial, GroundTruthBoxEstimator(GroundTruthEstimatorConfig(target="topmost")))
+    assert ep.machine.cfg.loaded_approach == "on" and ep.machine.cfg.loaded_stand_vx == 0.0
+    res = ep.run(max_time=48.0)
+    assert res.cycles_done >= 1 and not res.fell and res.drops == 0, (res.reason, res.transitions[-4:])
+    assert res.placement_error[0] < 0.10
+    phases = [b for _, _, b, _ in res.transitions]
+    assert "nav_walk" in phases[phases.index("lift"):]  # it walked with the box (no waist swing)
+    assert "swing" not in phases
 
 
 def test_box_mass_loads_the_hands():

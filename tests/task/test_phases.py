@@ -216,3 +216,31 @@ def test_the_stand_correction_follows_the_policy():
         MachineConfig(stand_correction="yes")
     assert stand_mode.sidestep == "on" and shipped.sidestep == "off"   # "auto" resolved per policy
     assert resolve_for_policy(machine_config(["sidestep=off"]), "zero").sidestep == "off"
+
+
+def test_the_loaded_approach_follows_the_policy_and_the_box(planner):
+    """``loaded_approach`` (auto: on for a policy with a stand mode): with a box in the hands the final line to the
+    place pose is walked at ``loaded_approach_speed``; without a box, or for the shipped policy (it stands at
+    0.2 m/s with the arms raised), at ``approach_speed``."""
+    from lalo.task.phases import machine_config, resolve_for_policy
+
+    cfg = MachineConfig()
+    assert cfg.loaded_approach == "auto" and cfg.loaded_approach_speed < cfg.approach_speed
+    stand_mode, shipped = resolve_for_policy(cfg, "zero"), resolve_for_policy(cfg, "clock")
+    assert (stand_mode.loaded_approach, shipped.loaded_approach) == ("on", "off")
+    assert resolve_for_policy(machine_config(["loaded_approach=off"]), "zero").loaded_approach == "off"
+
+    def approach_vx(c: MachineConfig, payload: float, kind: str) -> float:
+        m = BoxTaskMachine(TaskGoal(source_center=np.zeros(3), source_yaw=0.0, place_targets=[np.eye(4)],
+                                    place_yaw=0.0, cycles=1, carry="walk"), planner, c)
+        m.phase, m.nav_kind, m.nav_goal, m.payload = Phase.NAV_APPROACH, kind, (np.array([1.0, 0.0]), 0.0), payload
+        return float(m._nav_step(0.0, TaskObservation(0.0, np.zeros(2), 0.0, 0.85, np.eye(4), planner.ready))[0])
+
+    assert approach_vx(stand_mode, 5.0, "place") == pytest.approx(cfg.loaded_approach_speed)
+    assert approach_vx(stand_mode, 0.0, "pick") == pytest.approx(cfg.approach_speed)
+    assert approach_vx(shipped, 5.0, "place") == pytest.approx(cfg.approach_speed)
+    for bad in (0.0, -0.1, float("nan"), 1.5):
+        with pytest.raises(ValueError, match="loaded_approach_speed"):
+            MachineConfig(loaded_approach_speed=bad)
+    with pytest.raises(ValueError, match="loaded_approach"):
+        MachineConfig(loaded_approach="slow")

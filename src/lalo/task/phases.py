@@ -85,6 +85,16 @@ class MachineConfig:
     (:func:`resolve_for_policy`): on for a policy with a stand mode (``phase.in_stand_modes: zero``, the omni
     recipes), off otherwise. Iteration 890 of 2026-12-25, which turns at a third of the commanded rate, missed the
     final line by 0.27-0.28 m three times in 2 of 10 pallet trials with steering alone."""
+    loaded_approach: Literal["auto", "on", "off"] = "auto"
+    """With a box in the hands (``--carry walk``), walk the final line to the place pose at ``loaded_approach_speed``
+    instead of ``approach_speed``. "auto" (:func:`resolve_for_policy`): on for a policy with a stand mode, off
+    otherwise. With a box this policy walks faster than commanded (0.3 m/s at 0.2). Iteration 514 of 2026-12-25
+    (H200 run) ran `lalo-task trials pallet -n 10 --seed 17 --carry walk`, 5 kg, depth camera, MuJoCo C. Approaching
+    at 0.35 m/s it succeeded in 0/10: every robot fell within 2 s of the stop command, 0.7 m past the place pose. At
+    0.2 m/s: 7/10 (3 such falls). At 0.1 m/s: 9/10, no fall. The shipped policy stands at 0.2 m/s with the arms
+    raised (40 s in NAV_APPROACH, then FAILED). Stepping in place through the stop (the walk mode's zero command)
+    did not help: no fall, but it never came to rest within ``stop_timeout``."""
+    loaded_approach_speed: float = 0.1  # m/s
     sidestep_gain: float = 1.0         # m/s per m of lateral offset
     sidestep_speed: float = 0.2        # m/s at most (the trained lateral range is +-0.4 m/s)
     standoff: float = 0.44             # m, pelvis to box centre along the heading when grasping
@@ -177,12 +187,15 @@ class MachineConfig:
     def __post_init__(self):
         if self.pick_heading not in ("box", "source"):
             raise ValueError(f"MachineConfig.pick_heading must be 'box' or 'source', got {self.pick_heading!r}")
-        for key in ("stand_correction", "sidestep"):
+        for key in ("stand_correction", "sidestep", "loaded_approach"):
             if getattr(self, key) not in ("auto", "on", "off"):
                 raise ValueError(f"MachineConfig.{key} must be 'auto', 'on' or 'off', got {getattr(self, key)!r}")
         if not (self.sidestep_gain >= 0 and 0 <= self.sidestep_speed <= 0.4):
             raise ValueError(f"MachineConfig.sidestep_gain must be >= 0 and sidestep_speed in [0, 0.4] m/s, got "
                              f"{self.sidestep_gain}, {self.sidestep_speed}")
+        if not 0 < self.loaded_approach_speed <= 1.0:  # NaN too; the trained forward range ends at 1.0 m/s
+            raise ValueError(f"MachineConfig.loaded_approach_speed must be in (0, 1] m/s, got "
+                             f"{self.loaded_approach_speed!r}")
         for name in ("association_radius", "placed_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"MachineConfig.{name} must be > 0 m, got {getattr(self, name)!r}")
@@ -194,12 +207,13 @@ def resolve_for_policy(cfg: MachineConfig, stand_phase: str) -> MachineConfig:
     """``cfg`` for a policy whose phase features while standing are ``stand_phase``
     (:class:`lalo.eval.deployment.DeploymentSpec`; "zero": a policy with an explicit stand mode, trained by the omni
     recipes): the stand-with-a-box speeds 0 where ``stand_correction`` is "off", or "auto" with a stand mode;
-    ``sidestep`` "auto" resolved to "on" with a stand mode, else "off"."""
+    ``sidestep`` and ``loaded_approach`` "auto" resolved to "on" with a stand mode, else "off"."""
     stand_mode = stand_phase == "zero"
     if cfg.stand_correction == "off" or (cfg.stand_correction == "auto" and stand_mode):
         cfg = dataclasses.replace(cfg, loaded_stand_vx=0.0, heavy_stand_vx=0.0)
-    if cfg.sidestep == "auto":
-        cfg = dataclasses.replace(cfg, sidestep="on" if stand_mode else "off")
+    for key in ("sidestep", "loaded_approach"):
+        if getattr(cfg, key) == "auto":
+            cfg = dataclasses.replace(cfg, **{key: "on" if stand_mode else "off"})
     return cfg
 
 
@@ -576,7 +590,7 @@ class BoxTaskMachine:
             wz = self._steer(cfg.heading_gain * err + cfg.cross_track_gain * cross)
             vy = float(np.clip(cfg.sidestep_gain * cross, -cfg.sidestep_speed, cfg.sidestep_speed)) \
                 if cfg.sidestep == "on" else 0.0
-            return np.array([cfg.approach_speed, vy, wz, z])
+            return np.array([self._approach_speed(), vy, wz, z])
         # NAV_STOP: stand until the base is still for settle_time
         if tracked_now:
             self._stop_heading += [math.cos(yaw), math.sin(yaw)]
@@ -603,6 +617,11 @@ class BoxTaskMachine:
                 self.z_target = self._squat_height(self.place_target[2, 3])
                 self._go(t, Phase.PLACE_SQUAT, f"at the place pose; squat to {self.z_target:.2f} m")
         return self._stand(z)
+
+    def _approach_speed(self) -> float:
+        """v_x on the final line: ``loaded_approach_speed`` with a box in the hands where ``loaded_approach`` is on."""
+        c = self.cfg
+        return c.loaded_approach_speed if c.loaded_approach == "on" and self.payload > 0 else c.approach_speed
 
     def _steer(self, wz: float) -> float:
         """Yaw-rate command while walking: the policy ignores small ones (it stands for turns below ~0.5 rad/s),
