@@ -67,20 +67,28 @@ def test_scenario_b_one_box_end_to_end_with_depth_perception():
 
 
 def test_the_papers_carry_with_a_stand_mode_policy():
-    """Scenario (b) with the paper's carry (``carry="walk"``): pick the top box, turn, walk it 3 m to the place
-    station, stop, squat and put it down. The policy is iteration 514 of 2026-12-25, which has a stand mode, so the
-    machine's "auto" rules resolve to its set: no stand correction, sidestep, the slow loaded approach. Trial 8 of
-    ``lalo-task trials pallet -n 10 --seed 17 --carry walk`` (5 kg): approaching at 0.35 m/s, this policy fell 0.7 m
-    past the place pose 1.9 s after the stop command. First cycle only (~45 s simulated, ~15 s wall)."""
-    trial = sample_trials("pallet", 10, seed=17, mass=(5.0, 5.0), num_boxes=2, carry="walk")[7]
+    """Scenario (b) with the paper's carry (``carry="walk"``): pick the top box, back off, turn, walk it 3 m to the
+    place station, stop, squat and put it down. The policy is iteration 514 of 2026-12-25, which has a stand mode,
+    so the machine's "auto" rules resolve to its set: no stand correction, sidestep, the slow loaded approach, the
+    back-off. Trial 4 of ``lalo-task trials pallet -n 10 --seed 17 --carry walk`` (5 kg). Without the loaded
+    approach this policy fell 0.7 m past the place pose, and without the back-off its turn at the pallet swept the
+    lower box onto the floor. First cycle only (~42 s simulated, ~15 s wall)."""
+    from lalo.cli.task import make_estimator
+
+    trial = sample_trials("pallet", 10, seed=17, mass=(5.0, 5.0), num_boxes=2, carry="walk")[3]
     policy = lalo.default_policy("lalo-2026-12-25-h200-omni_task-iter514")
-    ep = TaskEpisode(policy, trial, GroundTruthBoxEstimator(GroundTruthEstimatorConfig(target="topmost")))
-    assert ep.machine.cfg.loaded_approach == "on" and ep.machine.cfg.loaded_stand_vx == 0.0
+    ep = TaskEpisode(policy, trial, make_estimator(trial, "truth"))   # the true poses with the trial's noise
+    cfg = ep.machine.cfg
+    assert (cfg.loaded_approach, cfg.back_off, cfg.loaded_stand_vx) == ("on", "on", 0.0)
+    lower = ep.model.body("box_1").id
+    z0 = float(ep.model.body_pos[lower][2])
     res = ep.run(max_time=48.0)
     assert res.cycles_done >= 1 and not res.fell and res.drops == 0, (res.reason, res.transitions[-4:])
     assert res.placement_error[0] < 0.10
+    assert abs(float(ep._data.xpos[lower][2]) - z0) < 0.01   # the lower box is still on the pallet
     phases = [b for _, _, b, _ in res.transitions]
-    assert "nav_walk" in phases[phases.index("lift"):]  # it walked with the box (no waist swing)
+    after_lift = phases[phases.index("lift"):]
+    assert after_lift[1] == "back_off" and "nav_walk" in after_lift  # backed off, then walked with the box
     assert "swing" not in phases
 
 

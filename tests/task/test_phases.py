@@ -244,3 +244,37 @@ def test_the_loaded_approach_follows_the_policy_and_the_box(planner):
             MachineConfig(loaded_approach_speed=bad)
     with pytest.raises(ValueError, match="loaded_approach"):
         MachineConfig(loaded_approach="slow")
+
+
+def test_the_back_off_before_turning_with_the_box(planner):
+    """``back_off`` (auto: on for a policy with a stand mode): with ``carry="walk"`` the robot walks
+    ``back_off_distance`` backward after the lift and only then turns toward the place (turning at the pick pose, it
+    drifted forward and the held box swept the box under it off the pallet); a robot that cannot back off goes on
+    after 3 x the time it should take, and the transition says how far it got."""
+    from lalo.task.phases import resolve_for_policy
+
+    cfg = resolve_for_policy(MachineConfig(), "zero")
+    assert cfg.back_off == "on" and resolve_for_policy(MachineConfig(), "clock").back_off == "off"
+
+    def machine() -> BoxTaskMachine:
+        m = BoxTaskMachine(TaskGoal(source_center=np.array([2.0, 0.0, 0.6]), source_yaw=0.0,
+                                    place_targets=[_T(-1.6, 0.0, 0.9)], place_yaw=math.pi, cycles=1, carry="walk"),
+                           planner, cfg)
+        m.phase, m.phase_start, m._back_off_from, m.payload = Phase.BACK_OFF, 0.0, (np.array([1.56, 0.0]), 0.0), 5.0
+        return m
+
+    def obs(t: float, x: float) -> TaskObservation:
+        return TaskObservation(t, np.array([x, 0.0]), 0.0, 0.85, np.eye(4), planner.ready, holding=True)
+
+    m = machine()
+    act = m.step(obs(0.5, 1.50))
+    assert m.phase == Phase.BACK_OFF and act.command[0] == pytest.approx(-cfg.back_off_speed) and act.command[2] == 0
+    m.step(obs(3.0, 1.56 - cfg.back_off_distance - 0.01))
+    assert m.phase == Phase.NAV_TURN and m.nav_kind == "place"
+    assert m.history[-1][3].startswith(f"backed off {cfg.back_off_distance + 0.01:.2f} m; turn toward the place")
+    m = machine()
+    late = 3.0 * cfg.back_off_distance / cfg.back_off_speed + 0.1
+    m.step(obs(late, 1.46))
+    assert m.phase == Phase.NAV_TURN and "backed off 0.10 m in 8 s, short of 0.50 m" in m.history[-1][3]
+    with pytest.raises(ValueError, match="back_off_speed"):
+        MachineConfig(back_off_speed=1.0)

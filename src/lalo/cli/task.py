@@ -134,13 +134,14 @@ def _trial_settings(args: argparse.Namespace, policy) -> dict:
 
 
 def _rules_added_2026_12_25() -> dict:
-    """The MachineConfig rules of 2026-12-25 (stand correction, sidestep, loaded approach) at their defaults."""
+    """The MachineConfig rules of 2026-12-25 (stand correction, sidestep, loaded approach, back-off) at their
+    defaults."""
     import dataclasses
 
     from lalo.task.phases import MachineConfig
 
     names = ("stand_correction", "sidestep", "sidestep_gain", "sidestep_speed", "loaded_approach",
-             "loaded_approach_speed")
+             "loaded_approach_speed", "back_off", "back_off_distance", "back_off_speed")
     return {f.name: f.default for f in dataclasses.fields(MachineConfig) if f.name in names}
 
 

@@ -8,13 +8,14 @@ upper-body joint targets (waist + arms). A cycle:
 
     SEEK -> (NAV_TURN -> NAV_WALK -> NAV_ALIGN ->) NAV_APPROACH -> NAV_STOP        walk to the box
     -> SQUAT -> REACH -> GRASP -> LIFT                                               squat, grasp, lift
-    -> (NAV_TURN -> NAV_WALK -> NAV_ALIGN ->) NAV_APPROACH -> NAV_STOP              carry to the place
+    -> (BACK_OFF ->) (NAV_TURN -> NAV_WALK -> NAV_ALIGN ->) NAV_APPROACH -> NAV_STOP   carry to the place
        | SWING  (carry="waist": turn the box over a place target behind the robot with the waist)
     -> PLACE_SQUAT -> LOWER -> RELEASE -> RETRACT                                    squat, put down
     -> SEEK (next box) | DONE (all cycles) ; any phase -> FAILED (with a reason)
 
 Navigation only walks forward and turns (the shipped policy stands for backward and sideways
-commands): to reach a pose it turns toward a waypoint ``approach_distance`` behind the goal, walks
+commands; for a policy with a stand mode the final stretch also steps sideways, and with ``carry="walk"`` the
+robot backs off from the source after the lift): to reach a pose it turns toward a waypoint ``approach_distance`` behind the goal, walks
 there, turns to the goal heading and walks the last straight stretch with a line-following steering
 law, stopping ``coast_distance`` early (the gait coasts that far). The box target comes from the
 estimator only; the arms are planned from the estimate re-taken after the squat. Standing at the pick pose,
@@ -51,6 +52,7 @@ class Phase(str, enum.Enum):
     REACH = "reach"
     GRASP = "grasp"
     LIFT = "lift"
+    BACK_OFF = "back_off"
     SWING = "swing"
     PLACE_SQUAT = "place_squat"
     LOWER = "lower"
@@ -95,6 +97,15 @@ class MachineConfig:
     raised (40 s in NAV_APPROACH, then FAILED). Stepping in place through the stop (the walk mode's zero command)
     did not help: no fall, but it never came to rest within ``stop_timeout``."""
     loaded_approach_speed: float = 0.1  # m/s
+    back_off: Literal["auto", "on", "off"] = "auto"
+    """``carry="walk"``: after the lift, walk backward ``back_off_distance`` before turning away from the source
+    (BACK_OFF). Turning in place at the pick pose, the robot drifts forward (0.2 m in trial 4 of `lalo-task trials
+    pallet -n 100 --seed 17 --carry walk`), and the held box, 0.42 m ahead of the pelvis, swept the box under it off
+    the pallet. That happened in 4 of the first 40 of those trials, each failing in cycle 2 (iteration 514 of
+    2026-12-25). "auto" (:func:`resolve_for_policy`): on for a policy with a stand mode (it walks backward), off
+    otherwise (the shipped policy stands at backward commands)."""
+    back_off_distance: float = 0.5     # m: the held box's front (0.57 m ahead of the pelvis) behind the source's front
+    back_off_speed: float = 0.2        # m/s backward
     sidestep_gain: float = 1.0         # m/s per m of lateral offset
     sidestep_speed: float = 0.2        # m/s at most (the trained lateral range is +-0.4 m/s)
     standoff: float = 0.44             # m, pelvis to box centre along the heading when grasping
@@ -187,7 +198,7 @@ class MachineConfig:
     def __post_init__(self):
         if self.pick_heading not in ("box", "source"):
             raise ValueError(f"MachineConfig.pick_heading must be 'box' or 'source', got {self.pick_heading!r}")
-        for key in ("stand_correction", "sidestep", "loaded_approach"):
+        for key in ("stand_correction", "sidestep", "loaded_approach", "back_off"):
             if getattr(self, key) not in ("auto", "on", "off"):
                 raise ValueError(f"MachineConfig.{key} must be 'auto', 'on' or 'off', got {getattr(self, key)!r}")
         if not (self.sidestep_gain >= 0 and 0 <= self.sidestep_speed <= 0.4):
@@ -196,6 +207,9 @@ class MachineConfig:
         if not 0 < self.loaded_approach_speed <= 1.0:  # NaN too; the trained forward range ends at 1.0 m/s
             raise ValueError(f"MachineConfig.loaded_approach_speed must be in (0, 1] m/s, got "
                              f"{self.loaded_approach_speed!r}")
+        if not (self.back_off_distance > 0 and 0 < self.back_off_speed <= 0.6):  # the trained backward range: 0.6 m/s
+            raise ValueError(f"MachineConfig.back_off_distance must be > 0 m and back_off_speed in (0, 0.6] m/s, got "
+                             f"{self.back_off_distance!r}, {self.back_off_speed!r}")
         for name in ("association_radius", "placed_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"MachineConfig.{name} must be > 0 m, got {getattr(self, name)!r}")
@@ -207,11 +221,11 @@ def resolve_for_policy(cfg: MachineConfig, stand_phase: str) -> MachineConfig:
     """``cfg`` for a policy whose phase features while standing are ``stand_phase``
     (:class:`lalo.eval.deployment.DeploymentSpec`; "zero": a policy with an explicit stand mode, trained by the omni
     recipes): the stand-with-a-box speeds 0 where ``stand_correction`` is "off", or "auto" with a stand mode;
-    ``sidestep`` and ``loaded_approach`` "auto" resolved to "on" with a stand mode, else "off"."""
+    ``sidestep``, ``loaded_approach`` and ``back_off`` "auto" resolved to "on" with a stand mode, else "off"."""
     stand_mode = stand_phase == "zero"
     if cfg.stand_correction == "off" or (cfg.stand_correction == "auto" and stand_mode):
         cfg = dataclasses.replace(cfg, loaded_stand_vx=0.0, heavy_stand_vx=0.0)
-    for key in ("sidestep", "loaded_approach"):
+    for key in ("sidestep", "loaded_approach", "back_off"):
         if getattr(cfg, key) == "auto":
             cfg = dataclasses.replace(cfg, **{key: "on" if stand_mode else "off"})
     return cfg
@@ -383,6 +397,7 @@ class BoxTaskMachine:
         self.pick: PickPlan | None = None
         self.payload = 0.0
         self._rise_from = (self.z_target, 0.0)   # (z*, t) the stand-up with a box starts from
+        self._back_off_from = (np.zeros(2), 0.0)  # (base xy, yaw) where BACK_OFF started
         self._last_seen = 0.0
         self._settled_since: float | None = None
         self._attach = False
@@ -502,7 +517,8 @@ class BoxTaskMachine:
         return T[:2, 3] - self.cfg.standoff * np.array([math.cos(yaw), math.sin(yaw)]), yaw
 
     # -- navigation ------------------------------------------------------------------------------
-    def _start_nav(self, t: float, obs: TaskObservation, kind: str) -> None:
+    def _start_nav(self, t: float, obs: TaskObservation, kind: str, prefix: str = "") -> None:
+        """Navigate to the ``kind`` ("pick" | "place") pose; ``prefix`` goes before the transition's reason."""
         cfg = self.cfg
         self.nav_kind = kind
         self.reapproaches = 0
@@ -513,14 +529,14 @@ class BoxTaskMachine:
         head_err = abs(_wrap(yaw - obs.base_yaw))
         if abs(along) < cfg.at_goal_tolerance and abs(cross) < cfg.at_goal_tolerance:
             if head_err < cfg.at_goal_heading_tolerance:
-                self._go(t, Phase.NAV_STOP, f"already at the {kind} pose ({along:+.2f} m, {cross:+.2f} m)")
+                self._go(t, Phase.NAV_STOP, prefix + f"already at the {kind} pose ({along:+.2f} m, {cross:+.2f} m)")
             else:
-                self._go(t, Phase.NAV_ALIGN, f"at the {kind} pose, heading {math.degrees(head_err):.0f} deg off")
+                self._go(t, Phase.NAV_ALIGN, prefix + f"at the {kind} pose, heading {math.degrees(head_err):.0f} deg off")
             return
         if along > 0.0 and abs(cross) < cfg.line_tolerance and head_err < 3 * cfg.heading_tolerance:
-            self._go(t, Phase.NAV_APPROACH, f"on the final line to the {kind} pose")
+            self._go(t, Phase.NAV_APPROACH, prefix + f"on the final line to the {kind} pose")
         else:
-            self._go(t, Phase.NAV_TURN, f"turn toward the {kind} approach waypoint")
+            self._go(t, Phase.NAV_TURN, prefix + f"turn toward the {kind} approach waypoint")
 
     def _line_coords(self, obs: TaskObservation, xy: np.ndarray, yaw: float) -> tuple[float, float, float]:
         """Distance still to go along the goal heading, signed lateral offset (left +), distance."""
@@ -680,7 +696,7 @@ class BoxTaskMachine:
             self._odometry.pop(0)
         if not self.finished and t - self.phase_start > cfg.phase_timeout:
             self.fail(t, f"timeout: {cfg.phase_timeout:.0f} s in phase {self.phase.value}")
-        if self.phase in (Phase.LIFT, Phase.SWING) + NAV_PHASES + (Phase.PLACE_SQUAT, Phase.LOWER) \
+        if self.phase in (Phase.LIFT, Phase.BACK_OFF, Phase.SWING) + NAV_PHASES + (Phase.PLACE_SQUAT, Phase.LOWER) \
                 and self.pick is not None \
                 and not obs.holding:
             self.fail(t, f"box dropped in phase {self.phase.value}")
@@ -712,8 +728,21 @@ class BoxTaskMachine:
             if self.arm.done(t) and up and self._settled(t, abs(obs.base_height - self.z_target) < cfg.height_tolerance):
                 if self.goal.carry == "waist":
                     self._swing(t, obs)
+                elif cfg.back_off == "on":
+                    self._back_off_from = (np.array(obs.base_xy, dtype=np.float64), obs.base_yaw)
+                    self._go(t, Phase.BACK_OFF, f"walk {cfg.back_off_distance:.2f} m back from the source")
                 else:
                     self._start_nav(t, obs, "place")
+        elif ph == Phase.BACK_OFF:
+            xy0, yaw0 = self._back_off_from
+            back = -float((np.asarray(obs.base_xy) - xy0) @ np.array([math.cos(yaw0), math.sin(yaw0)]))
+            late = t - self.phase_start > 3.0 * cfg.back_off_distance / cfg.back_off_speed
+            if back >= cfg.back_off_distance or late:
+                short = f" in {t - self.phase_start:.0f} s, short of {cfg.back_off_distance:.2f} m" if not back >= \
+                    cfg.back_off_distance else ""
+                self._start_nav(t, obs, "place", prefix=f"backed off {back:.2f} m{short}; ")
+            else:
+                cmd = np.array([-cfg.back_off_speed, 0.0, 0.0, self.z_target])
         elif ph == Phase.SWING:
             if self.arm.done(t):
                 self.z_target = self._squat_height(self.place_target[2, 3])
