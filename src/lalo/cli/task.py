@@ -373,8 +373,8 @@ def main(argv: list[str] | None = None) -> int:
                             "fails with the shipped policy, it cannot step 0.6 m sideways; docs/task.md)")
         q.add_argument("--carry", choices=("waist", "walk"), default="waist",
                        help="waist: place behind the pick pose by turning the waist (default); walk: carry the box to "
-                            "a station 3 m away (fails with the shipped policy: it does not stop with a box; 9/10 pallet "
-                            "trials with policies/lalo-2026-12-25-h200-omni_task-iter514, docs/task.md)")
+                            "a station 3 m away (fails with the shipped policy: it does not stop with a box; 38/40 "
+                            "pallet trials with policies/lalo-2026-12-25-h200-omni_task-iter514, docs/task.md)")
         q.add_argument("--machine", action="append", default=[], metavar="KEY=VALUE",
                        help="set a phase-machine rule (a field of lalo.task.phases.MachineConfig), e.g. "
                             "--machine pick_heading=box --machine association_radius=0.35; repeatable")

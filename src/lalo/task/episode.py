@@ -163,7 +163,8 @@ def _shorten_reason(reason: str, limit: int) -> str:
     return " | ".join(kept) + (f" | ... {left} more (the JSON record has the whole reason)" if left else "")
 
 
-HEIGHT_GROUPS = {"walk": NAV_PHASES + (Phase.SEEK, Phase.BACK_OFF), "pick": (Phase.SQUAT, Phase.REACH, Phase.GRASP, Phase.LIFT),
+HEIGHT_GROUPS = {"walk": NAV_PHASES + (Phase.SEEK, Phase.BACK_OFF),
+                 "pick": (Phase.SQUAT, Phase.REACH, Phase.GRASP, Phase.LIFT),
                  "place": (Phase.SWING, Phase.PLACE_SQUAT, Phase.LOWER, Phase.RELEASE, Phase.RETRACT)}
 
 

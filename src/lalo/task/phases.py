@@ -15,11 +15,11 @@ upper-body joint targets (waist + arms). A cycle:
 
 Navigation only walks forward and turns (the shipped policy stands for backward and sideways
 commands; for a policy with a stand mode the final stretch also steps sideways, and with ``carry="walk"`` the
-robot backs off from the source after the lift): to reach a pose it turns toward a waypoint ``approach_distance`` behind the goal, walks
-there, turns to the goal heading and walks the last straight stretch with a line-following steering
-law, stopping ``coast_distance`` early (the gait coasts that far). The box target comes from the
-estimator only; the arms are planned from the estimate re-taken after the squat. Standing at the pick pose,
-the robot turns in place again when it is more than ``squat_heading_tolerance`` off the box heading
+robot backs off from the source after the lift): to reach a pose it turns toward a waypoint
+``approach_distance`` behind the goal, walks there, turns to the goal heading and walks the last straight
+stretch with a line-following steering law, stopping ``coast_distance`` early (the gait coasts that far).
+The box target comes from the estimator only; the arms are planned from the estimate re-taken after the
+squat. Standing at the pick pose, the robot turns in place again when it is more than ``squat_heading_tolerance`` off the box heading
 (averaged over the stop's frames) before it squats. A place is planned for the free slots in turn, each at
 its centre and then moved toward where the robot stands (:func:`place_candidates`), so the arms' reach
 from the actual stance decides it. Every transition is in :attr:`BoxTaskMachine.history` (time, from, to, why).
@@ -101,9 +101,10 @@ class MachineConfig:
     """``carry="walk"``: after the lift, walk backward ``back_off_distance`` before turning away from the source
     (BACK_OFF). Turning in place at the pick pose, the robot drifts forward (0.2 m in trial 4 of `lalo-task trials
     pallet -n 100 --seed 17 --carry walk`), and the held box, 0.42 m ahead of the pelvis, swept the box under it off
-    the pallet. That happened in 4 of the first 40 of those trials, each failing in cycle 2 (iteration 514 of
-    2026-12-25). "auto" (:func:`resolve_for_policy`): on for a policy with a stand mode (it walks backward), off
-    otherwise (the shipped policy stands at backward commands)."""
+    the pallet. That happened in 3 of the first 40 of those trials (5 kg, depth camera, MuJoCo C), each then failing
+    in cycle 2 (iteration 514 of 2026-12-25); with the back-off 38/40 succeeded, against 36/40. "auto"
+    (:func:`resolve_for_policy`): on for a policy with a stand mode (it walks backward), off otherwise (the shipped
+    policy stands at backward commands)."""
     back_off_distance: float = 0.5     # m: the held box's front (0.57 m ahead of the pelvis) behind the source's front
     back_off_speed: float = 0.2        # m/s backward
     sidestep_gain: float = 1.0         # m/s per m of lateral offset
@@ -531,7 +532,8 @@ class BoxTaskMachine:
             if head_err < cfg.at_goal_heading_tolerance:
                 self._go(t, Phase.NAV_STOP, prefix + f"already at the {kind} pose ({along:+.2f} m, {cross:+.2f} m)")
             else:
-                self._go(t, Phase.NAV_ALIGN, prefix + f"at the {kind} pose, heading {math.degrees(head_err):.0f} deg off")
+                self._go(t, Phase.NAV_ALIGN,
+                         prefix + f"at the {kind} pose, heading {math.degrees(head_err):.0f} deg off")
             return
         if along > 0.0 and abs(cross) < cfg.line_tolerance and head_err < 3 * cfg.heading_tolerance:
             self._go(t, Phase.NAV_APPROACH, prefix + f"on the final line to the {kind} pose")
@@ -738,8 +740,8 @@ class BoxTaskMachine:
             back = -float((np.asarray(obs.base_xy) - xy0) @ np.array([math.cos(yaw0), math.sin(yaw0)]))
             late = t - self.phase_start > 3.0 * cfg.back_off_distance / cfg.back_off_speed
             if back >= cfg.back_off_distance or late:
-                short = f" in {t - self.phase_start:.0f} s, short of {cfg.back_off_distance:.2f} m" if not back >= \
-                    cfg.back_off_distance else ""
+                short = "" if back >= cfg.back_off_distance else \
+                    f" in {t - self.phase_start:.0f} s, short of {cfg.back_off_distance:.2f} m"
                 self._start_nav(t, obs, "place", prefix=f"backed off {back:.2f} m{short}; ")
             else:
                 cmd = np.array([-cfg.back_off_speed, 0.0, 0.0, self.z_target])
