@@ -12,7 +12,7 @@ from pathlib import Path
 
 from lalo.paths import policies_dir
 
-DEFAULT_POLICY = "lalo-2026-12-14-h100-iter2125"
+DEFAULT_POLICY = "lalo-2026-12-25-h200-omni_task-iter1796"
 """Name of the default policy's folder under ``policies/`` (its README has its evaluation)."""
 
 
