@@ -323,3 +323,37 @@ def test_sidestep_on_the_final_line_in_both_machines(planner):
     off = dataclasses.replace(cfg, sidestep="off")
     single.cfg = off
     assert single._nav_step(0.0, TaskObservation(0.0, np.zeros(2), 0.0, 0.85, np.eye(4), planner.ready))[1] == 0.0
+
+
+def test_batched_machine_walks_toward_a_far_source_while_seek_sees_no_box(planner):
+    """No box seen from 3.1 m, facing away (after a walk-carry place): both machines turn toward the source, walk
+    toward it to ``seek_distance`` with the same commands, and fail alike ``perception_timeout`` after the walk."""
+    L, boxes = _layout(TrialConfig(scenario="pallet", box_offset=(0.01, 0.01)))
+    goal = TaskGoal(source_center=L.source_center, source_yaw=L.source_yaw, place_targets=L.place_targets,
+                    place_yaw=L.place_yaw, cycles=2, pick_rule="highest", carry="waist")
+    cfg = MachineConfig()
+    single = BoxTaskMachine(goal, planner, cfg)
+    batched = BatchedTaskMachine(goal, planner, [cfg.nominal_mass], cfg)
+    ps, pb = (Plant(boxes, planner.ready, (-1.12, -0.22, math.radians(-177.0))) for _ in range(2))
+    B = len(boxes)
+    walked = 0
+    for k in range(int(30.0 / DT)):
+        if single.finished:
+            break
+        t = k * DT
+        frame = k % 25 == 0
+        act = single.step(TaskObservation(t, np.array([ps.x, ps.y]), ps.yaw, ps.h, ps.T_pelvis(), ps.q,
+                                          [] if frame else None))
+        T_wp = torch.tensor(pb.T_pelvis())[None]
+        cmd, _ = batched.step(t, T_wp[:, :2, 3].clone(), torch.tensor([pb.yaw]), torch.tensor([pb.h]), T_wp,
+                              torch.tensor(pb.q)[None], torch.tensor(np.stack(boxes))[None],
+                              torch.zeros(1, B, dtype=torch.bool), torch.tensor([frame]),
+                              torch.zeros(1, 2, dtype=torch.bool), torch.zeros(1, dtype=torch.bool),
+                              torch.ones(1, dtype=torch.bool))
+        assert np.allclose(cmd[0].numpy(), act.command), (t, cmd, act.command)
+        walked += act.command[0] > 0
+        ps.apply(act.command, act.q_upper)
+        pb.apply(cmd[0].numpy(), act.q_upper)
+    dist = float(np.linalg.norm(L.source_center[:2] - np.array([ps.x, ps.y])))
+    assert walked > 0 and cfg.seek_distance - 0.05 < dist <= cfg.seek_distance
+    assert single.phase == Phase.FAILED and batched.reason[0] == single.reason and "no box detected" in single.reason

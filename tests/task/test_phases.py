@@ -278,3 +278,35 @@ def test_the_back_off_before_turning_with_the_box(planner):
     assert m.phase == Phase.NAV_TURN and "backed off 0.10 m in 8 s, short of 0.50 m" in m.history[-1][3]
     with pytest.raises(ValueError, match="back_off_speed"):
         MachineConfig(back_off_speed=1.0)
+
+
+@pytest.mark.parametrize("sees_from", [2.0, None])
+def test_seek_walks_toward_a_far_source_until_it_sees_a_box(planner, sees_from):
+    """After a place 3.1 m from the source (facing away), SEEK with no box in view turns toward the source, then walks
+    toward it while farther than ``seek_distance`` (the depth estimator misses the pallet's lower box from 2.5 m on:
+    trials 5 and 9 of ``lalo-task trials pallet -n 100 --seed 17 --carry walk``); a box seen on the way starts the
+    navigation, and with none the machine fails ``perception_timeout`` after the walk ended."""
+    box = _T(2.0, 0.0, 0.55)
+    cfg = MachineConfig()
+    mach = BoxTaskMachine(_goal(box), planner, cfg)
+    robot = KinematicRobot(-1.12, -0.22, math.pi)
+    last_walk, t = 0.0, 0.0
+    for k in range(int(40.0 / DT)):
+        t = k * DT
+        dist = math.hypot(2.0 - robot.x, robot.y)
+        frame = k % 25 == 0
+        dets = ([BoxDetection(box, 1.0)] if sees_from is not None and dist < sees_from else []) if frame else None
+        act = mach.step(robot.obs(t, dets))
+        robot.apply(act)
+        last_walk = t if mach.phase == Phase.SEEK and act.command[0] > 0 else last_walk
+        if mach.phase != Phase.SEEK:
+            break
+    dist = math.hypot(2.0 - robot.x, robot.y)
+    if sees_from is None:
+        assert mach.phase == Phase.FAILED and "no box detected" in mach.reason
+        assert cfg.seek_distance - 0.05 < dist <= cfg.seek_distance
+        assert mach.history[-1][0] == pytest.approx(last_walk + cfg.perception_timeout, abs=2 * DT)
+    else:
+        assert mach.phase in (Phase.NAV_TURN, Phase.NAV_APPROACH) and mach.tracked is not None
+        assert cfg.seek_distance < dist < sees_from
+    assert last_walk > 0 and math.cos(robot.yaw) > 0.9   # it walked, facing the source

@@ -100,6 +100,7 @@ class BatchedTaskMachine:
         self.payload = z(N)
         self.seek_missed_at = torch.full((N,), -math.inf, **f64)   # last SEEK frame without a box at the source
         self.seek_turned_at = torch.full((N,), -math.inf, **f64)   # last SEEK step turning toward the source
+        self.seek_walked_at = torch.full((N,), -math.inf, **f64)   # last SEEK step walking toward the source
         self.rise_z0, self.rise_t0 = z(N), z(N)   # z* and time the stand-up with a box starts from (LIFT)
         self.has_pick = torch.zeros(N, dtype=torch.bool, device=dev)
         self.slot = torch.full((N,), -1, dtype=torch.long, device=dev)
@@ -448,9 +449,18 @@ class BatchedTaskMachine:
         self.seek_missed_at = torch.where(m & has_frame & ~found, t, self.seek_missed_at)
         d = self.source[:, :2] - base_xy
         err = _wrap(torch.atan2(d[:, 1], d[:, 0]) - base_yaw)
-        look = m & ~found & ~timeout & (self.seek_missed_at >= self.phase_start) & (err.abs() > c.heading_tolerance)
-        self.seek_turned_at = torch.where(look, t, self.seek_turned_at)
+        # ... then walk toward it while farther than seek_distance (turning in place again beyond 4 x the tolerance)
+        far = torch.linalg.norm(d, dim=-1) > c.seek_distance
+        walking = far & (self.seek_walked_at >= self.phase_start)
+        tol = torch.where(walking, 4 * c.heading_tolerance, c.heading_tolerance)
+        missed = m & ~found & ~timeout & (self.seek_missed_at >= self.phase_start)
+        look = missed & (err.abs() > tol)
+        walk = missed & ~look & far
+        self.seek_turned_at = torch.where(look | walk, t, self.seek_turned_at)
+        self.seek_walked_at = torch.where(walk, t, self.seek_walked_at)
         cmd[:, 2] = torch.where(look, torch.copysign(torch.full_like(err, c.turn_rate), err), cmd[:, 2])
+        cmd[:, 0] = torch.where(walk, c.walk_speed, cmd[:, 0])
+        cmd[:, 2] = torch.where(walk, self._steer(c.heading_gain * err), cmd[:, 2])
         # navigation
         m = torch.isin(ph, _NAV.to(self.device))
         if not self._none(m):

@@ -148,6 +148,16 @@ class MachineConfig:
     toward the source (``_look_at_source``), whichever is later: the robot fails only after it has looked at the
     source for that long. Counted from the phase start alone, a robot left 24 deg off by its last place failed while
     still turning (held-out rack trial 35, 2026-12-18: 5 deg turned in 3 s)."""
+    seek_distance: float = 1.8
+    """m: in SEEK, a robot that faces the source (within ``heading_tolerance``), sees no box there and stands farther
+    than this from the source centre walks toward it (``walk_speed``, steering; it turns in place again only beyond
+    4 x ``heading_tolerance``); the perception timeout counts from the last step of that walk. From 2.5 m and more the
+    depth estimator can miss the lower box of the pallet column: its top face, seen at grazing incidence, is too thin
+    in the image for normals, and its front face joins the riser's (``pallet_layer``) in one planar segment when they
+    are set back by less than the plane tolerance (4 cm at 3.3 m), 0.55 m tall on the lowest pallets (0.40-0.41 m),
+    which tiles no box face (2 x 0.30 m, 4 cm tolerance). Trials 5 and 9 of `lalo-task trials pallet -n 100 --seed 17
+    --carry walk` turned toward the source 3.4-3.5 m away after cycle 1's place and failed there; from 2.0 m the top
+    face was segmented and the box found (rendered frames, docs/task.md)."""
     grasp_timeout: float = 1.5         # s waiting for both paddles to touch
     phase_timeout: float = 40.0        # s in any one phase -> FAILED
     nominal_mass: float = 5.0          # kg the arm planner checks torques for
@@ -214,6 +224,8 @@ class MachineConfig:
         for name in ("association_radius", "placed_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"MachineConfig.{name} must be > 0 m, got {getattr(self, name)!r}")
+        if not self.seek_distance > 0:   # NaN too
+            raise ValueError(f"MachineConfig.seek_distance must be > 0 m, got {self.seek_distance!r}")
         if not self.higher_box_margin >= 0:   # NaN too
             raise ValueError(f"MachineConfig.higher_box_margin must be >= 0 m, got {self.higher_box_margin!r}")
 
@@ -414,6 +426,7 @@ class BoxTaskMachine:
         self._place_T: np.ndarray | None = None     # the (possibly shifted) target the place was planned for
         self._seek_missed_at = -math.inf            # time of the last SEEK frame without a box at the source
         self._seek_turned_at = -math.inf            # time of the last SEEK step that turned toward the source
+        self._seek_walked_at = -math.inf            # time of the last SEEK step that walked toward the source
 
     # -- bookkeeping -------------------------------------------------------------------------------
     def _go(self, t: float, phase: Phase, why: str) -> None:
@@ -800,13 +813,23 @@ class BoxTaskMachine:
         """A frame of this SEEK showed no box: turn in place toward the source centre while it is more than
         ``heading_tolerance`` off the heading (the head camera sees +-30 deg sideways; after a cycle on the deep rack
         the waist swings leave the robot 10-12 deg off, and the next box, 0.8 m ahead, is cut by the image border),
-        else stand."""
+        then walk toward it while farther than ``seek_distance`` (steering; turning in place again only when more than
+        4 x ``heading_tolerance`` off), else stand."""
+        cfg = self.cfg
         d = np.asarray(self.goal.source_center[:2], dtype=np.float64) - obs.base_xy
         err = _wrap(math.atan2(d[1], d[0]) - obs.base_yaw)
+        far = float(np.linalg.norm(d)) > cfg.seek_distance
+        walking = far and self._seek_walked_at >= self.phase_start
         cmd = self._stand(self.z_target)
-        if self._seek_missed_at >= self.phase_start and abs(err) > self.cfg.heading_tolerance:
-            cmd[2] = math.copysign(self.cfg.turn_rate, err)
+        if self._seek_missed_at < self.phase_start:
+            return cmd
+        if abs(err) > (4 * cfg.heading_tolerance if walking else cfg.heading_tolerance):
+            cmd[2] = math.copysign(cfg.turn_rate, err)
             self._seek_turned_at = t
+        elif far:
+            cmd[0] = cfg.walk_speed
+            cmd[2] = self._steer(cfg.heading_gain * err)
+            self._seek_walked_at = self._seek_turned_at = t
         return cmd
 
     def _squat(self, t: float, obs: TaskObservation) -> None:
