@@ -4,6 +4,7 @@ import json
 
 import pytest
 
+import lalo
 import lalo.task.episode as episode_mod
 from lalo.cli.task import main, make_estimator
 from lalo.task.depth_perception import DepthBoxEstimator
@@ -12,7 +13,7 @@ from lalo.task.scene import TrialConfig
 
 
 def test_lalo_task_pallet_one_box_writes_video_and_metrics(tmp_path, capsys):
-    rc = main(["pallet", "--boxes", "1", "--out", str(tmp_path), "--max-time", "45", "--video-size", "160", "120",
+    rc = main(["pallet", "--boxes", "1", "--out", str(tmp_path), "--max-time", "60", "--video-size", "160", "120",
                "--perception", "truth", "--pos-noise", "0.005", "--yaw-noise", "1"])
     out = capsys.readouterr().out
     line = next(s for s in out.splitlines() if s.startswith("scenario=pallet"))
@@ -51,6 +52,12 @@ def test_perception_option_picks_the_estimator_and_camera(tmp_path, monkeypatch,
     assert isinstance(est, DepthBoxEstimator) and est.cfg.track and est.cfg.target == "topmost"
     assert kw["camera"] is episode_mod.TASK_HEAD_CAMERA and kw["perception_period"] == pytest.approx(0.25)
     assert "est_err_cm/deg=0.3/0.2 frames=12" in capsys.readouterr().out
+    assert trial.carry == "walk"   # --carry auto: the shipped policy has a stand mode, it walks with the box
+    assert main(["pallet", "--no-video", "--out", str(tmp_path), "--policy",
+                 str(lalo.default_policy("lalo-2026-12-14-h100-iter2125"))]) == 0
+    assert _FakeEpisode.made[-1][0].carry == "waist"   # the phase clock while standing: it cannot stop with a box
+    assert main(["pallet", "--no-video", "--out", str(tmp_path), "--carry", "waist"]) == 0
+    assert _FakeEpisode.made[-1][0].carry == "waist"
 
     assert main(["rack", "--no-video", "--out", str(tmp_path), "--perception", "truth", "--pos-noise", "0.01",
                  "--yaw-noise", "2", "--latency", "0.1", "--dropout", "0.2", "--perception-hz", "5"]) == 0

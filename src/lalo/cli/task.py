@@ -1,7 +1,7 @@
 """``lalo-task``: the box-handling scenarios (paper §IV-D) in MuJoCo C with an exported policy.
 
     lalo-task pallet                      # scenario (b): depalletize 2 boxes of 5 kg, video + metrics line
-    lalo-task pallet --carry walk         # ... carrying them 3 m (fails with the shipped policy, see docs/task.md)
+    lalo-task pallet --carry waist        # ... placing them beside the pallet by turning the waist (not walking)
     lalo-task rack --boxes 2              # scenario (a): rack -> low platform (squat to place)
     lalo-task trials pallet -n 100        # randomized trials one after the other (CPU), JSON + Markdown report
     lalo-task trials pallet -n 100 --resume   # continue an interrupted run (its record is written after every trial)
@@ -371,10 +371,11 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--rack-layout", choices=("deep", "row"), default=None,
                        help="rack: deep (the boxes one behind the other, default) or row (side by side, 0.6 m apart: "
                             "fails with the shipped policy, it cannot step 0.6 m sideways; docs/task.md)")
-        q.add_argument("--carry", choices=("waist", "walk"), default="waist",
-                       help="waist: place behind the pick pose by turning the waist (default); walk: carry the box to "
-                            "a station 3 m away (fails with the shipped policy: it does not stop with a box; 38/40 "
-                            "pallet trials with policies/lalo-2026-12-25-h200-omni_task-iter514, docs/task.md)")
+        q.add_argument("--carry", choices=("auto", "waist", "walk"), default="auto",
+                       help="walk: carry the box to a station 3 m away (the paper's carry); waist: place it on a table "
+                            "beside the pick pose by turning the waist (the only carry of policies that cannot stop "
+                            "after walking with a box, e.g. lalo-2026-12-14-h100-iter2125); auto (default): walk for a "
+                            "policy with a stand mode (the shipped one), else waist; --batched: waist")
         q.add_argument("--machine", action="append", default=[], metavar="KEY=VALUE",
                        help="set a phase-machine rule (a field of lalo.task.phases.MachineConfig), e.g. "
                             "--machine pick_heading=box --machine association_radius=0.35; repeatable")
@@ -386,7 +387,23 @@ def main(argv: list[str] | None = None) -> int:
     if args.rack_layout is not None and args.scenario != "rack":
         raise SystemExit(f"lalo-task: --rack-layout applies to the rack scenario, not {args.scenario}")
     args.rack_layout = args.rack_layout or "deep"
+    if args.carry == "auto":
+        args.carry = "waist" if getattr(args, "batched", False) else _carry_for(args.policy)
     return args.func(args)
+
+
+def _carry_for(policy_arg: str) -> str:
+    """``--carry auto`` (:func:`lalo.task.phases.carry_for_policy`) from the policy's ``policy.json``; "waist" when it
+    cannot be read (the episode then names what is wrong with the policy)."""
+    from lalo.eval.deployment import DeploymentSpec
+    from lalo.policies import resolve_policy_arg
+    from lalo.task.phases import carry_for_policy
+
+    try:
+        meta = json.loads((resolve_policy_arg(policy_arg) / "policy.json").read_text())
+        return carry_for_policy(DeploymentSpec.from_metadata(meta).stand_phase)
+    except (OSError, ValueError, KeyError, TypeError):
+        return "waist"
 
 
 if __name__ == "__main__":

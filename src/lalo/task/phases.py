@@ -230,6 +230,15 @@ class MachineConfig:
             raise ValueError(f"MachineConfig.higher_box_margin must be >= 0 m, got {self.higher_box_margin!r}")
 
 
+def carry_for_policy(stand_phase: str) -> str:
+    """``lalo-task --carry auto``: the paper's carry (``"walk"``, 3 m with the box) for a policy with a stand mode
+    (``stand_phase`` "zero", the omni recipes), the waist swing (``"waist"``) otherwise. Iteration 1796 of 2026-12-25
+    (a stand mode) did 38/40 seed-17 pallet trials walking (the other two: the seek failure that ``seek_distance``
+    fixes) and dropped a box in 1 of 6 waist trials, walking off during the swing; iteration 2125 (the phase clock
+    while standing) did 99/100 with the waist and cannot stop after walking with a box."""
+    return "walk" if stand_phase == "zero" else "waist"
+
+
 def resolve_for_policy(cfg: MachineConfig, stand_phase: str) -> MachineConfig:
     """``cfg`` for a policy whose phase features while standing are ``stand_phase``
     (:class:`lalo.eval.deployment.DeploymentSpec`; "zero": a policy with an explicit stand mode, trained by the omni
