@@ -1,7 +1,8 @@
 """Falls of an exported policy under the box task's motions (with carried boxes) against the random upper-body
 targets, in the training env on the CPU (docs/task.md, "Training the locomotion policy for the task").
 
-Both runs use the policy's recipe (``--recipe``, default ``paper``: the shipped policy's), the full Table III with
+Both runs use the policy's recipe (``--recipe``; default: ``omni_task`` for a policy with a stand mode, as the
+shipped one, else ``paper``), the full Table III with
 pushes and the curriculum at rho = 1, frozen. ``task``: task motions with ``--probability`` per 1 s interval and
 a box of U[``--mass``] kg in every world; ``random``: HOMIE's random targets, no box. Falls are counted by
 whether the world was in a motion and held its box at the step it fell.
@@ -11,8 +12,10 @@ Run: ``python scripts/task_motion_survival.py [--policy policies/<name>] [--worl
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import time
+from pathlib import Path
 
 import torch
 
@@ -67,13 +70,17 @@ def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("conditions", nargs="*", help="task and/or random (default: both)")
     p.add_argument("--policy", default=str(lalo.default_policy()))
-    p.add_argument("--recipe", default="paper")
+    p.add_argument("--recipe", default=None, help="the policy's training recipe (default: omni_task for a policy "
+                   "with a stand mode, policy.json phase.in_stand_modes: zero; else paper)")
     p.add_argument("--worlds", type=int, default=16)
     p.add_argument("--seconds", type=float, default=20.0)
     p.add_argument("--probability", type=float, default=0.5)
     p.add_argument("--mass", type=float, nargs=2, default=(2.0, 10.0))
     p.add_argument("--seed", type=int, default=5)
     a = p.parse_args(argv)
+    if a.recipe is None:
+        phase = json.loads((Path(a.policy) / "policy.json").read_text()).get("phase", {})
+        a.recipe = "omni_task" if isinstance(phase, dict) and phase.get("in_stand_modes") == "zero" else "paper"
     bad = [c for c in a.conditions if c not in ("task", "random")]
     if bad:
         p.error(f"unknown condition(s) {bad}; known: task, random")

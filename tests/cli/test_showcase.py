@@ -1,4 +1,6 @@
 """lalo-showcase (the README's main job): PD standing table, then the shipped policy walking every way and squatting."""
+import pytest
+
 from lalo.cli.showcase import main
 from lalo.policies import default_policy
 
@@ -32,6 +34,12 @@ def test_showcase_renders_headless_without_mujoco_gl(tmp_path):
     import subprocess
     import sys
 
+    from lalo.task.camera import select_gl_backend
+
+    try:
+        select_gl_backend()
+    except RuntimeError as e:
+        pytest.skip(f"no headless OpenGL: {e}")
     env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY", "PYOPENGL_PLATFORM")}
     res = subprocess.run([sys.executable, "-m", "lalo.cli.showcase", "--out", str(tmp_path), "--heights", "0.891",
                           "--policy", ""], env=env, capture_output=True, text=True, timeout=300)

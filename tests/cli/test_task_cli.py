@@ -194,7 +194,7 @@ def test_chosen_trials_run_alone_and_resume_fills_in_the_others(tmp_path, capsys
     a record without indices is read as the prefix it is."""
     from lalo.task.trials import load_report, result_from_json, sample_trials
 
-    sampled = sample_trials("pallet", 3, seed=0, num_boxes=1)
+    sampled = sample_trials("pallet", 3, seed=0, num_boxes=1, carry="walk")   # --carry auto: the shipped policy walks
     a, b = tmp_path / "a", tmp_path / "b"
     args = ["trials", "pallet", "-n", "3"] + _CHEAP
     assert main(args + ["--trials", "2,3", "--out", str(a)]) == 0
@@ -365,3 +365,23 @@ def test_rack_layout_reaches_the_trials_and_is_refused_for_the_pallet(tmp_path):
         main(args + ["--resume"])
     with pytest.raises(SystemExit, match="--rack-layout applies to the rack scenario, not pallet"):
         main(["pallet", "--rack-layout", "row", "--out", str(tmp_path)])
+
+
+def test_carry_auto_reads_the_policy(tmp_path):
+    """``--carry auto``: walk for a policy with a stand mode, waist without one or without a policy.json (the episode
+    names the missing file), and a policy.json that does not parse is refused, not read as "waist"."""
+    import shutil
+
+    from lalo.cli.task import _carry_for
+
+    assert _carry_for("default") == "walk"
+    assert _carry_for(str(lalo.default_policy("lalo-2026-12-14-h100-iter2125"))) == "waist"
+    assert _carry_for(str(tmp_path / "none")) == "waist"
+    bad = tmp_path / "bad"
+    shutil.copytree(lalo.default_policy(), bad)
+    (bad / "policy.json").write_text("{not json")
+    with pytest.raises(SystemExit, match="not valid JSON"):
+        _carry_for(str(bad))
+    (bad / "policy.json").write_text('{"robot": "tiangong2pro"}')
+    with pytest.raises(SystemExit, match="policy.json"):
+        _carry_for(str(bad))

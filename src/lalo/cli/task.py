@@ -6,7 +6,7 @@
     lalo-task trials pallet -n 100        # randomized trials one after the other (CPU), JSON + Markdown report
     lalo-task trials pallet -n 100 --resume   # continue an interrupted run (its record is written after every trial)
     lalo-task trials rack -n 100 --trials 7,12,30-35 --jobs 2   # chosen trials of the 100, in 2 worker processes
-    lalo-task trials pallet -n 100 --batched --device cuda:0   # the same trials at once in MuJoCo Warp worlds
+    lalo-task trials pallet -n 100 --batched --device cuda:0   # the same trials at once in MuJoCo Warp worlds (waist)
 
 Perception (``--perception``): the box poses reach the phase machine only through a ``BoxPoseEstimator``.
 ``depth`` (default): the head depth camera is rendered (EGL/OSMesa) while the machine looks for the box and
@@ -370,7 +370,7 @@ def main(argv: list[str] | None = None) -> int:
         q.add_argument("--max-time", type=float, default=120.0, help="simulated seconds per episode (default 120)")
         q.add_argument("--rack-layout", choices=("deep", "row"), default=None,
                        help="rack: deep (the boxes one behind the other, default) or row (side by side, 0.6 m apart: "
-                            "fails with the shipped policy, it cannot step 0.6 m sideways; docs/task.md)")
+                            "failed with iteration 2125, which cannot step 0.6 m sideways; docs/task.md)")
         q.add_argument("--carry", choices=("auto", "waist", "walk"), default="auto",
                        help="walk: carry the box to a station 3 m away (the paper's carry); waist: place it on a table "
                             "beside the pick pose by turning the waist (the only carry of policies that cannot stop "
@@ -393,17 +393,23 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _carry_for(policy_arg: str) -> str:
-    """``--carry auto`` (:func:`lalo.task.phases.carry_for_policy`) from the policy's ``policy.json``; "waist" when it
-    cannot be read (the episode then names what is wrong with the policy)."""
+    """``--carry auto`` (:func:`lalo.task.phases.carry_for_policy`) from the policy's ``policy.json``; "waist" when
+    there is none (the episode then names the missing file); a policy.json that does not parse is refused here."""
     from lalo.eval.deployment import DeploymentSpec
     from lalo.policies import resolve_policy_arg
     from lalo.task.phases import carry_for_policy
 
+    path = resolve_policy_arg(policy_arg) / "policy.json"
     try:
-        meta = json.loads((resolve_policy_arg(policy_arg) / "policy.json").read_text())
-        return carry_for_policy(DeploymentSpec.from_metadata(meta).stand_phase)
-    except (OSError, ValueError, KeyError, TypeError):
+        meta = json.loads(path.read_text())
+    except OSError:
         return "waist"
+    except ValueError as e:
+        raise SystemExit(f"lalo-task: {path} is not valid JSON: {e}")
+    try:
+        return carry_for_policy(DeploymentSpec.from_metadata(meta).stand_phase)
+    except (ValueError, KeyError, TypeError) as e:
+        raise SystemExit(f"lalo-task: {path}: {e}")
 
 
 if __name__ == "__main__":

@@ -171,8 +171,8 @@ class BatchedTrials:
             if len(vals) > 1:
                 raise ValueError(f"all trials of a batch must have the same {name}; got {sorted(map(str, vals))}")
         if trials[0].carry != "waist":
-            raise ValueError("the batched runner runs carry='waist' only (carry='walk' fails with the shipped "
-                             "policy, docs/task.md); use the MuJoCo C runner for it")
+            raise ValueError("the batched runner runs carry='waist' only (its machine has no walk carry yet); use "
+                             "the MuJoCo C runner (lalo-task trials without --batched) for carry='walk'")
         if not perception_period > 0:
             raise ValueError(f"perception_period must be > 0 s, got {perception_period}")
         self.trials = trials

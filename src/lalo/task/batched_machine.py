@@ -60,8 +60,8 @@ class BatchedTaskMachine:
                  cfg: MachineConfig | None = None, device: str | torch.device = "cpu",
                  source_centers: torch.Tensor | None = None):
         if goal.carry != "waist":
-            raise ValueError(f"the batched machine runs carry='waist' only (got {goal.carry!r}): with the shipped "
-                             "policy carry='walk' fails (docs/task.md); use lalo-task trials without --batched")
+            raise ValueError(f"the batched machine runs carry='waist' only (got {goal.carry!r}): it has no walk carry "
+                             "yet; use lalo-task trials without --batched")
         if goal.pick_rule not in ("nearest", "highest"):
             raise ValueError(f"pick_rule must be 'nearest' or 'highest', got {goal.pick_rule!r}")
         if goal.cycles < 1 or goal.cycles > len(goal.place_targets):
@@ -452,10 +452,12 @@ class BatchedTaskMachine:
         # ... then walk toward it while farther than seek_distance (turning in place again beyond 4 x the tolerance)
         far = torch.linalg.norm(d, dim=-1) > c.seek_distance
         walking = far & (self.seek_walked_at >= self.phase_start)
-        tol = torch.where(walking, 4 * c.heading_tolerance, c.heading_tolerance)
+        tol = torch.where(walking, torch.full_like(err, 4 * c.heading_tolerance),
+                          torch.full_like(err, c.heading_tolerance))
         missed = m & ~found & ~timeout & (self.seek_missed_at >= self.phase_start)
         look = missed & (err.abs() > tol)
-        walk = missed & ~look & far
+        faced_miss = self.seek_missed_at > self.seek_turned_at   # a frame taken facing the source missed too
+        walk = missed & ~look & far & (walking | faced_miss)
         self.seek_turned_at = torch.where(look | walk, t, self.seek_turned_at)
         self.seek_walked_at = torch.where(walk, t, self.seek_walked_at)
         cmd[:, 2] = torch.where(look, torch.copysign(torch.full_like(err, c.turn_rate), err), cmd[:, 2])

@@ -145,19 +145,20 @@ class MachineConfig:
     trial 34, seed 13, 2026-12-18)."""
     perception_timeout: float = 3.0
     """s without a usable detection in SEEK -> FAILED, counted from the phase start or from the last step of the turn
-    toward the source (``_look_at_source``), whichever is later: the robot fails only after it has looked at the
-    source for that long. Counted from the phase start alone, a robot left 24 deg off by its last place failed while
-    still turning (held-out rack trial 35, 2026-12-18: 5 deg turned in 3 s)."""
+    toward the source or of the walk toward it (``_look_at_source``, ``seek_distance``), whichever is later: the
+    robot fails only after it has looked at the source for that long. Counted from the phase start alone, a robot
+    left 24 deg off by its last place failed while still turning (held-out rack trial 35, 2026-12-18: 5 deg turned in
+    3 s)."""
     seek_distance: float = 1.8
-    """m: in SEEK, a robot that faces the source (within ``heading_tolerance``), sees no box there and stands farther
-    than this from the source centre walks toward it (``walk_speed``, steering; it turns in place again only beyond
-    4 x ``heading_tolerance``); the perception timeout counts from the last step of that walk. From 2.5 m and more the
-    depth estimator can miss the lower box of the pallet column: its top face, seen at grazing incidence, is too thin
-    in the image for normals, and its front face joins the riser's (``pallet_layer``) in one planar segment when they
-    are set back by less than the plane tolerance (4 cm at 3.3 m), 0.55 m tall on the lowest pallets (0.40-0.41 m),
-    which tiles no box face (2 x 0.30 m, 4 cm tolerance). Trials 5 and 9 of `lalo-task trials pallet -n 100 --seed 17
-    --carry walk` turned toward the source 3.4-3.5 m away after cycle 1's place and failed there; from 2.0 m the top
-    face was segmented and the box found (rendered frames, docs/task.md)."""
+    """m: in SEEK, a robot that faces the source (within ``heading_tolerance``), sees no box there in a frame taken
+    facing it and stands farther than this from the source centre walks toward it (``walk_speed``, steering; it turns
+    in place again only beyond 4 x ``heading_tolerance``); the perception timeout counts from the last step of that
+    walk. From 2.5 m and more the depth estimator can miss the lower box of the pallet column: its top face, seen at
+    grazing incidence, is too thin in the image for normals, and its front face joins the riser's (``pallet_layer``)
+    in one planar segment when they are set back by less than the plane tolerance (4 cm at 3.3 m), 0.55 m tall on the
+    lowest pallets (0.40-0.41 m), which tiles no box face (2 x 0.30 m, 4 cm tolerance). Trials 5 and 9 of `lalo-task
+    trials pallet -n 100 --seed 17 --carry walk` turned toward the source 3.4-3.5 m away after cycle 1's place and
+    failed there; from 2.0 m the top face was segmented and the box found (rendered frames, docs/task.md)."""
     grasp_timeout: float = 1.5         # s waiting for both paddles to touch
     phase_timeout: float = 40.0        # s in any one phase -> FAILED
     nominal_mass: float = 5.0          # kg the arm planner checks torques for
@@ -234,7 +235,7 @@ def carry_for_policy(stand_phase: str) -> str:
     """``lalo-task --carry auto``: the paper's carry (``"walk"``, 3 m with the box) for a policy with a stand mode
     (``stand_phase`` "zero", the omni recipes), the waist swing (``"waist"``) otherwise. Iteration 1796 of 2026-12-25
     (a stand mode) did 38/40 seed-17 pallet trials walking (the other two: the seek failure that ``seek_distance``
-    fixes) and dropped a box in 1 of 6 waist trials, walking off during the swing; iteration 2125 (the phase clock
+    fixes) and dropped a box in 1 of 10 waist trials, walking off during the swing; iteration 2125 (the phase clock
     while standing) did 99/100 with the waist and cannot stop after walking with a box."""
     return "walk" if stand_phase == "zero" else "waist"
 
@@ -822,8 +823,8 @@ class BoxTaskMachine:
         """A frame of this SEEK showed no box: turn in place toward the source centre while it is more than
         ``heading_tolerance`` off the heading (the head camera sees +-30 deg sideways; after a cycle on the deep rack
         the waist swings leave the robot 10-12 deg off, and the next box, 0.8 m ahead, is cut by the image border),
-        then walk toward it while farther than ``seek_distance`` (steering; turning in place again only when more than
-        4 x ``heading_tolerance`` off), else stand."""
+        then, once a frame taken facing it also missed, walk toward it while farther than ``seek_distance`` (steering;
+        turning in place again only when more than 4 x ``heading_tolerance`` off), else stand."""
         cfg = self.cfg
         d = np.asarray(self.goal.source_center[:2], dtype=np.float64) - obs.base_xy
         err = _wrap(math.atan2(d[1], d[0]) - obs.base_yaw)
@@ -835,7 +836,7 @@ class BoxTaskMachine:
         if abs(err) > (4 * cfg.heading_tolerance if walking else cfg.heading_tolerance):
             cmd[2] = math.copysign(cfg.turn_rate, err)
             self._seek_turned_at = t
-        elif far:
+        elif far and (walking or self._seek_missed_at > self._seek_turned_at):   # a frame facing it missed too
             cmd[0] = cfg.walk_speed
             cmd[2] = self._steer(cfg.heading_gain * err)
             self._seek_walked_at = self._seek_turned_at = t
