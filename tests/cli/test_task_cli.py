@@ -335,6 +335,13 @@ def test_machine_overrides_reach_the_episode_and_the_record(tmp_path, capsys, mo
     rec["settings"]["machine"] = {"pick_heading": "box"}
     (tmp_path / "trials_pallet.json").write_text(json.dumps(rec))
     assert main(args + rules + ["--resume", "-n", "1"]) == 0
+    # a record from before the SEEK walk (no seek_distance): it ran without it, so only seek_distance=inf resumes it
+    rec = json.loads((tmp_path / "trials_pallet.json").read_text())
+    del rec["settings"]["machine_config"]["seek_distance"]
+    (tmp_path / "trials_pallet.json").write_text(json.dumps(rec))
+    with pytest.raises(SystemExit, match=r"seek_distance inf \(record\) vs 1.8 \(now\)"):
+        main(args + rules + ["--resume", "-n", "1"])
+    assert main(args + rules + ["--machine", "seek_distance=inf", "--resume", "-n", "1"]) == 0
     rec["settings"]["machine"] = {"pick_heading": "box", "association_radius": 0.2}
     del rec["settings"]["machine_config"]
     (tmp_path / "trials_pallet.json").write_text(json.dumps(rec))

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import functools
 import json
+import math
 import os
 import sys
 from pathlib import Path
@@ -167,6 +168,9 @@ def _resumed(path: Path, settings: dict, trials: list, selected: list[int]) -> d
     was = old.get("machine_config")
     if was is not None:  # rules added on 2026-12-25 that older records lack: at their defaults, what those records
         was = {**_rules_added_2026_12_25(), **was}   # ran ("auto" for a policy without a stand mode, as all were)
+        # ... and the SEEK walk (seek_distance), which they did not have: inf (never walk). --machine
+        # seek_distance=inf resumes such a record with the rule off, as it ran
+        was.setdefault("seek_distance", math.inf)
     skip = ("machine", "machine_config") if was is not None else ("machine_config",)
     diff = [f"{k} {old.get(k)!r} (record) vs {settings[k]!r} (now)" for k in settings
             if k not in skip and old.get(k) != settings[k]]
