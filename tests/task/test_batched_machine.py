@@ -212,6 +212,30 @@ def test_batched_machine_refuses_carry_walk(planner):
         BatchedTaskMachine(goal, planner, [5.0])
 
 
+def _blind_seek_in_both(single, batched, ps, pb, boxes, seconds):
+    """Step both machines on their plants (``ps``, ``pb``) with camera frames at 4 Hz that see no box, until the
+    single one finishes or ``seconds`` pass; asserts equal commands each step and yields ``(t, single's action)``
+    before the plants move."""
+    B = len(boxes)
+    for k in range(int(seconds / DT)):
+        if single.finished:
+            return
+        t = k * DT
+        frame = k % 25 == 0
+        act = single.step(TaskObservation(t, np.array([ps.x, ps.y]), ps.yaw, ps.h, ps.T_pelvis(), ps.q,
+                                          [] if frame else None))
+        T_wp = torch.tensor(pb.T_pelvis())[None]
+        cmd, _ = batched.step(t, T_wp[:, :2, 3].clone(), torch.tensor([pb.yaw]), torch.tensor([pb.h]), T_wp,
+                              torch.tensor(pb.q)[None], torch.tensor(np.stack(boxes))[None],
+                              torch.zeros(1, B, dtype=torch.bool), torch.tensor([frame]),
+                              torch.zeros(1, 2, dtype=torch.bool), torch.zeros(1, dtype=torch.bool),
+                              torch.ones(1, dtype=torch.bool))
+        assert np.allclose(cmd[0].numpy(), act.command), (t, cmd, act.command)
+        yield t, act
+        ps.apply(act.command, act.q_upper)
+        pb.apply(cmd[0].numpy(), act.q_upper)
+
+
 @pytest.mark.parametrize("turn_gain", [0.5, 0.015])
 def test_batched_machine_turns_toward_the_source_while_seek_sees_no_box(planner, turn_gain):
     """No box in view (cut by the image border): both machines turn in place toward the source centre alike, and
@@ -224,26 +248,10 @@ def test_batched_machine_turns_toward_the_source_while_seek_sees_no_box(planner,
     single = BoxTaskMachine(goal, planner, cfg)
     batched = BatchedTaskMachine(goal, planner, [cfg.nominal_mass], cfg)
     ps, pb = (Plant(boxes, planner.ready, (1.44, -0.01, math.radians(-11.0)), turn_gain) for _ in range(2))
-    B = len(boxes)
     turned, last_turn = 0, 0.0
-    for k in range(int(15.0 / DT)):
-        if single.finished:
-            break
-        t = k * DT
-        frame = k % 25 == 0
-        act = single.step(TaskObservation(t, np.array([ps.x, ps.y]), ps.yaw, ps.h, ps.T_pelvis(), ps.q,
-                                          [] if frame else None))
-        T_wp = torch.tensor(pb.T_pelvis())[None]
-        cmd, _ = batched.step(t, T_wp[:, :2, 3].clone(), torch.tensor([pb.yaw]), torch.tensor([pb.h]), T_wp,
-                              torch.tensor(pb.q)[None], torch.tensor(np.stack(boxes))[None],
-                              torch.zeros(1, B, dtype=torch.bool), torch.tensor([frame]),
-                              torch.zeros(1, 2, dtype=torch.bool), torch.zeros(1, dtype=torch.bool),
-                              torch.ones(1, dtype=torch.bool))
-        assert np.allclose(cmd[0].numpy(), act.command), (t, cmd, act.command)
+    for t, act in _blind_seek_in_both(single, batched, ps, pb, boxes, 15.0):
         turned += act.command[2] > 0
         last_turn = t if act.command[2] > 0 else last_turn
-        ps.apply(act.command, act.q_upper)
-        pb.apply(cmd[0].numpy(), act.q_upper)
     d = L.source_center[:2] - np.array([ps.x, ps.y])
     err = math.atan2(d[1], d[0]) - ps.yaw
     assert turned > 0 and abs(err) <= cfg.heading_tolerance + 0.05, math.degrees(err)   # turned left, to the source
@@ -335,25 +343,9 @@ def test_batched_machine_walks_toward_a_far_source_while_seek_sees_no_box(planne
     single = BoxTaskMachine(goal, planner, cfg)
     batched = BatchedTaskMachine(goal, planner, [cfg.nominal_mass], cfg)
     ps, pb = (Plant(boxes, planner.ready, (-1.12, -0.22, math.radians(-177.0))) for _ in range(2))
-    B = len(boxes)
     walked = 0
-    for k in range(int(30.0 / DT)):
-        if single.finished:
-            break
-        t = k * DT
-        frame = k % 25 == 0
-        act = single.step(TaskObservation(t, np.array([ps.x, ps.y]), ps.yaw, ps.h, ps.T_pelvis(), ps.q,
-                                          [] if frame else None))
-        T_wp = torch.tensor(pb.T_pelvis())[None]
-        cmd, _ = batched.step(t, T_wp[:, :2, 3].clone(), torch.tensor([pb.yaw]), torch.tensor([pb.h]), T_wp,
-                              torch.tensor(pb.q)[None], torch.tensor(np.stack(boxes))[None],
-                              torch.zeros(1, B, dtype=torch.bool), torch.tensor([frame]),
-                              torch.zeros(1, 2, dtype=torch.bool), torch.zeros(1, dtype=torch.bool),
-                              torch.ones(1, dtype=torch.bool))
-        assert np.allclose(cmd[0].numpy(), act.command), (t, cmd, act.command)
+    for _, act in _blind_seek_in_both(single, batched, ps, pb, boxes, 30.0):
         walked += act.command[0] > 0
-        ps.apply(act.command, act.q_upper)
-        pb.apply(cmd[0].numpy(), act.q_upper)
     dist = float(np.linalg.norm(L.source_center[:2] - np.array([ps.x, ps.y])))
     assert walked > 0 and cfg.seek_distance - 0.05 < dist <= cfg.seek_distance
     assert single.phase == Phase.FAILED and batched.reason[0] == single.reason and "no box detected" in single.reason

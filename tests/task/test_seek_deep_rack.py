@@ -1,49 +1,26 @@
 """Cycle 2 on the deep rack with the depth camera: the next box, 0.8 m ahead, is found from the pose the first cycle
 leaves the robot in (10-12 deg off the source; the held-out trials 7 and 12 of ``trials rack --seed 7`` failed there
 with "no box detected at the source for 3 s")."""
-import json
 import math
 
 import mujoco
 import numpy as np
 import pytest
 
-from lalo.policies import default_policy
-from lalo.task.camera import HeadCamera, select_gl_backend
 from lalo.task.depth_perception import DepthBoxEstimator, DepthBoxEstimatorConfig
-from lalo.task.episode import TASK_HEAD_CAMERA, initial_data
-from lalo.task.manipulation import ArmPlanner
 from lalo.task.perception import box_pose_error
 from lalo.task.phases import BoxTaskMachine, MachineConfig, Phase, TaskGoal, TaskObservation
-from lalo.task.scene import TrialConfig, build_task_model
+from lalo.task.scene import TrialConfig
 
 DT = 0.01
 FRAME = 0.25   # s between camera frames (lalo-task's depth perception runs at 4 Hz)
 
 
 @pytest.fixture(scope="module")
-def deep_rack_after_cycle_1():
+def deep_rack_after_cycle_1(scene_after_cycle_1):
     """Held-out trial 7: the robot standing where cycle 1 left it (1.44, -0.01, -11 deg), box_0 on its place slot."""
-    try:
-        select_gl_backend()
-    except RuntimeError as e:
-        pytest.skip(f"no headless OpenGL: {e}")
-    from lalo.eval.deployment import DeploymentSpec
-    from lalo.robot import load_robot
-
-    spec = DeploymentSpec.from_metadata(json.loads((default_policy() / "policy.json").read_text()))
-    robot = load_robot(spec.robot)
     trial = TrialConfig(scenario="rack", box_offset=(0.009, 0.0105), box_yaw_deg=2.76, rack_height=0.835)
-    model, layout = build_task_model(robot, trial, camera=TASK_HEAD_CAMERA)
-    planner = ArmPlanner(robot, box_size=trial.box_size)
-    data = initial_data(model, spec, MachineConfig().walk_height, planner.ready,
-                        [model.site(s).id for s in robot.foot_sites])
-    adr = model.joint("box_0_root").qposadr[0]
-    data.qpos[adr:adr + 3] = layout.place_targets[0][:3, 3]
-    mujoco.mju_mat2Quat(data.qpos[adr + 3:adr + 7], layout.place_targets[0][:3, :3].reshape(-1))
-    cam = HeadCamera(model, TASK_HEAD_CAMERA, seed=0)
-    yield model, data, layout, planner, cam
-    cam.close()
+    return scene_after_cycle_1(trial)
 
 
 def _set_base(model, data, x, y, yaw):

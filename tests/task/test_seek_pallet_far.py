@@ -3,50 +3,27 @@ away, where the estimator misses the lower box (its top face too thin in the ima
 with the riser's, 0.55 m tall: no box face tiling). Trials 5 and 9 of ``lalo-task trials pallet -n 100 --seed 17
 --carry walk`` (pallet 0.401-0.402 m) failed there with "no box detected at the source for 3 s"; SEEK now walks
 toward the source (``MachineConfig.seek_distance``) and finds it on the way."""
-import json
 import math
 
 import mujoco
 import numpy as np
 import pytest
 
-from lalo.policies import default_policy
-from lalo.task.camera import HeadCamera, select_gl_backend
 from lalo.task.depth_perception import DepthBoxEstimator, DepthBoxEstimatorConfig
-from lalo.task.episode import TASK_HEAD_CAMERA, initial_data
-from lalo.task.manipulation import ArmPlanner
 from lalo.task.perception import box_pose_error
 from lalo.task.phases import BoxTaskMachine, MachineConfig, Phase, TaskGoal, TaskObservation
-from lalo.task.scene import TrialConfig, build_task_model
+from lalo.task.scene import TrialConfig
 
 DT = 0.01
 FRAME = 0.25   # s between camera frames (lalo-task's depth perception runs at 4 Hz)
 
 
 @pytest.fixture(scope="module")
-def low_pallet_after_cycle_1():
+def low_pallet_after_cycle_1(scene_after_cycle_1):
     """Trial 5 (seed 17): pallet 0.4017 m, box offset (1.5, 0.4) cm, yaw -7.6 deg; box_0 on its place slot."""
-    try:
-        select_gl_backend()
-    except RuntimeError as e:
-        pytest.skip(f"no headless OpenGL: {e}")
-    from lalo.eval.deployment import DeploymentSpec
-    from lalo.robot import load_robot
-
-    spec = DeploymentSpec.from_metadata(json.loads((default_policy() / "policy.json").read_text()))
-    robot = load_robot(spec.robot)
     trial = TrialConfig(scenario="pallet", carry="walk", box_offset=(0.0153, 0.0042), box_yaw_deg=-7.58,
                         pallet_height=0.4017)
-    model, layout = build_task_model(robot, trial, camera=TASK_HEAD_CAMERA)
-    planner = ArmPlanner(robot, box_size=trial.box_size)
-    data = initial_data(model, spec, MachineConfig().walk_height, planner.ready,
-                        [model.site(s).id for s in robot.foot_sites])
-    adr = model.joint("box_0_root").qposadr[0]
-    data.qpos[adr:adr + 3] = layout.place_targets[0][:3, 3]
-    mujoco.mju_mat2Quat(data.qpos[adr + 3:adr + 7], layout.place_targets[0][:3, :3].reshape(-1))
-    cam = HeadCamera(model, TASK_HEAD_CAMERA, seed=0)
-    yield model, data, layout, planner, cam
-    cam.close()
+    return scene_after_cycle_1(trial)
 
 
 def _set_base(model, data, x, y, yaw):
